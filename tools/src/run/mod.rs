@@ -1,0 +1,1 @@
+//! `se3 run`: the multi-process launcher (being written).

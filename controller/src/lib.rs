@@ -1,1 +1,45 @@
-//! placeholder
+//! `se3-controller`: the almost-global SE(3) tracking controller of Lefeber,
+//! van den Eijnden and Nijmeijer, its references, and the Lee et al. baseline.
+//!
+//! Pure logic: no I/O, no clock, no allocation in the per-step code. Equations
+//! and conventions (NED world, FRD body, `R` body to inertial, `e3` down,
+//! thrust `f ≥ 0` along body `−e3`) follow `docs/controller-math.md`.
+//!
+//! - [`reference`]: flat outputs `ρ_r(t)`, `ψ_r(t)` with analytic derivatives
+//!   (paper, hover, circle, Lissajous) and the `[reference]` configuration.
+//! - [`flatness`]: the reference (7) — `R_r, ν_r, ω_r, f_r, τ_r` and the
+//!   derivatives the controller needs, exact (dual numbers in time).
+//! - [`law`]: the [`TrackingController`] trait, [`ControlOutput`], [`Diagnostics`].
+//! - [`lefeber`]: the paper's law (13), (16)–(20) with exact `ω_d, ω_d'`, and
+//!   the Remark 11 bound on `|u|`.
+//! - [`lee`]: the geometric controller of Lee, Leok and McClamroch (2010).
+//! - [`config`]: the `[controller]` configuration and [`AnyController`].
+//!
+//! ```
+//! use se3_controller::{TrackingController, config::ControllerConfig, flatness, reference::{PaperTrajectory, Trajectory}};
+//! let cfg = ControllerConfig::default();
+//! let mut law = cfg.build().expect("the defaults are valid");
+//! let j = cfg.j_hat().expect("valid");
+//! let reference = flatness::reference_sample(&PaperTrajectory.flat_output(0.0), 0.0, cfg.mass_kg, &j, cfg.gravity_m_s2)
+//!     .expect("feasible");
+//! let out = law.step(&PaperTrajectory::vehicle_initial_state(), &reference, 0.002);
+//! assert!(out.wrench.f > 0.0 && !out.diag.thrust_floor_hit);
+//! ```
+
+pub mod config;
+pub mod flatness;
+pub mod law;
+pub mod lee;
+pub mod lefeber;
+pub mod node;
+pub mod reference;
+
+#[cfg(test)]
+mod test_support;
+
+pub use config::{AnyController, ConfigError, ControllerConfig, ControllerKind};
+pub use flatness::{FlatnessError, ReferenceSample, reference_sample};
+pub use law::{ControlOutput, Diagnostics, TrackingController};
+pub use lee::{LeeController, LeeGains};
+pub use lefeber::{IntegratorState, LefeberController, LefeberGains, Sigma};
+pub use reference::{FlatOutput, ReferenceConfig, Trajectory};

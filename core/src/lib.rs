@@ -7,6 +7,9 @@
 //! The iceoryx2 message contract lives here too (iceoryx2 needs payload types
 //! to be defined in exactly one crate shared by publishers and subscribers).
 
+pub mod clock;
+pub mod msg;
+pub mod services;
 pub mod so3;
 pub mod state;
 

@@ -1,4 +1,17 @@
 //! `se3_tools`: the `se3` command's subcommands as a library, so the
 //! cross-crate tests can call them directly.
+//!
+//! - [`scenario`]: the whole-scenario TOML configuration (strict, documented defaults = the paper).
+//! - [`sim`]: the in-process closed loop (`se3 sim`).
+//! - [`montecarlo`]: random starts on the model-matched vehicle (`se3 montecarlo`).
+//! - [`metrics`]: the error measure (8), CSV rows and the run summary.
+//! - [`plots`]: the paper's figures as PNGs.
+//! - [`run`]: the multi-process launcher (`se3 run`).
 
+pub mod cli;
+pub mod metrics;
+pub mod montecarlo;
+pub mod plots;
 pub mod run;
+pub mod scenario;
+pub mod sim;

@@ -1,1 +1,167 @@
-fn main() {}
+//! `se3`: the quadrotor stack's command line.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand};
+use se3_tools::cli::{self, ScenarioArgs};
+use se3_tools::{montecarlo, plots, sim};
+
+/// Almost-global SE(3) tracking control of a quadrotor (Lefeber, van den Eijnden, Nijmeijer).
+#[derive(Parser)]
+#[command(name = "se3", version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Closed loop in one process, ideal state feedback (the paper's scenario by default).
+    Sim(SimArgs),
+    /// Random initial conditions on the model-matched vehicle: the region of attraction.
+    Montecarlo(MonteCarloArgs),
+    // LEAD-TODO: `Run(se3_tools::run::RunArgs)` once the launcher module lands.
+}
+
+#[derive(clap::Args)]
+struct SimArgs {
+    #[command(flatten)]
+    scenario: ScenarioArgs,
+    /// Write every control tick as CSV.
+    #[arg(long, value_name = "FILE")]
+    csv: Option<PathBuf>,
+    /// Print the summary as one JSON object on stdout.
+    #[arg(long)]
+    json: bool,
+    /// Write the paper's figures as PNGs into this directory (runs the
+    /// scenario once more with the integral action toggled, for Fig. 1).
+    #[arg(long, value_name = "DIR")]
+    plots: Option<PathBuf>,
+}
+
+#[derive(clap::Args)]
+struct MonteCarloArgs {
+    #[command(flatten)]
+    scenario: ScenarioArgs,
+    /// Number of random starts (two fixed upside-down starts are added).
+    #[arg(long, default_value_t = 100)]
+    runs: usize,
+    /// Seed of the first run; run i uses seed + i.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Worker threads (default: all cores).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Print the report as one JSON object on stdout (with every run's outcome).
+    #[arg(long)]
+    json: bool,
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .init();
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Sim(a) => run_sim(a).map(|()| 0),
+        Command::Montecarlo(a) => run_montecarlo(a).map(|()| 0),
+    };
+    match result {
+        Ok(code) => ExitCode::from(code.clamp(0, 255) as u8),
+        Err(e) => {
+            eprintln!("se3: error: {e:#}");
+            ExitCode::from(2)
+        }
+    }
+}
+
+fn run_sim(a: SimArgs) -> Result<()> {
+    let scenario = a.scenario.load("")?;
+    let long = scenario.sim.duration_s >= 600.0;
+    let run = sim::simulate(&scenario, a.csv.is_some() || a.plots.is_some(), |p| {
+        if long && (p * 100.0).round() as u64 % 10 == 0 {
+            eprint!("\rsimulating: {:>3.0} %", p * 100.0);
+        }
+    })?;
+    if long {
+        eprintln!();
+    }
+    if let Some(w) = &run.preflight.warning {
+        tracing::warn!("{w}");
+    }
+    if let Some(path) = &a.csv {
+        cli::write_csv(path, &run.records)?;
+    }
+    if let Some(dir) = &a.plots {
+        write_plots(dir, &scenario, &run)?;
+    }
+    if a.json {
+        let mut v = serde_json::to_value(&run.summary)?;
+        v["preflight"] = serde_json::to_value(&run.preflight)?;
+        println!("{}", serde_json::to_string(&v)?);
+    } else {
+        cli::print_human(
+            &format!(
+                "se3 sim: {} controller, integral action {}, {:.1} s",
+                scenario.controller.kind_name(),
+                if scenario.controller.integral { "on" } else { "off" },
+                run.summary.duration_s
+            ),
+            &run.summary,
+        )?;
+        cli::print_human("preflight", &run.preflight)?;
+    }
+    Ok(())
+}
+
+fn write_plots(dir: &std::path::Path, scenario: &se3_tools::scenario::Scenario, run: &sim::SimRun) -> Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create plot directory {}", dir.display()))?;
+    let mut other = scenario.clone();
+    other.controller.integral = !scenario.controller.integral;
+    let other_run = sim::simulate(&other, true, |_| {})?;
+    let (with, without) = if scenario.controller.integral {
+        (&run.records, &other_run.records)
+    } else {
+        (&other_run.records, &run.records)
+    };
+    fn fail(what: &'static str) -> impl Fn(Box<dyn std::error::Error>) -> anyhow::Error {
+        move |e| anyhow::anyhow!("cannot draw {what}: {e}")
+    }
+    plots::position_errors(&dir.join("fig1_position_error.png"), with, without).map_err(fail("Fig. 1"))?;
+    plots::attitude_errors(&dir.join("fig2_attitude_error.png"), &run.records).map_err(fail("Fig. 2"))?;
+    plots::path_3d(&dir.join("path_3d.png"), &run.records).map_err(fail("the 3-D path"))?;
+    eprintln!("plots written to {}", dir.display());
+    Ok(())
+}
+
+fn run_montecarlo(a: MonteCarloArgs) -> Result<()> {
+    let mut scenario = a.scenario.load("")?;
+    if let Some(d) = a.scenario.duration {
+        scenario.montecarlo.duration_s = d;
+    }
+    anyhow::ensure!(a.runs > 0, "--runs must be at least 1");
+    let threads = a.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let report = montecarlo::run(&scenario, a.runs, a.seed, threads, |done, total| {
+        if done == total || done % (total / 20).max(1) == 0 {
+            eprint!("\rmontecarlo: {done}/{total} runs");
+            if done == total {
+                eprintln!();
+            }
+        }
+    })?;
+    if a.json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        let mut v = serde_json::to_value(&report)?;
+        if let Some(m) = v.as_object_mut() {
+            m.remove("outcomes");
+        }
+        cli::print_human(&format!("se3 montecarlo: {} controller", report.controller), &v)?;
+    }
+    Ok(())
+}

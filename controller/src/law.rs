@@ -1,0 +1,90 @@
+//! The common interface of the tracking laws and what they report.
+//!
+//! A law is a plain struct: `step` takes the measured state, the reference
+//! sample and the time step, returns the wrench and diagnostics, and advances
+//! the law's own states (integrators). It never panics, never allocates, never
+//! fails: on non-finite input or a degenerate command it returns a safe output
+//! and flags it in [`Diagnostics`].
+
+use nalgebra::{Matrix3, Vector3};
+use se3_core::{RigidBodyState, Wrench};
+
+use crate::flatness::ReferenceSample;
+
+/// What a law computed besides the wrench (frames as in the math doc).
+/// A law fills what it has; the rest is zero (vectors) or the identity (rotations).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Diagnostics {
+    /// Virtual input `u` of (13), m/s² (reference body frame).
+    pub u: Vector3<f64>,
+    /// Desired thrust direction `f_d` (17a), reference body frame.
+    pub f_d: Vector3<f64>,
+    /// Desired attitude `R_d = Rmin(f_d)` (17b), relative to `R_r`.
+    pub r_d: Matrix3<f64>,
+    /// `ω_d` and `ω_d'` (exact), rad/s, rad/s².
+    pub omega_d: Vector3<f64>,
+    pub omega_d_dot: Vector3<f64>,
+    /// Attitude error `R_e` (18) and angular velocity error `ω_e` (19).
+    pub r_e: Matrix3<f64>,
+    pub omega_e: Vector3<f64>,
+    /// Position and velocity errors `ρ_e`, `ν_e` (10), reference body frame.
+    pub rho_e: Vector3<f64>,
+    pub nu_e: Vector3<f64>,
+    /// Integrator states `P_e`, `p_e` (13), inertial frame, at the time of the output.
+    pub p_big_e: Vector3<f64>,
+    pub p_e: Vector3<f64>,
+    /// The thrust command was degenerate (|T| ≈ 0, or pointing straight up in the
+    /// reference body frame, or negative for Lee); a safe fallback was output.
+    pub thrust_floor_hit: bool,
+    /// The state, reference or result was not finite; a safe fallback was output
+    /// and the integrators were not advanced.
+    pub input_invalid: bool,
+}
+
+impl Default for Diagnostics {
+    fn default() -> Self {
+        Self {
+            u: Vector3::zeros(),
+            f_d: Vector3::zeros(),
+            r_d: Matrix3::identity(),
+            omega_d: Vector3::zeros(),
+            omega_d_dot: Vector3::zeros(),
+            r_e: Matrix3::identity(),
+            omega_e: Vector3::zeros(),
+            rho_e: Vector3::zeros(),
+            nu_e: Vector3::zeros(),
+            p_big_e: Vector3::zeros(),
+            p_e: Vector3::zeros(),
+            thrust_floor_hit: false,
+            input_invalid: false,
+        }
+    }
+}
+
+/// A wrench command and how it was obtained.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ControlOutput {
+    pub wrench: Wrench,
+    pub diag: Diagnostics,
+}
+
+/// A tracking law.
+pub trait TrackingController: Send {
+    /// Computes the command from the current state and reference, then advances
+    /// the law's internal states by `dt` (s). Never panics, never allocates.
+    fn step(&mut self, state: &RigidBodyState, reference: &ReferenceSample, dt: f64) -> ControlOutput;
+    /// Clears the internal states (integrators).
+    fn reset(&mut self);
+    /// Short name for logs and reports (`"lefeber"`, `"lee"`).
+    fn name(&self) -> &'static str;
+}
+
+/// The output used when the input is not finite: the reference thrust (or
+/// `m̂ g` when that is not finite either) and zero torque.
+pub(crate) fn invalid_input_output(reference: &ReferenceSample, m_hat: f64, g: f64) -> ControlOutput {
+    let f = if reference.f_r.is_finite() && reference.f_r > 0.0 { reference.f_r } else { m_hat * g };
+    ControlOutput {
+        wrench: Wrench { f, tau: Vector3::zeros() },
+        diag: Diagnostics { input_invalid: true, ..Diagnostics::default() },
+    }
+}

@@ -1,0 +1,414 @@
+//! Reference trajectories: flat outputs `ρ_r(t)` (NED, m) with their time
+//! derivatives up to the snap, and an optional heading `ψ_r(t)`, all analytic.
+//!
+//! The flatness map (7) in [`crate::flatness`] turns a [`FlatOutput`] into the
+//! full reference (`R_r`, `ν_r`, `ω_r`, `f_r`, `τ_r`); `ω_r` needs the jerk and
+//! `ω_r'` (hence `τ_r`) the snap, so every trajectory here returns `ρ_r` and its
+//! first four derivatives in closed form (no numerical differentiation).
+//!
+//! | kind        | type               | `ρ_r(t)`                                         | `ψ_r(t)`            |
+//! |-------------|--------------------|--------------------------------------------------|---------------------|
+//! | `paper`     | [`PaperTrajectory`]| `[cos t, sin t, 1.5 + sin t]` (Section VII)      | 0                   |
+//! | `hover`     | [`Hover`]          | constant                                         | 0                   |
+//! | `circle`    | [`Circle`]         | `c + r [cos ωt, sin ωt, 0]`, `ω = 2π / period`   | fixed or tangent    |
+//! | `lissajous` | [`Lissajous`]      | `c_i + a_i sin(w_i t + φ_i)` per axis            | 0                   |
+//!
+//! [`ReferenceConfig`] is the `[reference]` table of a scenario file
+//! (`kind = "paper"` by default); [`ReferenceConfig::build`] validates it.
+
+use std::f64::consts::{FRAC_PI_2, PI};
+
+use nalgebra::{Matrix3, Vector3};
+use se3_core::{RigidBodyState, so3};
+use serde::Deserialize;
+
+use crate::config::ConfigError;
+
+/// The flat output of the quadrotor at one instant: `rho[k]` is the k-th time
+/// derivative of `ρ_r` (NED, m/sᵏ), k = 0..4; `psi = [ψ_r, ψ_r', ψ_r'']` (rad, rad/s, rad/s²).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct FlatOutput {
+    pub rho: [Vector3<f64>; 5],
+    pub psi: [f64; 3],
+}
+
+/// A reference trajectory with analytic derivatives.
+pub trait Trajectory: Send + Sync + std::fmt::Debug {
+    /// The flat output `ρ_r, …, ρ_r''''` and `ψ_r, ψ_r', ψ_r''` at time `t` (s).
+    fn flat_output(&self, t: f64) -> FlatOutput;
+}
+
+/// The k-th derivative of `sin(w t + φ)`: `w^k sin(w t + φ + k π/2)`.
+fn sin_derivative(w: f64, t: f64, phase: f64, k: i32) -> f64 {
+    w.powi(k) * (w * t + phase + f64::from(k) * FRAC_PI_2).sin()
+}
+
+/// The paper's reference `ρ_r(t) = [cos t, sin t, 1.5 + sin t]` m (Section VII), `ψ_r = 0`.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct PaperTrajectory;
+
+impl PaperTrajectory {
+    /// The paper's initial vehicle state (Section VII): `ρ = [-1, 0.7, 4]`,
+    /// `ν = [0.1, -0.8, 0.7]`, `ω = [-1, 0.3, -2]`, and the nearest rotation
+    /// (polar projection, orthonormal to round-off) of the printed initial
+    /// attitude, which is not a rotation (see the math doc).
+    pub fn vehicle_initial_state() -> RigidBodyState {
+        let printed = Matrix3::new(-0.25, -0.433, 0.866, 0.533, -0.808, -0.25, 0.808, 0.34, 0.433);
+        // The math doc's 9-digit projection, used only if the SVD were to fail.
+        let projected = Matrix3::new(
+            -0.260629004,
+            -0.438002551,
+            0.860364044,
+            0.513538781,
+            -0.817527029,
+            -0.260629004,
+            0.817527029,
+            0.373902825,
+            0.438002551,
+        );
+        RigidBodyState {
+            rho: Vector3::new(-1.0, 0.7, 4.0),
+            r: so3::nearest_rotation(&printed).unwrap_or(projected),
+            nu: Vector3::new(0.1, -0.8, 0.7),
+            omega: Vector3::new(-1.0, 0.3, -2.0),
+        }
+    }
+}
+
+impl Trajectory for PaperTrajectory {
+    fn flat_output(&self, t: f64) -> FlatOutput {
+        let mut rho = [Vector3::zeros(); 5];
+        for (k, r) in rho.iter_mut().enumerate() {
+            let k = k as i32;
+            // cos t = sin(t + π/2).
+            let c = sin_derivative(1.0, t, FRAC_PI_2, k);
+            let s = sin_derivative(1.0, t, 0.0, k);
+            *r = Vector3::new(c, s, s);
+        }
+        rho[0].z += 1.5;
+        FlatOutput { rho, psi: [0.0; 3] }
+    }
+}
+
+/// Hold a fixed position (NED, m) with `ψ_r = 0`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Hover {
+    pub position: Vector3<f64>,
+}
+
+impl Trajectory for Hover {
+    fn flat_output(&self, _t: f64) -> FlatOutput {
+        let mut rho = [Vector3::zeros(); 5];
+        rho[0] = self.position;
+        FlatOutput { rho, psi: [0.0; 3] }
+    }
+}
+
+/// Heading `ψ_r` of a [`Circle`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Heading {
+    /// A constant heading, rad.
+    Fixed(f64),
+    /// The body x axis follows the horizontal velocity: `ψ_r = ωt + π/2`.
+    Tangent,
+}
+
+/// A horizontal circle `ρ_r = center + radius [cos ωt, sin ωt, 0]`, `ω = 2π / period_s`
+/// (counter-clockwise from North towards East, i.e. clockwise seen from above).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Circle {
+    /// Centre, NED, m (the z component is the altitude: negative is up).
+    pub center: Vector3<f64>,
+    pub radius_m: f64,
+    pub period_s: f64,
+    pub heading: Heading,
+}
+
+impl Trajectory for Circle {
+    fn flat_output(&self, t: f64) -> FlatOutput {
+        let w = 2.0 * PI / self.period_s;
+        let mut rho = [Vector3::zeros(); 5];
+        for (k, r) in rho.iter_mut().enumerate() {
+            let k = k as i32;
+            let c = self.radius_m * sin_derivative(w, t, FRAC_PI_2, k);
+            let s = self.radius_m * sin_derivative(w, t, 0.0, k);
+            *r = Vector3::new(c, s, 0.0);
+        }
+        rho[0] += self.center;
+        let psi = match self.heading {
+            Heading::Fixed(psi) => [psi, 0.0, 0.0],
+            // atan2(ρ_y', ρ_x') = atan2(cos ωt, -sin ωt) = ωt + π/2.
+            Heading::Tangent => [w * t + FRAC_PI_2, w, 0.0],
+        };
+        FlatOutput { rho, psi }
+    }
+}
+
+/// A Lissajous curve (a figure eight for `frequency_rad_s = [w, 2w, ·]`):
+/// `ρ_r,i = center_i + amplitude_i sin(frequency_i t + phase_i)`, `ψ_r = 0`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Lissajous {
+    /// NED, m.
+    pub center: Vector3<f64>,
+    /// m.
+    pub amplitude: Vector3<f64>,
+    pub frequency_rad_s: Vector3<f64>,
+    /// rad.
+    pub phase: Vector3<f64>,
+}
+
+impl Trajectory for Lissajous {
+    fn flat_output(&self, t: f64) -> FlatOutput {
+        let mut rho = [Vector3::zeros(); 5];
+        for (k, r) in rho.iter_mut().enumerate() {
+            *r = Vector3::from_fn(|i, _| {
+                self.amplitude[i] * sin_derivative(self.frequency_rad_s[i], t, self.phase[i], k as i32)
+            });
+        }
+        rho[0] += self.center;
+        FlatOutput { rho, psi: [0.0; 3] }
+    }
+}
+
+/// How a circle's heading is chosen in the configuration.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum HeadingKind {
+    /// `ψ_r = heading_rad` (default 0).
+    #[default]
+    Fixed,
+    /// `ψ_r` follows the velocity direction.
+    Tangent,
+}
+
+fn default_circle_center() -> [f64; 3] {
+    [0.0, 0.0, -1.5]
+}
+fn default_radius() -> f64 {
+    1.0
+}
+fn default_period() -> f64 {
+    2.0 * PI
+}
+fn default_amplitude() -> [f64; 3] {
+    [1.0, 1.0, 0.0]
+}
+fn default_frequency() -> [f64; 3] {
+    [0.5, 1.0, 0.0]
+}
+
+/// `[reference]`: which trajectory to track; `kind = "paper"` by default.
+///
+/// ```toml
+/// [reference]
+/// kind = "circle"
+/// center_m = [0.0, 0.0, -1.5]   # NED: 1.5 m up
+/// radius_m = 1.0
+/// period_s = 6.283185307179586
+/// heading = "tangent"           # or "fixed" (default) with heading_rad = 0.0
+/// ```
+#[derive(Clone, Debug, Default, PartialEq, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum ReferenceConfig {
+    /// The paper's `[cos t, sin t, 1.5 + sin t]`.
+    #[default]
+    Paper,
+    /// Hold `position_m` (NED, m; default the origin).
+    Hover {
+        #[serde(default)]
+        position_m: [f64; 3],
+    },
+    /// A horizontal circle (defaults: centre [0, 0, -1.5] m, radius 1 m, period 2π s, fixed heading 0).
+    Circle {
+        #[serde(default = "default_circle_center")]
+        center_m: [f64; 3],
+        #[serde(default = "default_radius")]
+        radius_m: f64,
+        #[serde(default = "default_period")]
+        period_s: f64,
+        #[serde(default)]
+        heading: HeadingKind,
+        /// Only with `heading = "fixed"`; default 0.
+        #[serde(default)]
+        heading_rad: Option<f64>,
+    },
+    /// Per-axis sines (defaults: centre [0, 0, -1.5] m, amplitude [1, 1, 0] m,
+    /// frequency [0.5, 1, 0] rad/s: a figure eight; phase 0).
+    Lissajous {
+        #[serde(default = "default_circle_center")]
+        center_m: [f64; 3],
+        #[serde(default = "default_amplitude")]
+        amplitude_m: [f64; 3],
+        #[serde(default = "default_frequency")]
+        frequency_rad_s: [f64; 3],
+        #[serde(default)]
+        phase_rad: [f64; 3],
+    },
+}
+
+fn finite_vec(field: &str, v: [f64; 3]) -> Result<Vector3<f64>, ConfigError> {
+    if v.iter().all(|x| x.is_finite()) {
+        Ok(Vector3::from(v))
+    } else {
+        Err(ConfigError::NotFinite { field: field.to_string(), value: crate::config::fmt_vec(&v) })
+    }
+}
+
+fn positive(field: &str, x: f64) -> Result<f64, ConfigError> {
+    if x.is_finite() && x > 0.0 { Ok(x) } else { Err(ConfigError::NotPositive { field: field.to_string(), value: x }) }
+}
+
+impl ReferenceConfig {
+    /// Validates the table and builds the trajectory.
+    pub fn build(&self) -> Result<Box<dyn Trajectory>, ConfigError> {
+        Ok(match *self {
+            ReferenceConfig::Paper => Box::new(PaperTrajectory),
+            ReferenceConfig::Hover { position_m } => {
+                Box::new(Hover { position: finite_vec("reference.position_m", position_m)? })
+            }
+            ReferenceConfig::Circle { center_m, radius_m, period_s, heading, heading_rad } => {
+                let center = finite_vec("reference.center_m", center_m)?;
+                let radius_m = positive("reference.radius_m", radius_m)?;
+                let period_s = positive("reference.period_s", period_s)?;
+                let heading = match (heading, heading_rad) {
+                    (HeadingKind::Fixed, psi) => {
+                        let psi = psi.unwrap_or(0.0);
+                        if !psi.is_finite() {
+                            return Err(ConfigError::NotFinite {
+                                field: "reference.heading_rad".into(),
+                                value: psi.to_string(),
+                            });
+                        }
+                        Heading::Fixed(psi)
+                    }
+                    (HeadingKind::Tangent, None) => Heading::Tangent,
+                    (HeadingKind::Tangent, Some(_)) => {
+                        return Err(ConfigError::Invalid {
+                            field: "reference.heading_rad".into(),
+                            message: "is only used with heading = \"fixed\"; remove it or set heading = \"fixed\""
+                                .into(),
+                        });
+                    }
+                };
+                Box::new(Circle { center, radius_m, period_s, heading })
+            }
+            ReferenceConfig::Lissajous { center_m, amplitude_m, frequency_rad_s, phase_rad } => {
+                let frequency = finite_vec("reference.frequency_rad_s", frequency_rad_s)?;
+                if frequency.iter().any(|w| *w < 0.0) {
+                    return Err(ConfigError::Invalid {
+                        field: "reference.frequency_rad_s".into(),
+                        message: format!(
+                            "must be non-negative, got {} (use phase_rad to reverse an axis)",
+                            crate::config::fmt_vec(&frequency_rad_s)
+                        ),
+                    });
+                }
+                Box::new(Lissajous {
+                    center: finite_vec("reference.center_m", center_m)?,
+                    amplitude: finite_vec("reference.amplitude_m", amplitude_m)?,
+                    frequency_rad_s: frequency,
+                    phase: finite_vec("reference.phase_rad", phase_rad)?,
+                })
+            }
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn shipped() -> Vec<Box<dyn Trajectory>> {
+        vec![
+            Box::new(PaperTrajectory),
+            Box::new(Hover { position: Vector3::new(1.0, -2.0, -3.0) }),
+            Box::new(Circle {
+                center: Vector3::new(0.5, 0.2, -2.0),
+                radius_m: 1.5,
+                period_s: 4.0,
+                heading: Heading::Tangent,
+            }),
+            Box::new(Circle {
+                center: Vector3::zeros(),
+                radius_m: 0.7,
+                period_s: 3.0,
+                heading: Heading::Fixed(0.4),
+            }),
+            Box::new(Lissajous {
+                center: Vector3::new(0.0, 0.0, -1.5),
+                amplitude: Vector3::new(1.0, 0.5, 0.3),
+                frequency_rad_s: Vector3::new(0.8, 1.6, 1.1),
+                phase: Vector3::new(0.1, 0.0, -0.7),
+            }),
+        ]
+    }
+
+    #[test]
+    fn every_derivative_matches_central_differences_of_the_one_below() {
+        let h = 1e-5;
+        for traj in shipped() {
+            for &t in &[0.0, 0.37, 1.3, 4.2, 11.9] {
+                let (p, m, c) = (traj.flat_output(t + h), traj.flat_output(t - h), traj.flat_output(t));
+                for k in 0..4 {
+                    let fd = (p.rho[k] - m.rho[k]) / (2.0 * h);
+                    let err = (fd - c.rho[k + 1]).norm();
+                    assert!(err <= 1e-8 * (1.0 + c.rho[k + 1].norm()), "{traj:?} t={t} rho[{}]: err {err}", k + 1);
+                }
+                for k in 0..2 {
+                    let fd = (p.psi[k] - m.psi[k]) / (2.0 * h);
+                    let err = (fd - c.psi[k + 1]).abs();
+                    assert!(err <= 1e-8 * (1.0 + c.psi[k + 1].abs()), "{traj:?} t={t} psi[{}]: err {err}", k + 1);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn paper_trajectory_is_the_papers_curve() {
+        let t = 0.8_f64;
+        let out = PaperTrajectory.flat_output(t);
+        assert!((out.rho[0] - Vector3::new(t.cos(), t.sin(), 1.5 + t.sin())).norm() < 1e-15);
+        assert!((out.rho[2] + Vector3::new(t.cos(), t.sin(), t.sin())).norm() < 1e-15);
+    }
+
+    #[test]
+    fn paper_initial_attitude_is_the_docs_projection_and_a_rotation() {
+        let r = PaperTrajectory::vehicle_initial_state().r;
+        assert!(so3::orthonormality_error(&r) < 1e-15 && (r.determinant() - 1.0).abs() < 1e-15);
+        assert!((r[(2, 1)] - 0.373902825).abs() < 1e-9 && (r[(0, 0)] + 0.260629004).abs() < 1e-9);
+    }
+
+    #[test]
+    fn tangent_heading_follows_the_velocity() {
+        let c = Circle { center: Vector3::zeros(), radius_m: 2.0, period_s: 5.0, heading: Heading::Tangent };
+        for &t in &[0.0, 1.0, 2.6, 4.9] {
+            let out = c.flat_output(t);
+            let v = out.rho[1];
+            let (s, co) = out.psi[0].sin_cos();
+            assert!((v.normalize() - Vector3::new(co, s, 0.0)).norm() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn reference_config_parses_each_kind_and_refuses_bad_values() {
+        let parse = |s: &str| toml::from_str::<ReferenceConfig>(s);
+        assert_eq!(parse("").map_err(|e| e.to_string()).ok(), None, "kind is required in a table");
+        assert_eq!(parse("kind = \"paper\"").ok(), Some(ReferenceConfig::Paper));
+        assert!(parse("kind = \"hover\"\nposition_m = [1.0, 2.0, -3.0]").is_ok());
+        let circle = parse("kind = \"circle\"\nperiod_s = 4.0\nheading = \"tangent\"").expect("circle parses");
+        assert!(circle.build().is_ok());
+        assert!(parse("kind = \"lissajous\"\nphase_rad = [0.0, 1.0, 0.0]").expect("parses").build().is_ok());
+        let err = parse("kind = \"circle\"\nradius = 2.0").expect_err("unknown key refused").to_string();
+        assert!(err.contains("radius"), "{err}");
+        let err = parse("kind = \"spiral\"").expect_err("unknown kind refused").to_string();
+        assert!(err.contains("spiral"), "{err}");
+        let err = parse("kind = \"circle\"\nperiod_s = 0.0").expect("parses").build().err().map(|e| e.to_string());
+        assert_eq!(err.as_deref(), Some("reference.period_s must be positive, got 0"));
+        let err = parse("kind = \"circle\"\nheading = \"tangent\"\nheading_rad = 1.0")
+            .expect("parses")
+            .build()
+            .err()
+            .map(|e| e.to_string());
+        assert!(err.is_some_and(|e| e.contains("reference.heading_rad")));
+    }
+}

@@ -1,0 +1,436 @@
+//! The node plumbing over the channels of [`super`]: a publisher that stamps
+//! headers and wakes subscribers ([`Outlet`]), a subscriber that validates,
+//! counts and detects gaps ([`Inlet`]), the heartbeat ([`StatusReporter`]) and
+//! dead-peer detection by name ([`PeerWatch`]).
+//!
+//! Nothing here allocates per message: samples are copied out of shared
+//! memory at once (`*sample.payload()`), so no sample is held across calls.
+
+use std::cell::Cell;
+
+use iceoryx2::node::{Node, NodeView};
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+
+use super::{ContractError, EVENT_PUBLISHER_DEAD};
+use crate::clock::monotonic_ns;
+use crate::msg::{ClockMode, Header, Invalid, Message, Mode, ProcessKind, Status};
+
+/// At most one log line per `period_ns`, counting what it suppressed.
+#[derive(Clone, Copy, Debug)]
+pub struct RateLimit {
+    period_ns: u64,
+    next_ns: u64,
+    suppressed: u64,
+}
+
+impl RateLimit {
+    pub fn new(period_ns: u64) -> Self {
+        Self { period_ns, next_ns: 0, suppressed: 0 }
+    }
+
+    /// `Some(suppressed since the last line)` when a line may be logged now.
+    pub fn allow(&mut self, now_ns: u64) -> Option<u64> {
+        if now_ns >= self.next_ns {
+            self.next_ns = now_ns + self.period_ns;
+            let s = self.suppressed;
+            self.suppressed = 0;
+            Some(s)
+        } else {
+            self.suppressed += 1;
+            None
+        }
+    }
+}
+
+/// A publisher of one topic: stamps the [`Header`] and notifies listeners.
+pub struct Outlet<S: Service, M: Message> {
+    service: String,
+    publisher: Publisher<S, M, ()>,
+    notifier: Notifier<S>,
+    seq: u64,
+    published: u64,
+}
+
+impl<S: Service, M: Message> Outlet<S, M> {
+    pub(crate) fn new(service: String, publisher: Publisher<S, M, ()>, notifier: Notifier<S>) -> Self {
+        Self { service, publisher, notifier, seq: 0, published: 0 }
+    }
+
+    /// Publishes `msg` for truth tick `tick` at simulated time `sample_time_ns`
+    /// (the header is overwritten) and wakes the listeners. Returns the header sent.
+    pub fn publish(&mut self, mut msg: M, tick: u64, sample_time_ns: u64) -> Result<Header, ContractError> {
+        let header = Header { seq: self.seq, tick, sample_time_ns, publish_time_ns: monotonic_ns() };
+        *msg.header_mut() = header;
+        self.seq += 1;
+        self.publisher.send_copy(msg).map_err(|e| ContractError::Port {
+            service: self.service.clone(),
+            what: "sending",
+            detail: format!("{e:?}"),
+        })?;
+        self.published += 1;
+        self.notifier.notify().map_err(|e| ContractError::Port {
+            service: self.service.clone(),
+            what: "notifying",
+            detail: format!("{e:?}"),
+        })?;
+        Ok(header)
+    }
+
+    /// Advances the sequence number without sending (tests: simulates lost samples).
+    pub fn skip_sequence_numbers(&mut self, n: u64) {
+        self.seq += n;
+    }
+
+    /// Messages sent so far.
+    pub fn published(&self) -> u64 {
+        self.published
+    }
+
+    pub fn service(&self) -> &str {
+        &self.service
+    }
+}
+
+/// Counters of an [`Inlet`].
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct InletCounters {
+    /// Valid messages handed out.
+    pub received: u64,
+    /// Messages that failed `validate()` (never handed out).
+    pub rejected: u64,
+    /// Sequence-number gaps (messages overwritten in a full queue or never sent).
+    pub lost: u64,
+    /// Times iceoryx2 reported a dead publisher on this topic.
+    pub publisher_deaths: u64,
+}
+
+const SOURCES: usize = 4;
+
+/// A subscriber of one topic with its wake-up listener: validates every
+/// message, counts rejections and sequence gaps, and logs (rate-limited).
+///
+/// All methods take `&self` (the bookkeeping is in `Cell`s), so the listener
+/// can stay attached to a WaitSet while messages are taken.
+pub struct Inlet<S: Service, M: Message> {
+    service: String,
+    subscriber: Subscriber<S, M, ()>,
+    listener: Listener<S>,
+    counters: Cell<InletCounters>,
+    /// Last sequence number per publisher (a new publisher starts a new sequence).
+    sources: Cell<[Option<(u128, u64)>; SOURCES]>,
+    next_source: Cell<usize>,
+    last_rejection: Cell<Option<Invalid>>,
+    last_receive_ns: Cell<u64>,
+    log: Cell<RateLimit>,
+}
+
+impl<S: Service, M: Message> Inlet<S, M> {
+    pub(crate) fn new(service: String, subscriber: Subscriber<S, M, ()>, listener: Listener<S>) -> Self {
+        Self {
+            service,
+            subscriber,
+            listener,
+            counters: Cell::new(InletCounters::default()),
+            sources: Cell::new([None; SOURCES]),
+            next_source: Cell::new(0),
+            last_rejection: Cell::new(None),
+            last_receive_ns: Cell::new(0),
+            log: Cell::new(RateLimit::new(1_000_000_000)),
+        }
+    }
+
+    /// The listener, to attach to a WaitSet.
+    pub fn listener(&self) -> &Listener<S> {
+        &self.listener
+    }
+
+    fn update(&self, f: impl FnOnce(&mut InletCounters)) {
+        let mut c = self.counters.get();
+        f(&mut c);
+        self.counters.set(c);
+    }
+
+    /// Consumes pending wake-ups (must be called when the WaitSet reports this
+    /// listener, or the WaitSet wakes again at once). Returns true if a dead
+    /// publisher was reported.
+    pub fn clear_events(&self) -> Result<bool, ContractError> {
+        let mut dead = false;
+        self.listener
+            .try_wait(|a| {
+                if a.id.as_value() == EVENT_PUBLISHER_DEAD {
+                    dead = true;
+                }
+            })
+            .map_err(|e| ContractError::Port {
+                service: self.service.clone(),
+                what: "waiting",
+                detail: format!("{e:?}"),
+            })?;
+        if dead {
+            self.update(|c| c.publisher_deaths += 1);
+        }
+        Ok(dead)
+    }
+
+    /// Blocks until a wake-up arrives or `timeout` passes (single-input nodes
+    /// that do not need a WaitSet); consumes the wake-ups. Returns true if a
+    /// dead publisher was reported.
+    pub fn wait(&self, timeout: std::time::Duration) -> Result<bool, ContractError> {
+        let mut dead = false;
+        self.listener
+            .timed_wait(
+                |a| {
+                    if a.id.as_value() == EVENT_PUBLISHER_DEAD {
+                        dead = true;
+                    }
+                },
+                timeout,
+            )
+            .map_err(|e| ContractError::Port {
+                service: self.service.clone(),
+                what: "waiting",
+                detail: format!("{e:?}"),
+            })?;
+        if dead {
+            self.update(|c| c.publisher_deaths += 1);
+        }
+        Ok(dead)
+    }
+
+    /// The next valid message, or `None` when the queue is empty. Invalid
+    /// messages are counted, logged (at most once a second) and skipped.
+    pub fn take(&self) -> Result<Option<M>, ContractError> {
+        loop {
+            let sample = self.subscriber.receive().map_err(|e| ContractError::Port {
+                service: self.service.clone(),
+                what: "receiving",
+                detail: format!("{e:?}"),
+            })?;
+            let Some(sample) = sample else { return Ok(None) };
+            let publisher = sample.header().publisher_id().value();
+            let msg: M = *sample.payload();
+            drop(sample);
+            self.track_sequence(publisher, msg.header().seq);
+            match msg.validate() {
+                Ok(()) => {
+                    self.update(|c| c.received += 1);
+                    self.last_receive_ns.set(monotonic_ns());
+                    return Ok(Some(msg));
+                }
+                Err(reason) => {
+                    self.update(|c| c.rejected += 1);
+                    self.last_rejection.set(Some(reason));
+                    let mut log = self.log.get();
+                    let allowed = log.allow(monotonic_ns());
+                    self.log.set(log);
+                    if let Some(suppressed) = allowed {
+                        tracing::warn!(
+                            service = %self.service,
+                            seq = msg.header().seq,
+                            tick = msg.header().tick,
+                            suppressed,
+                            "rejected a message: {reason} (not applied)"
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    /// Drains the queue and returns the newest valid message.
+    pub fn latest(&self) -> Result<Option<M>, ContractError> {
+        let mut last = None;
+        while let Some(m) = self.take()? {
+            last = Some(m);
+        }
+        Ok(last)
+    }
+
+    fn track_sequence(&self, publisher: u128, seq: u64) {
+        let mut sources = self.sources.get();
+        if let Some(slot) = sources.iter_mut().flatten().find(|(id, _)| *id == publisher) {
+            if seq > slot.1 + 1 {
+                let gap = seq - slot.1 - 1;
+                self.update(|c| c.lost += gap);
+            }
+            slot.1 = slot.1.max(seq);
+        } else {
+            // A publisher seen for the first time: what it sent before our first
+            // sample was sent before we subscribed (not lost).
+            let i = self.next_source.get();
+            sources[i] = Some((publisher, seq));
+            self.next_source.set((i + 1) % SOURCES);
+        }
+        self.sources.set(sources);
+    }
+
+    pub fn counters(&self) -> InletCounters {
+        self.counters.get()
+    }
+
+    /// The reason of the last rejection.
+    pub fn last_rejection(&self) -> Option<Invalid> {
+        self.last_rejection.get()
+    }
+
+    /// `CLOCK_MONOTONIC` of the last valid message, ns (0: none yet).
+    pub fn last_receive_ns(&self) -> u64 {
+        self.last_receive_ns.get()
+    }
+
+    pub fn service(&self) -> &str {
+        &self.service
+    }
+}
+
+/// The heartbeat of a process: publishes its [`Status`] every `period` and at
+/// once when the mode changes.
+pub struct StatusReporter<S: Service> {
+    outlet: Outlet<S, Status>,
+    /// Counters to report; the owner updates them.
+    pub status: Status,
+    /// The tick the process handled last.
+    pub tick: u64,
+    /// Sample time of that tick, ns.
+    pub sample_time_ns: u64,
+    period_ns: u64,
+    next_ns: u64,
+}
+
+impl<S: Service> StatusReporter<S> {
+    pub fn new(outlet: Outlet<S, Status>, kind: ProcessKind, clock: ClockMode, period: std::time::Duration) -> Self {
+        let status = Status {
+            process: kind.into(),
+            mode: Mode::Starting.into(),
+            clock: clock.into(),
+            pid: std::process::id(),
+            ..Default::default()
+        };
+        Self { outlet, status, tick: 0, sample_time_ns: 0, period_ns: period.as_nanos() as u64, next_ns: 0 }
+    }
+
+    pub fn mode(&self) -> Mode {
+        Mode::try_from(self.status.mode).unwrap_or(Mode::Starting)
+    }
+
+    /// Changes the mode; publishes at once if it changed.
+    pub fn set_mode(&mut self, mode: Mode) -> Result<(), ContractError> {
+        if self.status.mode != u32::from(mode) {
+            self.status.mode = mode.into();
+            self.publish_now()?;
+        }
+        Ok(())
+    }
+
+    /// Publishes if the period has elapsed.
+    pub fn maybe_publish(&mut self, now_ns: u64) -> Result<(), ContractError> {
+        if now_ns >= self.next_ns { self.publish_now() } else { Ok(()) }
+    }
+
+    pub fn publish_now(&mut self) -> Result<(), ContractError> {
+        self.next_ns = monotonic_ns() + self.period_ns;
+        self.outlet.publish(self.status, self.tick, self.sample_time_ns).map(|_| ())
+    }
+}
+
+/// A peer event seen by [`PeerWatch`].
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum PeerEvent {
+    /// A node of this instance died without cleaning up (e.g. `kill -9`).
+    Died { kind: ProcessKind, node: String, pid: i32 },
+}
+
+impl core::fmt::Display for PeerEvent {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match self {
+            PeerEvent::Died { kind, node, pid } => {
+                write!(f, "{} (node {node}, pid {pid}) died", kind.executable())
+            }
+        }
+    }
+}
+
+/// Dead-peer detection by name: lists the iceoryx2 nodes every `period` (the
+/// kernel releases a dead process's file lock at once, so a `kill -9` shows up
+/// on the next poll), reports the dead ones of this instance and cleans their
+/// stale resources up (which also emits `EVENT_PUBLISHER_DEAD` to listeners).
+pub struct PeerWatch {
+    instance: String,
+    period_ns: u64,
+    next_ns: u64,
+    alive: [bool; 8],
+}
+
+impl PeerWatch {
+    pub fn new(instance: &str, period: std::time::Duration) -> Self {
+        Self { instance: instance.to_string(), period_ns: period.as_nanos() as u64, next_ns: 0, alive: [false; 8] }
+    }
+
+    /// Polls if the period has elapsed; calls `on_event` for each dead peer found.
+    pub fn poll<S: Service>(&mut self, node: &Node<S>, now_ns: u64, on_event: impl FnMut(PeerEvent)) {
+        if now_ns < self.next_ns {
+            return;
+        }
+        self.next_ns = now_ns + self.period_ns;
+        self.poll_now(node, on_event);
+    }
+
+    /// Lists the nodes now.
+    pub fn poll_now<S: Service>(&mut self, node: &Node<S>, mut on_event: impl FnMut(PeerEvent)) {
+        let mut dead_found = false;
+        let mut alive = [false; 8];
+        let instance = self.instance.clone();
+        let _ = Node::<S>::list(node.config(), |state| {
+            match &state {
+                NodeState::Alive(view) => {
+                    if let Some(d) = view.details()
+                        && let Some(kind) = super::kind_of_node(&instance, d.name().as_str())
+                    {
+                        alive[kind as usize % 8] = true;
+                    }
+                }
+                NodeState::Dead(view) => {
+                    if let Some(d) = view.details()
+                        && let Some(kind) = super::kind_of_node(&instance, d.name().as_str())
+                    {
+                        dead_found = true;
+                        on_event(PeerEvent::Died {
+                            kind,
+                            node: d.name().as_str().to_string(),
+                            pid: d.process_id().value(),
+                        });
+                    }
+                }
+                _ => {}
+            }
+            CallbackProgression::Continue
+        });
+        self.alive = alive;
+        if dead_found {
+            let _ = node.try_cleanup_dead_nodes();
+        }
+    }
+
+    /// Whether a live node of `kind` was seen by the last poll.
+    pub fn is_alive(&self, kind: ProcessKind) -> bool {
+        self.alive[kind as usize % 8]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rate_limit_lets_one_line_per_period_through() {
+        let mut r = RateLimit::new(1000);
+        assert_eq!(r.allow(0), Some(0));
+        assert_eq!(r.allow(10), None);
+        assert_eq!(r.allow(999), None);
+        assert_eq!(r.allow(1000), Some(2));
+    }
+}

@@ -1,0 +1,506 @@
+//! The `se3-sensors` and `se3-estimator` processes. The only module of the
+//! crate that does I/O.
+//!
+//! - `se3-sensors` ([`run_sensors`], logic in [`SensorsCore`]): on every truth
+//!   tick, samples the [`SensorModel`] at `t_k` and publishes the delayed
+//!   position fix due at this tick (if any) on `pose`, then the IMU sample
+//!   (with the AHRS attitude when one is due) on `imu`. A fix is always
+//!   published before the IMU sample of the same tick, so an estimator that
+//!   processes IMU tick `k` has every fix released up to `k`.
+//! - `se3-estimator` ([`run_estimator`], logic in [`EstimatorCore`]): kind
+//!   `filter` consumes `imu` and `pose`: per IMU sample `on_imu`, then
+//!   `on_attitude` if the sample carries one, then every pending fix released
+//!   at or before this tick (`on_position`, fused at its measurement time),
+//!   then publishes the estimate of that tick. Kind `passthrough` forwards the
+//!   truth (for the ideal-sensor equivalence with `se3 sim`).
+//!
+//! Both are deterministic functions of their input sequence (the order is
+//! fixed by ticks, not by arrival), so lockstep runs are reproducible.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::prelude::*;
+use se3_core::clock::{TimeBase, monotonic_ns};
+use se3_core::msg::{
+    ImuSample, Mode, PoseFix, ProcessKind, Quaternion, StateEstimate, Status, Vec3, VehicleTruth, estimate_flags,
+    imu_flags,
+};
+use se3_core::services::{self, NodeContext, NodeError, PIPELINE_BUFFER, PeerWatch, RateLimit, StatusReporter};
+
+use crate::config::{EstimatorConfig, EstimatorKind, SensorConfig};
+use crate::filter::Estimator;
+use crate::sensors::{AttitudeReading, ImuReading, PositionReading, SensorModel};
+
+/// The sensor process's per-tick logic.
+pub struct SensorsCore {
+    model: SensorModel,
+    time: TimeBase,
+    noise_std_m: f64,
+    last_tick: Option<u64>,
+    /// Truth ticks not newer than one already handled (ignored).
+    pub late: u64,
+}
+
+impl SensorsCore {
+    pub fn new(cfg: &SensorConfig, seed: u64, time: TimeBase) -> Result<Self, NodeError> {
+        let params = cfg.validate().map_err(|e| NodeError::Config(e.to_string()))?;
+        let noise_std_m = if params.ideal { 0.0 } else { params.position_noise_std_m };
+        Ok(Self { model: SensorModel::new(&params, seed), time, noise_std_m, last_tick: None, late: 0 })
+    }
+
+    /// The fix released at this tick (if any) and the IMU sample, for a validated truth.
+    pub fn on_truth(&mut self, truth: &VehicleTruth) -> Option<(Option<PoseFix>, ImuSample)> {
+        let k = truth.header.tick;
+        if self.last_tick.is_some_and(|last| k <= last) {
+            self.late += 1;
+            return None;
+        }
+        self.last_tick = Some(k);
+        let t = self.time.time_s(k);
+        let out = self.model.sample(t, &truth.state(), &truth.specific_force_body_m_s2.into());
+        let pose = out.position.map(|p| PoseFix {
+            measured_time_ns: self.time.ns_of_seconds(p.t_measured),
+            position_m: p.position.into(),
+            noise_std_m: self.noise_std_m,
+            ..Default::default()
+        });
+        let mut imu = ImuSample { gyro_rad_s: out.imu.gyro.into(), accel_m_s2: out.imu.accel.into(), ..Default::default() };
+        if let Some(a) = out.attitude {
+            imu.attitude = Quaternion::from_rotation_matrix(&a.r);
+            imu.attitude_time_ns = self.time.ns_of_seconds(a.t);
+            imu.flags |= imu_flags::ATTITUDE_VALID;
+        }
+        Some((pose, imu))
+    }
+}
+
+const PENDING: usize = 32;
+
+/// The estimator process's per-message logic.
+pub struct EstimatorCore {
+    filter: Option<Estimator>,
+    time: TimeBase,
+    pending: [Option<PoseFix>; PENDING],
+    last_tick: Option<u64>,
+    /// Inputs for a tick not newer than one already handled (ignored).
+    pub late: u64,
+    /// Fixes dropped because too many were pending (no IMU for a long time).
+    pub pending_overflow: u64,
+}
+
+impl EstimatorCore {
+    pub fn new(cfg: &EstimatorConfig, time: TimeBase) -> Result<Self, NodeError> {
+        let params = cfg.validate().map_err(|e| NodeError::Config(e.to_string()))?;
+        let filter = (params.kind == EstimatorKind::Filter).then(|| Estimator::new(&params));
+        Ok(Self { filter, time, pending: [None; PENDING], last_tick: None, late: 0, pending_overflow: 0 })
+    }
+
+    pub fn is_passthrough(&self) -> bool {
+        self.filter.is_none()
+    }
+
+    /// Inputs the filter rejected (non-finite, out of range, too old, gated ...).
+    pub fn filter_rejections(&self) -> u64 {
+        self.filter.as_ref().map_or(0, Estimator::rejected_count)
+    }
+
+    /// Queues a validated fix until the IMU sample of its tick.
+    pub fn on_pose(&mut self, fix: PoseFix) {
+        if let Some(slot) = self.pending.iter_mut().find(|p| p.is_none()) {
+            *slot = Some(fix);
+        } else {
+            // Full: drop the oldest.
+            self.pending_overflow += 1;
+            if let Some(oldest) =
+                self.pending.iter_mut().min_by_key(|p| p.map_or(u64::MAX, |f| f.header.tick))
+            {
+                *oldest = Some(fix);
+            }
+        }
+    }
+
+    fn take_due_fix(&mut self, tick: u64) -> Option<PoseFix> {
+        let slot = self
+            .pending
+            .iter_mut()
+            .filter(|p| p.is_some_and(|f| f.header.tick <= tick))
+            .min_by_key(|p| p.map_or((u64::MAX, u64::MAX), |f| (f.header.tick, f.header.seq)))?;
+        slot.take()
+    }
+
+    /// The estimate after a validated IMU sample (filter kind); `None` in passthrough or for a late sample.
+    pub fn on_imu(&mut self, imu: &ImuSample) -> Option<StateEstimate> {
+        let k = imu.header.tick;
+        if self.filter.is_none() || self.last_tick.is_some_and(|last| k <= last) {
+            self.late += 1;
+            return None;
+        }
+        self.last_tick = Some(k);
+        let time = self.time;
+        let reading = ImuReading { t: time.time_s(k), gyro: imu.gyro_rad_s.into(), accel: imu.accel_m_s2.into() };
+        let mut fixes = [None; PENDING];
+        let mut n = 0;
+        while let Some(f) = self.take_due_fix(k) {
+            fixes[n] = Some(f);
+            n += 1;
+        }
+        let filter = self.filter.as_mut()?;
+        // Rejections are counted by the filter itself (`rejected_count`).
+        let _ = filter.on_imu(&reading);
+        if imu.attitude_valid() {
+            let a = AttitudeReading { t: time.seconds_of_ns(imu.attitude_time_ns), r: imu.attitude.to_rotation_matrix() };
+            let _ = filter.on_attitude(&a);
+        }
+        for f in fixes.iter().flatten() {
+            let p = PositionReading { t_measured: time.seconds_of_ns(f.measured_time_ns), position: f.position_m.into() };
+            let _ = filter.on_position(&p);
+        }
+        let e = filter.estimate();
+        let mut msg = StateEstimate {
+            gyro_bias_rad_s: e.gyro_bias.into(),
+            accel_bias_m_s2: e.accel_bias.into(),
+            position_std_m: e.position_std.into(),
+            flags: if filter.initialized() { estimate_flags::INITIALIZED } else { 0 },
+            ..Default::default()
+        };
+        msg.set_state(&e.state);
+        // Before initialisation the KF's covariance may exceed the contract's range.
+        msg.position_std_m = Vec3::new(
+            msg.position_std_m.x.min(se3_core::msg::limits::POSITION_STD_M),
+            msg.position_std_m.y.min(se3_core::msg::limits::POSITION_STD_M),
+            msg.position_std_m.z.min(se3_core::msg::limits::POSITION_STD_M),
+        );
+        Some(msg)
+    }
+
+    /// Passthrough: the truth as the estimate.
+    pub fn on_truth(&mut self, truth: &VehicleTruth) -> Option<StateEstimate> {
+        let k = truth.header.tick;
+        if self.last_tick.is_some_and(|last| k <= last) {
+            self.late += 1;
+            return None;
+        }
+        self.last_tick = Some(k);
+        Some(StateEstimate {
+            position_m: truth.position_m,
+            attitude: truth.attitude,
+            velocity_body_m_s: truth.velocity_body_m_s,
+            angular_velocity_body_rad_s: truth.angular_velocity_body_rad_s,
+            flags: estimate_flags::PASSTHROUGH | estimate_flags::INITIALIZED,
+            ..Default::default()
+        })
+    }
+}
+
+fn waitset<S: Service>() -> Result<WaitSet<S>, NodeError> {
+    WaitSetBuilder::new()
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<S>()
+        .map_err(|e| NodeError::Runtime(format!("cannot create the WaitSet: {e:?}")))
+}
+
+/// Silent-input bookkeeping shared by the two nodes.
+struct Silence {
+    log: RateLimit,
+    deadline_ns: u64,
+}
+
+impl Silence {
+    fn check<S: Service>(
+        &mut self,
+        missed: bool,
+        last_rx_ns: u64,
+        peer: &str,
+        status: &mut StatusReporter<S>,
+    ) -> Result<(), NodeError> {
+        let now = monotonic_ns();
+        let silent_for = now.saturating_sub(last_rx_ns);
+        if last_rx_ns > 0 && (missed || silent_for > self.deadline_ns) {
+            status.status.deadline_misses += 1;
+            if status.mode() == Mode::Running {
+                status.set_mode(Mode::PeerLost)?;
+            }
+            if let Some(suppressed) = self.log.allow(now) {
+                tracing::warn!(suppressed, "no input from {peer} for {:.0} ms (silent peer)", silent_for as f64 * 1e-6);
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Runs the sensor node until `shutdown` is set.
+pub fn run_sensors<S: Service>(ctx: &NodeContext, shutdown: &AtomicBool) -> Result<(), NodeError>
+where
+    Listener<S>: SynchronousMultiplexing,
+{
+    let cfg: SensorConfig = ctx.config.section("sensors")?;
+    let mut core = SensorsCore::new(&cfg, ctx.run.seed, ctx.time)?;
+    let instance = ctx.instance();
+    let node = services::create_node::<S>(&ctx.iceoryx, instance, ProcessKind::Sensors)?;
+    let truth_in = services::open_channel::<S, VehicleTruth>(&node, instance)?.inlet(PIPELINE_BUFFER)?;
+    let mut imu_out = services::open_channel::<S, ImuSample>(&node, instance)?.outlet()?;
+    let mut pose_out = services::open_channel::<S, PoseFix>(&node, instance)?.outlet()?;
+    let statuses = services::open_channel::<S, Status>(&node, instance)?;
+    let mut status = StatusReporter::new(statuses.outlet()?, ProcessKind::Sensors, ctx.clock, ctx.stack.status_period);
+    let mut peers = PeerWatch::new(instance, Duration::from_millis(500));
+    let deadline = ctx.input_deadline();
+    let mut silence = Silence { log: RateLimit::new(1_000_000_000), deadline_ns: deadline.as_nanos() as u64 };
+    let ws = waitset::<S>()?;
+    let guard = ws
+        .attach_deadline(truth_in.listener(), deadline)
+        .map_err(|e| NodeError::Runtime(format!("cannot attach the truth listener: {e:?}")))?;
+    tracing::info!(instance, ideal = cfg.ideal, seed = ctx.run.seed, clock = %ctx.clock, "se3-sensors ready: truth -> imu, pose");
+    status.publish_now()?;
+    while !shutdown.load(Ordering::Relaxed) {
+        let mut missed = false;
+        if ctx.busy_poll {
+            std::hint::spin_loop();
+        } else {
+            ws.wait_and_process_once_with_timeout(
+                |id| {
+                    missed |= id.has_missed_deadline(&guard);
+                    CallbackProgression::Continue
+                },
+                Duration::from_millis(50),
+            )
+            .map_err(|e| NodeError::Runtime(format!("WaitSet: {e:?}")))?;
+        }
+        if truth_in.clear_events()? {
+            tracing::warn!("the truth publisher (se3-plant) died");
+        }
+        while let Some(truth) = truth_in.take()? {
+            if status.mode() != Mode::Running {
+                status.set_mode(Mode::Running)?;
+            }
+            if let Some((pose, imu)) = core.on_truth(&truth) {
+                let (k, t_ns) = (truth.header.tick, truth.header.sample_time_ns);
+                if let Some(p) = pose {
+                    pose_out.publish(p, k, t_ns)?;
+                }
+                imu_out.publish(imu, k, t_ns)?;
+                (status.tick, status.sample_time_ns) = (k, t_ns);
+            }
+        }
+        silence.check(missed && !ctx.busy_poll, truth_in.last_receive_ns(), "se3-plant (truth)", &mut status)?;
+        let c = truth_in.counters();
+        let s = &mut status.status;
+        (s.received, s.rejected, s.lost, s.late) = (c.received, c.rejected, c.lost, core.late);
+        s.published = imu_out.published() + pose_out.published();
+        let now = monotonic_ns();
+        status.maybe_publish(now)?;
+        peers.poll(&node, now, |e| tracing::warn!("peer lost: {e}"));
+    }
+    status.set_mode(Mode::Stopped)?;
+    status.publish_now()?;
+    tracing::info!(received = status.status.received, rejected = status.status.rejected, "se3-sensors stopped");
+    Ok(())
+}
+
+/// Runs the estimator node until `shutdown` is set.
+pub fn run_estimator<S: Service>(ctx: &NodeContext, shutdown: &AtomicBool) -> Result<(), NodeError>
+where
+    Listener<S>: SynchronousMultiplexing,
+{
+    let cfg: EstimatorConfig = ctx.config.section("estimator")?;
+    let mut core = EstimatorCore::new(&cfg, ctx.time)?;
+    let instance = ctx.instance();
+    let node = services::create_node::<S>(&ctx.iceoryx, instance, ProcessKind::Estimator)?;
+    let mut estimate_out = services::open_channel::<S, StateEstimate>(&node, instance)?.outlet()?;
+    let statuses = services::open_channel::<S, Status>(&node, instance)?;
+    let mut status = StatusReporter::new(statuses.outlet()?, ProcessKind::Estimator, ctx.clock, ctx.stack.status_period);
+    let mut peers = PeerWatch::new(instance, Duration::from_millis(500));
+    let deadline = ctx.input_deadline();
+    let mut silence = Silence { log: RateLimit::new(1_000_000_000), deadline_ns: deadline.as_nanos() as u64 };
+    tracing::info!(
+        instance,
+        kind = if core.is_passthrough() { "passthrough" } else { "filter" },
+        clock = %ctx.clock,
+        "se3-estimator ready: {}",
+        if core.is_passthrough() { "truth -> estimate" } else { "imu, pose -> estimate" }
+    );
+    status.publish_now()?;
+    let ws = waitset::<S>()?;
+    if core.is_passthrough() {
+        let truth_in = services::open_channel::<S, VehicleTruth>(&node, instance)?.inlet(PIPELINE_BUFFER)?;
+        let guard = ws
+            .attach_deadline(truth_in.listener(), deadline)
+            .map_err(|e| NodeError::Runtime(format!("cannot attach the truth listener: {e:?}")))?;
+        while !shutdown.load(Ordering::Relaxed) {
+            let mut missed = false;
+            if ctx.busy_poll {
+                std::hint::spin_loop();
+            } else {
+                ws.wait_and_process_once_with_timeout(
+                    |id| {
+                        missed |= id.has_missed_deadline(&guard);
+                        CallbackProgression::Continue
+                    },
+                    Duration::from_millis(50),
+                )
+                .map_err(|e| NodeError::Runtime(format!("WaitSet: {e:?}")))?;
+            }
+            if truth_in.clear_events()? {
+                tracing::warn!("the truth publisher (se3-plant) died");
+            }
+            while let Some(truth) = truth_in.take()? {
+                if status.mode() != Mode::Running {
+                    status.set_mode(Mode::Running)?;
+                }
+                if let Some(e) = core.on_truth(&truth) {
+                    estimate_out.publish(e, truth.header.tick, truth.header.sample_time_ns)?;
+                    (status.tick, status.sample_time_ns) = (truth.header.tick, truth.header.sample_time_ns);
+                }
+            }
+            silence.check(missed && !ctx.busy_poll, truth_in.last_receive_ns(), "se3-plant (truth)", &mut status)?;
+            let c = truth_in.counters();
+            let s = &mut status.status;
+            (s.received, s.rejected, s.lost, s.late) = (c.received, c.rejected, c.lost, core.late);
+            s.published = estimate_out.published();
+            let now = monotonic_ns();
+            status.maybe_publish(now)?;
+            peers.poll(&node, now, |e| tracing::warn!("peer lost: {e}"));
+        }
+    } else {
+        let imu_in = services::open_channel::<S, ImuSample>(&node, instance)?.inlet(PIPELINE_BUFFER)?;
+        let pose_in = services::open_channel::<S, PoseFix>(&node, instance)?.inlet(PIPELINE_BUFFER)?;
+        let imu_guard = ws
+            .attach_deadline(imu_in.listener(), deadline)
+            .map_err(|e| NodeError::Runtime(format!("cannot attach the imu listener: {e:?}")))?;
+        let _pose_guard = ws
+            .attach_notification(pose_in.listener())
+            .map_err(|e| NodeError::Runtime(format!("cannot attach the pose listener: {e:?}")))?;
+        while !shutdown.load(Ordering::Relaxed) {
+            let mut missed = false;
+            if ctx.busy_poll {
+                std::hint::spin_loop();
+            } else {
+                ws.wait_and_process_once_with_timeout(
+                    |id| {
+                        missed |= id.has_missed_deadline(&imu_guard);
+                        CallbackProgression::Continue
+                    },
+                    Duration::from_millis(50),
+                )
+                .map_err(|e| NodeError::Runtime(format!("WaitSet: {e:?}")))?;
+            }
+            if imu_in.clear_events()? | pose_in.clear_events()? {
+                tracing::warn!("a sensor publisher (se3-sensors) died");
+            }
+            // Fixes first: the sensors publish a tick's fix before its IMU sample.
+            while let Some(fix) = pose_in.take()? {
+                core.on_pose(fix);
+            }
+            while let Some(imu) = imu_in.take()? {
+                if status.mode() != Mode::Running {
+                    status.set_mode(Mode::Running)?;
+                }
+                while let Some(fix) = pose_in.take()? {
+                    core.on_pose(fix);
+                }
+                if let Some(e) = core.on_imu(&imu) {
+                    estimate_out.publish(e, imu.header.tick, imu.header.sample_time_ns)?;
+                    (status.tick, status.sample_time_ns) = (imu.header.tick, imu.header.sample_time_ns);
+                }
+            }
+            silence.check(missed && !ctx.busy_poll, imu_in.last_receive_ns(), "se3-sensors (imu)", &mut status)?;
+            let (ci, cp) = (imu_in.counters(), pose_in.counters());
+            let s = &mut status.status;
+            s.received = ci.received + cp.received;
+            s.rejected = ci.rejected + cp.rejected + core.filter_rejections();
+            s.lost = ci.lost + cp.lost + core.pending_overflow;
+            s.late = core.late;
+            s.published = estimate_out.published();
+            let now = monotonic_ns();
+            status.maybe_publish(now)?;
+            peers.poll(&node, now, |e| tracing::warn!("peer lost: {e}"));
+        }
+    }
+    status.set_mode(Mode::Stopped)?;
+    status.publish_now()?;
+    tracing::info!(received = status.status.received, rejected = status.status.rejected, "se3-estimator stopped");
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use se3_core::RigidBodyState;
+    use se3_core::msg::Header;
+
+    fn truth(tick: u64) -> VehicleTruth {
+        let mut t = VehicleTruth {
+            header: Header { tick, seq: tick, sample_time_ns: tick * 2_000_000, ..Default::default() },
+            specific_force_body_m_s2: Vec3::new(0.0, 0.0, -9.81),
+            ..Default::default()
+        };
+        t.set_state(&RigidBodyState::at_rest());
+        t
+    }
+
+    #[test]
+    fn the_sensors_release_the_fix_measured_a_delay_earlier() {
+        let tb = TimeBase::from_rate_hz(500.0);
+        let mut s = SensorsCore::new(&SensorConfig::default(), 1, tb).expect("defaults");
+        let mut first_fix = None;
+        for k in 0..100 {
+            let (pose, mut imu) = s.on_truth(&truth(k)).expect("new tick");
+            imu.header.sample_time_ns = tb.time_ns(k);
+            assert_eq!(imu.validate(), Ok(()));
+            if let Some(p) = pose {
+                let mut p = p;
+                p.header.sample_time_ns = tb.time_ns(k);
+                assert_eq!(p.validate(), Ok(()));
+                first_fix.get_or_insert((k, p.measured_time_ns));
+            }
+        }
+        // 0.1 s = 50 ticks: the fix measured at t = 0 comes out at tick 50.
+        assert_eq!(first_fix, Some((50, 0)));
+        assert!(s.on_truth(&truth(99)).is_none());
+        assert_eq!(s.late, 1);
+    }
+
+    #[test]
+    fn passthrough_forwards_the_truth_exactly() {
+        let mut e = EstimatorCore::new(
+            &EstimatorConfig { kind: EstimatorKind::Passthrough, ..Default::default() },
+            TimeBase::from_rate_hz(500.0),
+        )
+        .expect("valid");
+        let t = truth(3);
+        let est = e.on_truth(&t).expect("estimate");
+        assert_eq!(est.position_m, t.position_m);
+        assert_eq!(est.attitude, t.attitude);
+        assert!(est.initialized());
+        assert_eq!(est.validate(), Ok(()));
+    }
+
+    #[test]
+    fn the_filter_initializes_from_sensor_output_and_fuses_delayed_fixes() {
+        let tb = TimeBase::from_rate_hz(500.0);
+        let mut s = SensorsCore::new(&SensorConfig::default(), 7, tb).expect("defaults");
+        let mut e = EstimatorCore::new(&EstimatorConfig::default(), tb).expect("defaults");
+        let mut initialized_at = None;
+        let mut last = None;
+        for k in 0..1000 {
+            let (pose, mut imu) = s.on_truth(&truth(k)).expect("tick");
+            if let Some(mut p) = pose {
+                p.header.tick = k;
+                e.on_pose(p);
+            }
+            imu.header.tick = k;
+            let est = e.on_imu(&imu).expect("estimate");
+            assert_eq!(est.validate(), Ok(()), "tick {k}");
+            if est.initialized() {
+                initialized_at.get_or_insert(k);
+            }
+            last = Some(est);
+        }
+        // The first fix arrives after the 0.1 s delay (50 ticks).
+        assert!(initialized_at.is_some_and(|k| k >= 50), "{initialized_at:?}");
+        let est = last.expect("estimates");
+        // At rest at the origin with 1 cm noise: a few cm after 2 s.
+        assert!(nalgebra::Vector3::from(est.position_m).norm() < 0.05, "{:?}", est.position_m);
+    }
+}

@@ -1,0 +1,298 @@
+//! The linear Kalman filter for position, velocity (NED) and accelerometer bias (body FRD).
+//!
+//! State `x = [ρ, v, b_a]` (9). Between IMU samples `k−1` and `k` (interval `dt`) the
+//! inertial acceleration of the plant (6), `v' = g e3 + R f_sp`, is taken from the
+//! bias-corrected accelerometer with the trapezoidal rule:
+//!
+//! ```text
+//! a = ½ (R̂_{k−1} (y_{k−1} − b_a) + R̂_k (y_k − b_a)) + g e3 = a_nav − M b_a
+//! a_nav = ½ (R̂_{k−1} y_{k−1} + R̂_k y_k) + g e3        M = ½ (R̂_{k−1} + R̂_k)
+//! ρ ← ρ + v dt + ½ a dt²        v ← v + a dt        b_a ← b_a (+ random walk)
+//! ```
+//!
+//! which is linear in `x`, so the filter is an exact KF given the attitude (what makes the
+//! buffer-and-replay of delayed fixes exact). A position fix measured at `t_m`, matched to the
+//! buffered instant `t_i` with `δ = t_m − t_i` (|δ| ≤ one IMU period), is `z = ρ + δ v + n`.
+//!
+//! Process noise follows PX4's EKF2: the accelerometer noise is a per-sample standard deviation
+//! `σ_a` that enters the velocity as `(σ_a dt)²` per step; the bias walks with `σ_b² dt`.
+
+use nalgebra::{Matrix3, SMatrix, SVector, Vector3};
+use se3_core::STANDARD_GRAVITY;
+use se3_core::so3::e3;
+
+/// `[ρ (NED, m), v (NED, m/s), b_a (FRD, m/s²)]`.
+pub type StateVector = SVector<f64, 9>;
+/// Covariance of [`StateVector`].
+pub type Covariance = SMatrix<f64, 9, 9>;
+type MeasurementMatrix = SMatrix<f64, 3, 9>;
+
+/// Position of `ρ`, `v`, `b_a` in the state vector.
+pub const POS: usize = 0;
+pub const VEL: usize = 3;
+pub const BIAS: usize = 6;
+
+/// The known input of one prediction step (everything but the state).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct StepInput {
+    /// Length of the step, s.
+    pub dt: f64,
+    /// `a_nav = ½ (R̂_{k−1} y_{k−1} + R̂_k y_k) + g e3`, m/s² (NED).
+    pub a_nav: Vector3<f64>,
+    /// `M = ½ (R̂_{k−1} + R̂_k)`, maps the body accel bias into NED.
+    pub m: Matrix3<f64>,
+}
+
+impl StepInput {
+    /// The input of the trapezoidal step from `(R̂_{k−1}, y_{k−1})` to `(R̂_k, y_k)`.
+    pub fn trapezoid(
+        dt: f64,
+        r_prev: &Matrix3<f64>,
+        accel_prev: &Vector3<f64>,
+        r_now: &Matrix3<f64>,
+        accel_now: &Vector3<f64>,
+    ) -> Self {
+        Self {
+            dt,
+            a_nav: (r_prev * accel_prev + r_now * accel_now) * 0.5 + e3::<f64>() * STANDARD_GRAVITY,
+            m: (r_prev + r_now) * 0.5,
+        }
+    }
+}
+
+/// Process-noise levels.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ProcessNoise {
+    /// Per-sample accelerometer noise, m/s².
+    pub accel_std_m_s2: f64,
+    /// Accelerometer-bias random walk, m/s² per √s.
+    pub accel_bias_walk_m_s3: f64,
+}
+
+/// `F`: the state transition of one step (see the module doc).
+pub fn transition(input: &StepInput) -> Covariance {
+    let dt = input.dt;
+    let mut f = Covariance::identity();
+    f.fixed_view_mut::<3, 3>(POS, VEL)
+        .copy_from(&(Matrix3::identity() * dt));
+    f.fixed_view_mut::<3, 3>(POS, BIAS)
+        .copy_from(&(input.m * (-0.5 * dt * dt)));
+    f.fixed_view_mut::<3, 3>(VEL, BIAS)
+        .copy_from(&(input.m * (-dt)));
+    f
+}
+
+/// `Q`: accel noise through `G = [½ dt² I; dt I; 0]`, plus the bias walk.
+pub fn process_noise(dt: f64, noise: &ProcessNoise) -> Covariance {
+    let qa = noise.accel_std_m_s2 * noise.accel_std_m_s2;
+    let qb = noise.accel_bias_walk_m_s3 * noise.accel_bias_walk_m_s3 * dt;
+    let (dt2, dt3, dt4) = (dt * dt, dt * dt * dt, dt * dt * dt * dt);
+    let i = Matrix3::identity();
+    let mut q = Covariance::zeros();
+    q.fixed_view_mut::<3, 3>(POS, POS)
+        .copy_from(&(i * (qa * dt4 / 4.0)));
+    q.fixed_view_mut::<3, 3>(POS, VEL)
+        .copy_from(&(i * (qa * dt3 / 2.0)));
+    q.fixed_view_mut::<3, 3>(VEL, POS)
+        .copy_from(&(i * (qa * dt3 / 2.0)));
+    q.fixed_view_mut::<3, 3>(VEL, VEL)
+        .copy_from(&(i * (qa * dt2)));
+    q.fixed_view_mut::<3, 3>(BIAS, BIAS).copy_from(&(i * qb));
+    q
+}
+
+/// One prediction: `x ← F x + [½ dt² a_nav; dt a_nav; 0]`, `P ← F P Fᵀ + Q`.
+pub fn predict(
+    x: &StateVector,
+    p: &Covariance,
+    input: &StepInput,
+    noise: &ProcessNoise,
+) -> (StateVector, Covariance) {
+    let dt = input.dt;
+    let rho = x.fixed_rows::<3>(POS).into_owned();
+    let v = x.fixed_rows::<3>(VEL).into_owned();
+    let b_a = x.fixed_rows::<3>(BIAS).into_owned();
+    let a = input.a_nav - input.m * b_a;
+    let mut x_new = *x;
+    x_new
+        .fixed_rows_mut::<3>(POS)
+        .copy_from(&(rho + v * dt + a * (0.5 * dt * dt)));
+    x_new.fixed_rows_mut::<3>(VEL).copy_from(&(v + a * dt));
+    let f = transition(input);
+    let p_new = f * p * f.transpose() + process_noise(dt, noise);
+    (x_new, symmetrize(&p_new))
+}
+
+/// `H = [I, δ I, 0]`: a fix `δ` seconds after the state's time sees `ρ + δ v`.
+fn measurement_matrix(delta: f64) -> MeasurementMatrix {
+    let mut h = MeasurementMatrix::zeros();
+    h.fixed_view_mut::<3, 3>(0, POS)
+        .copy_from(&Matrix3::identity());
+    h.fixed_view_mut::<3, 3>(0, VEL)
+        .copy_from(&(Matrix3::identity() * delta));
+    h
+}
+
+/// Innovation `z − H x` and its covariance `S = H P Hᵀ + σ² I` of a fix.
+pub fn innovation(
+    x: &StateVector,
+    p: &Covariance,
+    z: &Vector3<f64>,
+    delta: f64,
+    noise_std_m: f64,
+) -> (Vector3<f64>, Matrix3<f64>) {
+    let h = measurement_matrix(delta);
+    let nu = z - h * x;
+    let s = h * p * h.transpose() + Matrix3::identity() * (noise_std_m * noise_std_m);
+    (nu, s)
+}
+
+/// Whether any axis of the innovation exceeds `gate` standard deviations (`gate = 0`: never).
+pub fn fails_gate(nu: &Vector3<f64>, s: &Matrix3<f64>, gate: f64) -> bool {
+    gate > 0.0 && (0..3).any(|k| nu[k].abs() > gate * s[(k, k)].max(0.0).sqrt())
+}
+
+/// The KF update with a fix (Joseph form); `None` if `S` is not positive definite.
+pub fn update(
+    x: &StateVector,
+    p: &Covariance,
+    z: &Vector3<f64>,
+    delta: f64,
+    noise_std_m: f64,
+) -> Option<(StateVector, Covariance)> {
+    let h = measurement_matrix(delta);
+    let (nu, s) = innovation(x, p, z, delta, noise_std_m);
+    let s_inv = s.cholesky()?.inverse();
+    let k = p * h.transpose() * s_inv;
+    let x_new = x + k * nu;
+    let i_kh = Covariance::identity() - k * h;
+    let r = Matrix3::identity() * (noise_std_m * noise_std_m);
+    let p_new = i_kh * p * i_kh.transpose() + k * r * k.transpose();
+    Some((x_new, symmetrize(&p_new)))
+}
+
+/// Resets the position to a fix: `ρ = z − δ v`, position covariance `σ² I`, uncorrelated.
+pub fn reset_position(
+    x: &StateVector,
+    p: &Covariance,
+    z: &Vector3<f64>,
+    delta: f64,
+    noise_std_m: f64,
+) -> (StateVector, Covariance) {
+    let mut x_new = *x;
+    let v = x.fixed_rows::<3>(VEL).into_owned();
+    x_new.fixed_rows_mut::<3>(POS).copy_from(&(z - v * delta));
+    let mut p_new = *p;
+    p_new.fixed_view_mut::<3, 9>(POS, 0).fill(0.0);
+    p_new.fixed_view_mut::<9, 3>(0, POS).fill(0.0);
+    p_new
+        .fixed_view_mut::<3, 3>(POS, POS)
+        .copy_from(&(Matrix3::identity() * (noise_std_m * noise_std_m)));
+    (x_new, p_new)
+}
+
+/// `(P + Pᵀ) / 2`.
+fn symmetrize(p: &Covariance) -> Covariance {
+    (p + p.transpose()) * 0.5
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use approx::assert_relative_eq;
+    use se3_core::so3;
+
+    const NOISE: ProcessNoise = ProcessNoise {
+        accel_std_m_s2: 0.1,
+        accel_bias_walk_m_s3: 1e-3,
+    };
+
+    #[test]
+    fn prediction_integrates_constant_acceleration_exactly() {
+        let r = so3::exp(&Vector3::new(0.3, -0.1, 0.7));
+        let a_true = Vector3::new(0.4, -0.3, 0.2);
+        let b_a = Vector3::new(0.05, 0.02, -0.03);
+        // Accelerometer reads y = Rᵀ (a − g e3) + b_a.
+        let y = r.transpose() * (a_true - e3::<f64>() * STANDARD_GRAVITY) + b_a;
+        let input = StepInput::trapezoid(0.01, &r, &y, &r, &y);
+        let mut x = StateVector::zeros();
+        x.fixed_rows_mut::<3>(VEL)
+            .copy_from(&Vector3::new(1.0, 0.0, -0.5));
+        x.fixed_rows_mut::<3>(BIAS).copy_from(&b_a);
+        let mut p = Covariance::identity();
+        for _ in 0..100 {
+            (x, p) = predict(&x, &p, &input, &NOISE);
+        }
+        let t = 1.0;
+        let rho = Vector3::new(1.0, 0.0, -0.5) * t + a_true * (0.5 * t * t);
+        assert_relative_eq!(x.fixed_rows::<3>(POS).into_owned(), rho, epsilon = 1e-12);
+        assert_relative_eq!(
+            x.fixed_rows::<3>(VEL).into_owned(),
+            Vector3::new(1.0, 0.0, -0.5) + a_true * t,
+            epsilon = 1e-12
+        );
+        assert!(p[(0, 0)] > 1.0, "uncertainty grows");
+    }
+
+    #[test]
+    fn the_transition_matrix_is_the_jacobian_of_the_prediction() {
+        let r = so3::exp(&Vector3::new(0.3, -0.1, 0.7));
+        let input = StepInput::trapezoid(
+            0.02,
+            &r,
+            &Vector3::new(0.1, 0.2, -9.0),
+            &r.transpose(),
+            &Vector3::new(0.0, 0.3, -9.5),
+        );
+        let x0 = StateVector::from_fn(|i, _| 0.1 * i as f64 - 0.3);
+        let p0 = Covariance::identity();
+        let f = transition(&input);
+        let (fx0, _) = predict(&x0, &p0, &input, &NOISE);
+        for j in 0..9 {
+            let mut dx = StateVector::zeros();
+            dx[j] = 1.0;
+            let (fx, _) = predict(&(x0 + dx), &p0, &input, &NOISE);
+            assert_relative_eq!(fx - fx0, f.column(j).into_owned(), epsilon = 1e-12);
+        }
+    }
+
+    #[test]
+    fn an_update_pulls_the_position_to_the_fix_by_the_kalman_gain() {
+        let x = StateVector::zeros();
+        let p = Covariance::identity() * 0.01; // 10 cm std
+        let z = Vector3::new(0.1, -0.2, 0.3);
+        let (x1, p1) = update(&x, &p, &z, 0.0, 0.1).expect("positive definite");
+        // Equal prior and measurement variance: halfway.
+        assert_relative_eq!(
+            x1.fixed_rows::<3>(POS).into_owned(),
+            z * 0.5,
+            epsilon = 1e-12
+        );
+        assert_relative_eq!(p1[(0, 0)], 0.005, epsilon = 1e-12);
+        assert_relative_eq!(
+            x1.fixed_rows::<3>(VEL).into_owned(),
+            Vector3::zeros(),
+            epsilon = 1e-15
+        );
+        let (nu, s) = innovation(&x, &p, &z, 0.0, 0.1);
+        assert!(!fails_gate(&nu, &s, 5.0));
+        assert!(fails_gate(&(nu * 20.0), &s, 5.0));
+        assert!(!fails_gate(&(nu * 20.0), &s, 0.0));
+    }
+
+    #[test]
+    fn a_fix_later_than_the_state_also_informs_the_velocity() {
+        let x = StateVector::zeros();
+        let p = Covariance::identity();
+        let (x1, _) =
+            update(&x, &p, &Vector3::new(0.0, 0.0, 0.002), 0.002, 0.01).expect("positive definite");
+        assert!(x1[VEL + 2] > 0.0 && x1[POS + 2] > 0.0);
+        let (xr, pr) = reset_position(&x1, &p, &Vector3::new(1.0, 2.0, 3.0), 0.0, 0.01);
+        assert_eq!(
+            xr.fixed_rows::<3>(POS).into_owned(),
+            Vector3::new(1.0, 2.0, 3.0)
+        );
+        assert_eq!(pr[(0, 0)], 1e-4);
+        assert_eq!(pr[(0, 3)], 0.0);
+    }
+}

@@ -1,0 +1,97 @@
+//! Command-line glue shared by the subcommands: loading the scenario with
+//! overrides, printing summaries, writing CSV.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use clap::{Args, ValueEnum};
+
+use crate::metrics::{CSV_HEADER, TickRecord};
+use crate::scenario::Scenario;
+
+/// Which control law flies.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum ControllerChoice {
+    /// Lefeber, van den Eijnden, Nijmeijer: errors in the reference's body frame, integral action.
+    Lefeber,
+    /// Lee, Leok, McClamroch (2010): errors in the inertial frame (baseline).
+    Lee,
+}
+
+/// Options every closed-loop subcommand takes.
+#[derive(Clone, Debug, Args)]
+pub struct ScenarioArgs {
+    /// Scenario file (TOML). Without it: the paper's scenario.
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// Simulated duration in seconds (default: sim.duration_s, 30).
+    #[arg(long, value_name = "S")]
+    pub duration: Option<f64>,
+    /// Switch integral action off (K_P = K_p = 0, no P_e, p_e dynamics).
+    #[arg(long)]
+    pub no_integral: bool,
+    /// Control law (default: controller.kind of the scenario, lefeber).
+    #[arg(long, value_enum)]
+    pub controller: Option<ControllerChoice>,
+}
+
+impl ScenarioArgs {
+    /// The scenario file (or the built-in default) with the command-line overrides applied.
+    pub fn load(&self, default_toml: &str) -> Result<Scenario> {
+        let mut s = match &self.config {
+            Some(path) => Scenario::load(path)?,
+            None => Scenario::from_toml(default_toml, "(built-in default)")?,
+        };
+        self.apply(&mut s)?;
+        Ok(s)
+    }
+
+    /// Applies the overrides to a loaded scenario.
+    pub fn apply(&self, s: &mut Scenario) -> Result<()> {
+        if let Some(d) = self.duration {
+            anyhow::ensure!(d.is_finite() && d > 0.0, "--duration must be a positive number of seconds, got {d}");
+            s.sim.duration_s = d;
+        }
+        if self.no_integral {
+            s.controller.integral = false;
+        }
+        if let Some(c) = self.controller {
+            s.controller.kind = match c {
+                ControllerChoice::Lefeber => se3_controller::config::ControllerKind::Lefeber,
+                ControllerChoice::Lee => se3_controller::config::ControllerKind::Lee,
+            };
+        }
+        Ok(())
+    }
+}
+
+/// Writes the tick records as CSV (header row first).
+pub fn write_csv(path: &Path, records: &[TickRecord]) -> Result<()> {
+    let file = std::fs::File::create(path).with_context(|| format!("cannot create CSV file {}", path.display()))?;
+    let mut w = std::io::BufWriter::new(file);
+    writeln!(w, "{CSV_HEADER}")?;
+    for r in records {
+        writeln!(w, "{}", r.csv_line())?;
+    }
+    w.flush().with_context(|| format!("cannot write CSV file {}", path.display()))?;
+    Ok(())
+}
+
+/// Prints a serialisable summary as `key: value` lines, one per field.
+pub fn print_human(title: &str, value: &impl serde::Serialize) -> Result<()> {
+    println!("{title}");
+    if let serde_json::Value::Object(map) = serde_json::to_value(value)? {
+        for (k, v) in map {
+            match v {
+                serde_json::Value::Number(n) => match n.as_f64() {
+                    Some(x) if n.is_f64() => println!("  {k:<28} {x:.6}"),
+                    _ => println!("  {k:<28} {n}"),
+                },
+                serde_json::Value::Null => println!("  {k:<28} -"),
+                other => println!("  {k:<28} {other}"),
+            }
+        }
+    }
+    Ok(())
+}

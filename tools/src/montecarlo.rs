@@ -1,0 +1,203 @@
+//! `se3 montecarlo`: the region-of-attraction experiment.
+//!
+//! Random initial conditions around the reference's start: attitude uniform on
+//! SO(3) (a normalised 4-D Gaussian quaternion), position offset, velocity and
+//! angular velocity uniform in balls of the configured radii. By default the
+//! vehicle is model-matched (`m = m̂`) so that convergence means `ε → 0`.
+//! Besides the random runs, two fixed starts are always flown (unless
+//! `montecarlo.upside_down_starts = false`): the paper's initial state turned
+//! upside down, `R = diag(1,−1,−1)` and `diag(−1,1,−1)`, so the hardest starts
+//! are always in the sample. Random run `i` is seeded with `seed + i`: any run
+//! can be replayed alone with `--seed <its seed> --runs 1`.
+
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use nalgebra::{Matrix3, UnitQuaternion, Vector3, Vector4};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use se3_core::{RigidBodyState, so3};
+use serde::Serialize;
+
+use crate::scenario::Scenario;
+use crate::sim::{Loop, SimError};
+
+/// Where a run starts.
+#[derive(Clone, Copy, Debug, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Start {
+    /// Random initial conditions from this seed.
+    Random { seed: u64 },
+    /// The paper's initial state with `R = diag(1,−1,−1)`.
+    UpsideDownAboutX,
+    /// The paper's initial state with `R = diag(−1,1,−1)`.
+    UpsideDownAboutY,
+}
+
+/// One run's outcome.
+#[derive(Clone, Debug, Serialize)]
+pub struct RunOutcome {
+    pub start: Start,
+    pub converged: bool,
+    pub final_epsilon: f64,
+    /// Time after which ε stayed below the convergence threshold.
+    pub convergence_time_s: Option<f64>,
+    /// First time the attitude error `|log R_rᵀR|` fell below 90°.
+    pub attitude_below_90deg_s: Option<f64>,
+    pub min_thrust_n: f64,
+    pub max_position_excursion_m: f64,
+    pub initial_attitude_error_deg: f64,
+}
+
+/// The report (`--json`).
+#[derive(Clone, Debug, Serialize)]
+pub struct Report {
+    pub controller: String,
+    pub runs: usize,
+    pub seed: u64,
+    pub duration_s: f64,
+    pub converged_epsilon: f64,
+    pub fraction_converged: f64,
+    pub worst_convergence_time_s: Option<f64>,
+    pub worst_attitude_below_90deg_s: Option<f64>,
+    pub min_thrust_n: f64,
+    pub max_position_excursion_m: f64,
+    /// The starts that did not converge (random ones with their seed).
+    pub non_converged: Vec<Start>,
+    pub wall_time_s: f64,
+    pub outcomes: Vec<RunOutcome>,
+}
+
+/// The initial state of a run; `rho_r0` is the reference's start.
+pub fn initial_state(scenario: &Scenario, start: Start, rho_r0: Vector3<f64>) -> RigidBodyState {
+    let flipped = |d: [f64; 3]| {
+        // The paper's initial position and velocities; only the attitude is turned over.
+        let paper = scenario.initial.state().unwrap_or_else(|_| RigidBodyState::at_rest());
+        RigidBodyState { r: Matrix3::from_diagonal(&Vector3::from(d)), ..paper }
+    };
+    let seed = match start {
+        Start::Random { seed } => seed,
+        Start::UpsideDownAboutX => return flipped([1.0, -1.0, -1.0]),
+        Start::UpsideDownAboutY => return flipped([-1.0, 1.0, -1.0]),
+    };
+    let mc = &scenario.montecarlo;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut ball = |radius: f64| -> Vector3<f64> {
+        loop {
+            let v = Vector3::new(rng.random_range(-1.0..=1.0), rng.random_range(-1.0..=1.0), rng.random_range(-1.0..=1.0));
+            if v.norm_squared() <= 1.0 {
+                return v * radius;
+            }
+        }
+    };
+    let rho = rho_r0 + ball(mc.position_offset_m);
+    let nu = ball(mc.velocity_m_s);
+    let omega = ball(mc.angular_velocity_rad_s);
+    let r = uniform_rotation(&mut rng);
+    RigidBodyState { rho, r, nu, omega }
+}
+
+/// A rotation uniformly distributed on SO(3) (Haar measure).
+pub fn uniform_rotation(rng: &mut impl Rng) -> Matrix3<f64> {
+    loop {
+        let g = Vector4::from_fn(|_, _| {
+            // Box–Muller: a standard normal from two uniforms.
+            let (u1, u2): (f64, f64) = (rng.random_range(f64::EPSILON..1.0), rng.random());
+            (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+        });
+        if g.norm() > 1e-6 {
+            let q = UnitQuaternion::from_quaternion(nalgebra::Quaternion::from(g));
+            return *q.to_rotation_matrix().matrix();
+        }
+    }
+}
+
+/// Runs one start and reports its outcome.
+pub fn run_one(scenario: &Scenario, start: Start) -> Result<RunOutcome, SimError> {
+    let mut sc = scenario.clone();
+    sc.sim.duration_s = scenario.montecarlo.duration_s;
+    if scenario.montecarlo.model_matched {
+        sc.vehicle.mass_kg = sc.controller.mass_kg;
+    }
+    let mut lp = Loop::new(&sc)?;
+    let rho_r0 = lp.reference(0.0)?.rho_r[0];
+    let x0 = initial_state(scenario, start, rho_r0);
+    lp.plant.set_state(x0);
+    let r_r0 = lp.reference(0.0)?.r_r;
+    let initial_attitude_error_deg = so3::angle(&(r_r0.transpose() * x0.r)).to_degrees();
+    let run = lp.run(true, scenario.montecarlo.converged_epsilon, |_| {})?;
+    let attitude_below_90deg_s =
+        run.records.iter().find(|r| r.att_ref_err_rad < std::f64::consts::FRAC_PI_2).map(|r| r.t);
+    let s = &run.summary;
+    Ok(RunOutcome {
+        start,
+        converged: s.final_epsilon < scenario.montecarlo.converged_epsilon,
+        final_epsilon: s.final_epsilon,
+        convergence_time_s: s.settle_time_s,
+        attitude_below_90deg_s,
+        min_thrust_n: s.min_thrust_n,
+        max_position_excursion_m: s.max_position_error_m,
+        initial_attitude_error_deg,
+    })
+}
+
+/// Runs `runs` random starts (and the fixed ones) on `threads` threads,
+/// calling `progress(done, total)`.
+pub fn run(
+    scenario: &Scenario,
+    runs: usize,
+    seed: u64,
+    threads: usize,
+    progress: impl Fn(usize, usize) + Sync,
+) -> Result<Report, SimError> {
+    let start = std::time::Instant::now();
+    // Fail fast on a bad scenario before spawning threads.
+    Loop::new(scenario)?;
+    let mut starts: Vec<Start> = (0..runs).map(|i| Start::Random { seed: seed.wrapping_add(i as u64) }).collect();
+    if scenario.montecarlo.upside_down_starts {
+        starts.extend([Start::UpsideDownAboutX, Start::UpsideDownAboutY]);
+    }
+    let total = starts.len();
+    let next = AtomicUsize::new(0);
+    let done = AtomicUsize::new(0);
+    let results: Mutex<Vec<Option<Result<RunOutcome, SimError>>>> = Mutex::new((0..total).map(|_| None).collect());
+    std::thread::scope(|s| {
+        for _ in 0..threads.clamp(1, total.max(1)) {
+            s.spawn(|| {
+                loop {
+                    let i = next.fetch_add(1, Ordering::Relaxed);
+                    if i >= total {
+                        break;
+                    }
+                    let outcome = run_one(scenario, starts[i]);
+                    if let Ok(mut r) = results.lock() {
+                        r[i] = Some(outcome);
+                    }
+                    progress(done.fetch_add(1, Ordering::Relaxed) + 1, total);
+                }
+            });
+        }
+    });
+    let mut outcomes = Vec::with_capacity(total);
+    for r in results.into_inner().unwrap_or_default().into_iter().flatten() {
+        outcomes.push(r?);
+    }
+    let converged = outcomes.iter().filter(|o| o.converged).count();
+    // A converged run always has a convergence time (ε ended below the threshold).
+    let max_opt = |it: &mut dyn Iterator<Item = Option<f64>>| it.flatten().reduce(f64::max);
+    Ok(Report {
+        controller: scenario.controller.kind_name().to_string(),
+        runs: total,
+        seed,
+        duration_s: scenario.montecarlo.duration_s,
+        converged_epsilon: scenario.montecarlo.converged_epsilon,
+        fraction_converged: converged as f64 / total.max(1) as f64,
+        worst_convergence_time_s: max_opt(&mut outcomes.iter().filter(|o| o.converged).map(|o| o.convergence_time_s)),
+        worst_attitude_below_90deg_s: max_opt(&mut outcomes.iter().map(|o| o.attitude_below_90deg_s)),
+        min_thrust_n: outcomes.iter().map(|o| o.min_thrust_n).fold(f64::INFINITY, f64::min),
+        max_position_excursion_m: outcomes.iter().map(|o| o.max_position_excursion_m).fold(0.0, f64::max),
+        non_converged: outcomes.iter().filter(|o| !o.converged).map(|o| o.start).collect(),
+        wall_time_s: start.elapsed().as_secs_f64(),
+        outcomes,
+    })
+}

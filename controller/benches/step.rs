@@ -11,7 +11,9 @@ use criterion::{Criterion, criterion_group, criterion_main};
 use nalgebra::{Matrix3, Vector3};
 use se3_controller::flatness::reference_sample;
 use se3_controller::reference::{PaperTrajectory, Trajectory};
-use se3_controller::{LeeController, LeeGains, LefeberController, LefeberGains, TrackingController};
+use se3_controller::{
+    LeeController, LeeGains, LefeberController, LefeberGains, TrackingController,
+};
 use se3_core::so3::{e3, skew};
 use se3_core::{RigidBodyState, Wrench};
 
@@ -37,7 +39,12 @@ fn rhs(x: &RigidBodyState, w: &Wrench, j_inv: &Matrix3<f64>) -> RigidBodyState {
 }
 
 fn axpy(x: &RigidBodyState, h: f64, d: &RigidBodyState) -> RigidBodyState {
-    RigidBodyState { rho: x.rho + d.rho * h, r: x.r + d.r * h, nu: x.nu + d.nu * h, omega: x.omega + d.omega * h }
+    RigidBodyState {
+        rho: x.rho + d.rho * h,
+        r: x.r + d.r * h,
+        nu: x.nu + d.nu * h,
+        omega: x.omega + d.omega * h,
+    }
 }
 
 fn rk4(x: &RigidBodyState, w: &Wrench, h: f64, j_inv: &Matrix3<f64>) -> RigidBodyState {
@@ -57,9 +64,13 @@ fn rk4(x: &RigidBodyState, w: &Wrench, h: f64, j_inv: &Matrix3<f64>) -> RigidBod
 fn bench_step(c: &mut Criterion) {
     let j_hat = j();
     let j_inv = j_hat.try_inverse().expect("invertible");
-    let mut law = LefeberController::new(LefeberGains::paper(&j_hat), M_HAT, j_hat, G).expect("paper gains");
-    let lee = LeeController::new(LeeGains::matched(M_HAT, &j_hat), M_HAT, j_hat, G).expect("matched gains");
-    let sample = |t: f64| reference_sample(&PaperTrajectory.flat_output(t), t, M_HAT, &j_hat, G).expect("feasible");
+    let mut law =
+        LefeberController::new(LefeberGains::paper(&j_hat), M_HAT, j_hat, G).expect("paper gains");
+    let lee = LeeController::new(LeeGains::matched(M_HAT, &j_hat), M_HAT, j_hat, G)
+        .expect("matched gains");
+    let sample = |t: f64| {
+        reference_sample(&PaperTrajectory.flat_output(t), t, M_HAT, &j_hat, G).expect("feasible")
+    };
     let mut x = PaperTrajectory::vehicle_initial_state();
     let n = (T_BENCH / DT).round() as usize;
     for k in 0..n {

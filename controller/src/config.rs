@@ -63,19 +63,34 @@ pub(crate) fn fmt_vec(v: &[f64]) -> String {
 
 /// `[[a, b, c], [d, e, f], [g, h, i]]` (rows).
 pub(crate) fn fmt_matrix(m: &Matrix3<f64>) -> String {
-    let rows: Vec<String> = (0..3).map(|i| fmt_vec(&[m[(i, 0)], m[(i, 1)], m[(i, 2)]])).collect();
+    let rows: Vec<String> = (0..3)
+        .map(|i| fmt_vec(&[m[(i, 0)], m[(i, 1)], m[(i, 2)]]))
+        .collect();
     format!("[{}]", rows.join(", "))
 }
 
 pub(crate) fn validate_positive(field: &str, x: f64) -> Result<f64, ConfigError> {
-    if x.is_finite() && x > 0.0 { Ok(x) } else { Err(ConfigError::NotPositive { field: field.to_string(), value: x }) }
+    if x.is_finite() && x > 0.0 {
+        Ok(x)
+    } else {
+        Err(ConfigError::NotPositive {
+            field: field.to_string(),
+            value: x,
+        })
+    }
 }
 
 /// Finite, symmetric (to 1e-12 relative) and positive definite (Cholesky).
 pub(crate) fn validate_spd(field: &str, m: &Matrix3<f64>) -> Result<(), ConfigError> {
-    let bad = || ConfigError::NotPositiveDefinite { field: field.to_string(), value: fmt_matrix(m) };
+    let bad = || ConfigError::NotPositiveDefinite {
+        field: field.to_string(),
+        value: fmt_matrix(m),
+    };
     if !m.iter().all(|x| x.is_finite()) {
-        return Err(ConfigError::NotFinite { field: field.to_string(), value: fmt_matrix(m) });
+        return Err(ConfigError::NotFinite {
+            field: field.to_string(),
+            value: fmt_matrix(m),
+        });
     }
     if (m - m.transpose()).amax() > 1e-12 * m.amax() || m.cholesky().is_none() {
         return Err(bad());
@@ -86,13 +101,19 @@ pub(crate) fn validate_spd(field: &str, m: &Matrix3<f64>) -> Result<(), ConfigEr
 /// Entries finite, positive and pairwise distinct (Theorem 4).
 pub(crate) fn validate_distinct_positive(field: &str, k: &[f64]) -> Result<(), ConfigError> {
     if !k.iter().all(|x| x.is_finite() && *x > 0.0) {
-        return Err(ConfigError::Invalid { field: field.to_string(), message: format!("must be positive, got {}", fmt_vec(k)) });
+        return Err(ConfigError::Invalid {
+            field: field.to_string(),
+            message: format!("must be positive, got {}", fmt_vec(k)),
+        });
     }
     let scale = k.iter().fold(0.0_f64, |a, &x| a.max(x));
     for i in 0..k.len() {
         for j in i + 1..k.len() {
             if (k[i] - k[j]).abs() <= 1e-9 * scale {
-                return Err(ConfigError::NotDistinct { field: field.to_string(), value: fmt_vec(k) });
+                return Err(ConfigError::NotDistinct {
+                    field: field.to_string(),
+                    value: fmt_vec(k),
+                });
             }
         }
     }
@@ -102,10 +123,16 @@ pub(crate) fn validate_distinct_positive(field: &str, k: &[f64]) -> Result<(), C
 /// A diagonal gain from a config 3-vector: every entry finite and positive.
 fn diagonal_gain(field: &str, v: [f64; 3]) -> Result<Matrix3<f64>, ConfigError> {
     if !v.iter().all(|x| x.is_finite()) {
-        return Err(ConfigError::NotFinite { field: field.to_string(), value: fmt_vec(&v) });
+        return Err(ConfigError::NotFinite {
+            field: field.to_string(),
+            value: fmt_vec(&v),
+        });
     }
     if !v.iter().all(|x| *x > 0.0) {
-        return Err(ConfigError::NotPositiveDefinite { field: field.to_string(), value: fmt_vec(&v) });
+        return Err(ConfigError::NotPositiveDefinite {
+            field: field.to_string(),
+            value: fmt_vec(&v),
+        });
     }
     Ok(Matrix3::from_diagonal(&Vector3::from(v)))
 }
@@ -255,7 +282,10 @@ impl ControllerConfig {
             k_pi: diagonal_gain("controller.lefeber.k_pi", c.k_pi)?,
             k_rho,
             k_nu: diagonal_gain("controller.lefeber.k_nu", c.k_nu)?,
-            k_omega: diagonal_gain("controller.lefeber.k_omega_per_inertia", c.k_omega_per_inertia)? * j,
+            k_omega: diagonal_gain(
+                "controller.lefeber.k_omega_per_inertia",
+                c.k_omega_per_inertia,
+            )? * j,
             k_r: diagonal_gain("controller.lefeber.k_r_per_inertia", c.k_r_per_inertia)? * j,
             k: Vector3::from(c.k),
             sigma: self.sigma,
@@ -271,13 +301,19 @@ impl ControllerConfig {
             k_x: diagonal_gain("controller.lee.k_x_per_mass", c.k_x_per_mass)? * m,
             k_v: diagonal_gain("controller.lee.k_v_per_mass", c.k_v_per_mass)? * m,
             k_r: diagonal_gain("controller.lee.k_r_per_inertia", c.k_r_per_inertia)? * j,
-            k_omega: diagonal_gain("controller.lee.k_omega_per_inertia", c.k_omega_per_inertia)? * j,
+            k_omega: diagonal_gain("controller.lee.k_omega_per_inertia", c.k_omega_per_inertia)?
+                * j,
         })
     }
 
     /// The paper's law, whatever `kind` says.
     pub fn build_lefeber(&self) -> Result<LefeberController, ConfigError> {
-        LefeberController::new(self.lefeber_gains()?, self.m_hat()?, self.j_hat()?, self.g()?)
+        LefeberController::new(
+            self.lefeber_gains()?,
+            self.m_hat()?,
+            self.j_hat()?,
+            self.g()?,
+        )
     }
 
     /// The Lee law, whatever `kind` says.
@@ -299,6 +335,7 @@ impl ControllerConfig {
 
 /// Either law, without heap allocation.
 #[derive(Clone, Copy, Debug, PartialEq)]
+#[allow(clippy::large_enum_variant)] // by design: plain data, no box, built once
 pub enum AnyController {
     Lefeber(LefeberController),
     Lee(LeeController),
@@ -315,7 +352,12 @@ impl AnyController {
 }
 
 impl TrackingController for AnyController {
-    fn step(&mut self, state: &RigidBodyState, reference: &ReferenceSample, dt: f64) -> ControlOutput {
+    fn step(
+        &mut self,
+        state: &RigidBodyState,
+        reference: &ReferenceSample,
+        dt: f64,
+    ) -> ControlOutput {
         match self {
             AnyController::Lefeber(c) => c.step(state, reference, dt),
             AnyController::Lee(c) => c.step(state, reference, dt),
@@ -356,11 +398,16 @@ mod tests {
     fn empty_table_is_the_papers_controller() {
         let c = parse("").expect("parses");
         assert_eq!(c, ControllerConfig::default());
-        let AnyController::Lefeber(law) = c.build().expect("valid") else { panic!("default is lefeber") };
+        let AnyController::Lefeber(law) = c.build().expect("valid") else {
+            panic!("default is lefeber")
+        };
         let j = Matrix3::from_diagonal(&Vector3::from(PAPER_INERTIA_KG_M2));
         assert_eq!(*law.gains(), LefeberGains::paper(&j));
         assert_eq!(law.m_hat(), 0.48);
-        let lee = parse("kind = \"lee\"").expect("parses").build().expect("valid");
+        let lee = parse("kind = \"lee\"")
+            .expect("parses")
+            .build()
+            .expect("valid");
         assert_eq!(lee.name(), "lee");
     }
 
@@ -377,31 +424,50 @@ mod tests {
     #[test]
     fn equal_k_entries_are_refused() {
         let err = build_error("[lefeber]\nk = [1.0, 1.0, 1.1]");
-        assert_eq!(err, "controller.lefeber.k must have distinct entries, got [1, 1, 1.1]");
+        assert_eq!(
+            err,
+            "controller.lefeber.k must have distinct entries, got [1, 1, 1.1]"
+        );
     }
 
     #[test]
     fn negative_mass_is_refused() {
-        assert_eq!(build_error("mass_kg = -1.0"), "controller.mass_kg must be positive, got -1");
+        assert_eq!(
+            build_error("mass_kg = -1.0"),
+            "controller.mass_kg must be positive, got -1"
+        );
     }
 
     #[test]
     fn non_positive_definite_inertia_is_refused() {
         let err = build_error("inertia_kg_m2 = [0.0022, 0.0, 0.0045]");
-        assert!(err.starts_with("controller.inertia_kg_m2 must be symmetric positive definite"), "{err}");
+        assert!(
+            err.starts_with("controller.inertia_kg_m2 must be symmetric positive definite"),
+            "{err}"
+        );
         // Through the typed constructor too.
         let j = Matrix3::new(0.002, 0.003, 0.0, 0.003, 0.002, 0.0, 0.0, 0.0, 0.004); // eigenvalue -0.001
-        let err = LefeberController::new(LefeberGains::paper(&j), 0.48, j, 9.81).expect_err("indefinite J");
-        assert!(err.to_string().starts_with("controller.inertia_kg_m2 must be symmetric positive definite"));
+        let err = LefeberController::new(LefeberGains::paper(&j), 0.48, j, 9.81)
+            .expect_err("indefinite J");
+        assert!(
+            err.to_string()
+                .starts_with("controller.inertia_kg_m2 must be symmetric positive definite")
+        );
     }
 
     #[test]
     fn bad_gains_are_refused_with_their_field() {
         for (text, field) in [
-            ("[lefeber]\nk_nu = [2.0, -2.0, 2.0]", "controller.lefeber.k_nu"),
+            (
+                "[lefeber]\nk_nu = [2.0, -2.0, 2.0]",
+                "controller.lefeber.k_nu",
+            ),
             ("[lefeber]\nk_rho = 0.0", "controller.lefeber.k_rho"),
             ("[lefeber]\nk = [0.9, 1.0, -1.1]", "controller.lefeber.k"),
-            ("[lee]\nk_x_per_mass = [3.0, 0.0, 3.0]", "controller.lee.k_x_per_mass"),
+            (
+                "[lee]\nk_x_per_mass = [3.0, 0.0, 3.0]",
+                "controller.lee.k_x_per_mass",
+            ),
             ("gravity_m_s2 = nan", "controller.gravity_m_s2"),
         ] {
             let err = build_error(text);
@@ -411,6 +477,10 @@ mod tests {
         let mut gains = LefeberGains::paper(&j);
         gains.k_nu[(0, 1)] = 0.5; // not symmetric
         let err = LefeberController::new(gains, 0.48, j, 9.81).expect_err("asymmetric K_nu");
-        assert!(err.to_string().starts_with("controller.lefeber.k_nu must be symmetric positive definite"), "{err}");
+        assert!(
+            err.to_string()
+                .starts_with("controller.lefeber.k_nu must be symmetric positive definite"),
+            "{err}"
+        );
     }
 }

@@ -42,7 +42,9 @@ pub enum FlatnessError {
          (slow the trajectory down or reduce its vertical accelerations)"
     )]
     BelowFloor { t: f64, f_r: f64, floor: f64 },
-    #[error("feasibility check needs finite t0 <= t1 and dt > 0, got t0 = {t0}, t1 = {t1}, dt = {dt}")]
+    #[error(
+        "feasibility check needs finite t0 <= t1 and dt > 0, got t0 = {t0}, t1 = {t1}, dt = {dt}"
+    )]
     BadSampling { t0: f64, t1: f64, dt: f64 },
 }
 
@@ -114,7 +116,9 @@ impl ReferenceSample {
             && vectors.flat_map(|v| v.iter()).all(|x| x.is_finite())
             && self.r_r.iter().all(|x| x.is_finite())
             && self.psi_r.iter().all(|x| x.is_finite())
-            && [self.f_r, self.f_r_dot, self.f_r_ddot].iter().all(|x| x.is_finite())
+            && [self.f_r, self.f_r_dot, self.f_r_ddot]
+                .iter()
+                .all(|x| x.is_finite())
     }
 }
 
@@ -188,7 +192,11 @@ pub fn reference_sample(
         f_r_ddot: f_r.v2,
         tau_r,
     };
-    if sample.is_finite() { Ok(sample) } else { Err(FlatnessError::NotFinite { t }) }
+    if sample.is_finite() {
+        Ok(sample)
+    } else {
+        Err(FlatnessError::NotFinite { t })
+    }
 }
 
 /// Range of the reference thrust over a run.
@@ -219,12 +227,20 @@ pub fn check_feasibility(
         return Err(FlatnessError::BadSampling { t0, t1, dt });
     }
     let n = ((t1 - t0) / dt).ceil() as u64;
-    let mut out = Feasibility { f_r_min: f64::INFINITY, f_r_max: f64::NEG_INFINITY, t_at_min: t0 };
+    let mut out = Feasibility {
+        f_r_min: f64::INFINITY,
+        f_r_max: f64::NEG_INFINITY,
+        t_at_min: t0,
+    };
     for k in 0..=n {
         let t = (t0 + k as f64 * dt).min(t1);
         let s = reference_sample(&traj.flat_output(t), t, m_hat, j, g)?;
         if s.f_r < f_r_floor {
-            return Err(FlatnessError::BelowFloor { t, f_r: s.f_r, floor: f_r_floor });
+            return Err(FlatnessError::BelowFloor {
+                t,
+                f_r: s.f_r,
+                floor: f_r_floor,
+            });
         }
         if s.f_r < out.f_r_min {
             out.f_r_min = s.f_r;
@@ -276,20 +292,37 @@ mod tests {
             assert!(e < tol, "{traj:?} t={t}: omega_r rel err {e}");
             assert!((r_dot - c.r_r_dot()).norm() < 1e-8 * (1.0 + r_dot.norm()));
             let r_ddot = (p.r_r - 2.0 * c.r_r + m.r_r) / (h * h);
-            assert!((r_ddot - c.r_r_ddot()).norm() < 1e-4 * (1.0 + r_ddot.norm()), "R_r''");
+            assert!(
+                (r_ddot - c.r_r_ddot()).norm() < 1e-4 * (1.0 + r_ddot.norm()),
+                "R_r''"
+            );
             // ω_r', ν_r', ν_r'', f_r', f_r''.
             let pairs = [
-                ("omega_r_dot", (p.omega_r - m.omega_r) / (2.0 * h), c.omega_r_dot),
+                (
+                    "omega_r_dot",
+                    (p.omega_r - m.omega_r) / (2.0 * h),
+                    c.omega_r_dot,
+                ),
                 ("nu_r_dot", (p.nu_r - m.nu_r) / (2.0 * h), c.nu_r_dot),
-                ("nu_r_ddot", (p.nu_r_dot - m.nu_r_dot) / (2.0 * h), c.nu_r_ddot),
+                (
+                    "nu_r_ddot",
+                    (p.nu_r_dot - m.nu_r_dot) / (2.0 * h),
+                    c.nu_r_ddot,
+                ),
             ];
             for (name, fd, exact) in pairs {
                 let e = rel((fd - exact).norm(), exact.norm());
-                assert!(e < tol, "{traj:?} t={t}: {name} rel err {e} (fd {fd:?}, exact {exact:?})");
+                assert!(
+                    e < tol,
+                    "{traj:?} t={t}: {name} rel err {e} (fd {fd:?}, exact {exact:?})"
+                );
             }
             let e = rel((d(p.f_r, m.f_r) - c.f_r_dot).abs(), c.f_r_dot.abs());
             assert!(e < tol, "{traj:?} t={t}: f_r_dot rel err {e}");
-            let e = rel((d(p.f_r_dot, m.f_r_dot) - c.f_r_ddot).abs(), c.f_r_ddot.abs());
+            let e = rel(
+                (d(p.f_r_dot, m.f_r_dot) - c.f_r_ddot).abs(),
+                c.f_r_ddot.abs(),
+            );
             assert!(e < tol, "{traj:?} t={t}: f_r_ddot rel err {e}");
             // τ_r = J ω_r' − S(J ω_r) ω_r with ω_r' from differences.
             let omega_dot_fd = (p.omega_r - m.omega_r) / (2.0 * h);
@@ -306,7 +339,12 @@ mod tests {
 
     #[test]
     fn reference_derivatives_match_finite_differences_along_a_circle_with_tangent_heading() {
-        let c = Circle { center: Vector3::new(0.0, 0.0, -2.0), radius_m: 1.5, period_s: 4.0, heading: Heading::Tangent };
+        let c = Circle {
+            center: Vector3::new(0.0, 0.0, -2.0),
+            radius_m: 1.5,
+            period_s: 4.0,
+            heading: Heading::Tangent,
+        };
         check_against_finite_differences(&c);
         // With the tangent heading the reference body x axis points along the velocity.
         let s = sample(&c, 0.9);
@@ -317,7 +355,12 @@ mod tests {
 
     #[test]
     fn hover_reference_is_level_with_weight_thrust() {
-        let s = sample(&Hover { position: Vector3::new(1.0, 2.0, -3.0) }, 3.0);
+        let s = sample(
+            &Hover {
+                position: Vector3::new(1.0, 2.0, -3.0),
+            },
+            3.0,
+        );
         assert!((s.r_r - Matrix3::identity()).norm() < 1e-15);
         assert!((s.f_r - M_HAT * G).abs() < 1e-12);
         assert!(s.omega_r.norm() + s.omega_r_dot.norm() + s.tau_r.norm() + s.nu_r.norm() < 1e-15);
@@ -347,10 +390,17 @@ mod tests {
     #[test]
     fn infeasible_references_are_refused_with_time_and_thrust() {
         // Free fall: ρ_r'' = g e3 gives f_r = 0.
-        let mut flat = Hover { position: Vector3::zeros() }.flat_output(0.0);
+        let mut flat = Hover {
+            position: Vector3::zeros(),
+        }
+        .flat_output(0.0);
         flat.rho[2] = Vector3::new(0.0, 0.0, G);
         let err = reference_sample(&flat, 2.5, M_HAT, &j(), G).expect_err("free fall refused");
-        assert!(err.to_string().starts_with("reference infeasible at t = 2.5 s: thrust f_r = 0 N"), "{err}");
+        assert!(
+            err.to_string()
+                .starts_with("reference infeasible at t = 2.5 s: thrust f_r = 0 N"),
+            "{err}"
+        );
         // Accelerating down faster than g: thrust would point down.
         flat.rho[2] = Vector3::new(0.0, 0.0, 2.0 * G);
         let err = reference_sample(&flat, 1.0, M_HAT, &j(), G).expect_err("upside down refused");
@@ -359,13 +409,26 @@ mod tests {
 
     #[test]
     fn feasibility_of_the_paper_trajectory_gives_its_thrust_range() {
-        let f = check_feasibility(&PaperTrajectory, 0.0, 30.0, 1e-3, M_HAT, &j(), G, 0.5).expect("feasible");
+        let f = check_feasibility(&PaperTrajectory, 0.0, 30.0, 1e-3, M_HAT, &j(), G, 0.5)
+            .expect("feasible");
         // f_r = m̂ sqrt(1 + (g + sin t)²): extremes at sin t = ∓1.
-        assert!((f.f_r_min - M_HAT * (1.0 + (G - 1.0).powi(2)).sqrt()).abs() < 1e-6, "{f:?}");
-        assert!((f.f_r_max - M_HAT * (1.0 + (G + 1.0).powi(2)).sqrt()).abs() < 1e-6, "{f:?}");
-        assert!(((f.t_at_min - 1.5 * std::f64::consts::PI) % (2.0 * std::f64::consts::PI)).abs() < 2e-3);
-        let err = check_feasibility(&PaperTrajectory, 0.0, 30.0, 1e-2, M_HAT, &j(), G, 4.5).expect_err("floor");
-        assert!(err.to_string().contains("below the floor of 4.5 N"), "{err}");
+        assert!(
+            (f.f_r_min - M_HAT * (1.0 + (G - 1.0).powi(2)).sqrt()).abs() < 1e-6,
+            "{f:?}"
+        );
+        assert!(
+            (f.f_r_max - M_HAT * (1.0 + (G + 1.0).powi(2)).sqrt()).abs() < 1e-6,
+            "{f:?}"
+        );
+        assert!(
+            ((f.t_at_min - 1.5 * std::f64::consts::PI) % (2.0 * std::f64::consts::PI)).abs() < 2e-3
+        );
+        let err = check_feasibility(&PaperTrajectory, 0.0, 30.0, 1e-2, M_HAT, &j(), G, 4.5)
+            .expect_err("floor");
+        assert!(
+            err.to_string().contains("below the floor of 4.5 N"),
+            "{err}"
+        );
         assert!(check_feasibility(&PaperTrajectory, 0.0, 1.0, 0.0, M_HAT, &j(), G, 0.5).is_err());
     }
 }

@@ -72,7 +72,12 @@ pub struct ControlOutput {
 pub trait TrackingController: Send {
     /// Computes the command from the current state and reference, then advances
     /// the law's internal states by `dt` (s). Never panics, never allocates.
-    fn step(&mut self, state: &RigidBodyState, reference: &ReferenceSample, dt: f64) -> ControlOutput;
+    fn step(
+        &mut self,
+        state: &RigidBodyState,
+        reference: &ReferenceSample,
+        dt: f64,
+    ) -> ControlOutput;
     /// Clears the internal states (integrators).
     fn reset(&mut self);
     /// Short name for logs and reports (`"lefeber"`, `"lee"`).
@@ -81,10 +86,65 @@ pub trait TrackingController: Send {
 
 /// The output used when the input is not finite: the reference thrust (or
 /// `m̂ g` when that is not finite either) and zero torque.
-pub(crate) fn invalid_input_output(reference: &ReferenceSample, m_hat: f64, g: f64) -> ControlOutput {
-    let f = if reference.f_r.is_finite() && reference.f_r > 0.0 { reference.f_r } else { m_hat * g };
+pub(crate) fn invalid_input_output(
+    reference: &ReferenceSample,
+    m_hat: f64,
+    g: f64,
+) -> ControlOutput {
+    let f = if reference.f_r.is_finite() && reference.f_r > 0.0 {
+        reference.f_r
+    } else {
+        m_hat * g
+    };
     ControlOutput {
-        wrench: Wrench { f, tau: Vector3::zeros() },
-        diag: Diagnostics { input_invalid: true, ..Diagnostics::default() },
+        wrench: Wrench {
+            f,
+            tau: Vector3::zeros(),
+        },
+        diag: Diagnostics {
+            input_invalid: true,
+            ..Diagnostics::default()
+        },
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::alloc_counter::allocations_by_this_thread;
+    use crate::config::ControllerConfig;
+    use crate::flatness::reference_sample;
+    use crate::reference::{PaperTrajectory, Trajectory};
+
+    #[test]
+    fn control_steps_and_reference_samples_do_not_allocate() {
+        let cfg = ControllerConfig::default();
+        let mut lefeber =
+            crate::config::AnyController::Lefeber(cfg.build_lefeber().expect("valid"));
+        let mut lee = crate::config::AnyController::Lee(cfg.build_lee().expect("valid"));
+        let j = cfg.j_hat().expect("valid");
+        let x = PaperTrajectory::vehicle_initial_state();
+        let mut nan = x;
+        nan.nu.x = f64::NAN;
+        let before = allocations_by_this_thread();
+        let mut sum = 0.0;
+        for k in 0..100 {
+            let t = k as f64 * 0.01;
+            let flat = PaperTrajectory.flat_output(t);
+            let r =
+                reference_sample(&flat, t, cfg.mass_kg, &j, cfg.gravity_m_s2).expect("feasible");
+            for law in [&mut lefeber, &mut lee] {
+                sum += law.step(&x, &r, 0.01).wrench.f + law.step(&nan, &r, 0.01).wrench.f;
+            }
+        }
+        let allocations = allocations_by_this_thread() - before;
+        assert!(sum > 0.0);
+        assert_eq!(
+            allocations, 0,
+            "the per-step code allocated {allocations} times"
+        );
+        // The counter does see allocations.
+        let v: Vec<f64> = std::iter::repeat_n(sum, 3).collect();
+        assert!(allocations_by_this_thread() > before && v.len() == 3);
     }
 }

@@ -28,8 +28,8 @@ use se3_core::{RigidBodyState, Wrench};
 
 use crate::config::{ConfigError, validate_positive, validate_spd};
 use crate::flatness::ReferenceSample;
-use crate::lefeber::{nu_e, rho_e};
 use crate::law::{ControlOutput, Diagnostics, TrackingController, invalid_input_output};
+use crate::lefeber::{nu_e, rho_e};
 
 /// Gains of the Lee law: `k_x` (N/m), `k_v` (N s/m), `k_r` (N m), `k_omega` (N m s),
 /// symmetric positive definite.
@@ -46,7 +46,12 @@ impl LeeGains {
     /// `k_x = m̂ (K_P + k_ρ) = 3 m̂`, damping `k_v = m̂ K_ν = 2 m̂`, attitude
     /// `k_R = 140 J` (≈ `K_R (k_i + k_j)`, `K_R = 70 J`) and `k_Ω = 30 J` (= `K_ω`).
     pub fn matched(m_hat: f64, j: &Matrix3<f64>) -> Self {
-        Self { k_x: Matrix3::identity() * (3.0 * m_hat), k_v: Matrix3::identity() * (2.0 * m_hat), k_r: j * 140.0, k_omega: j * 30.0 }
+        Self {
+            k_x: Matrix3::identity() * (3.0 * m_hat),
+            k_v: Matrix3::identity() * (2.0 * m_hat),
+            k_r: j * 140.0,
+            k_omega: j * 30.0,
+        }
     }
 }
 
@@ -64,7 +69,12 @@ pub struct LeeController {
 
 impl LeeController {
     /// Validates the gains (symmetric positive definite), `m_hat > 0` (kg), `j_hat` (kg m²), `g > 0`.
-    pub fn new(gains: LeeGains, m_hat: f64, j_hat: Matrix3<f64>, g: f64) -> Result<Self, ConfigError> {
+    pub fn new(
+        gains: LeeGains,
+        m_hat: f64,
+        j_hat: Matrix3<f64>,
+        g: f64,
+    ) -> Result<Self, ConfigError> {
         validate_positive("controller.mass_kg", m_hat)?;
         validate_positive("controller.gravity_m_s2", g)?;
         validate_spd("controller.inertia_kg_m2", &j_hat)?;
@@ -72,7 +82,12 @@ impl LeeController {
         validate_spd("controller.lee.k_v", &gains.k_v)?;
         validate_spd("controller.lee.k_r", &gains.k_r)?;
         validate_spd("controller.lee.k_omega", &gains.k_omega)?;
-        Ok(Self { gains, m_hat, j_hat, g })
+        Ok(Self {
+            gains,
+            m_hat,
+            j_hat,
+            g,
+        })
     }
 
     pub fn gains(&self) -> &LeeGains {
@@ -91,7 +106,8 @@ impl LeeController {
         let r_r = &reference.r_r;
         let e_x = state.rho - reference.rho_r[0];
         let e_v = v - reference.rho_r[1];
-        let force = -self.gains.k_x * e_x - self.gains.k_v * e_v - e3 * (m * g) + reference.rho_r[2] * m;
+        let force =
+            -self.gains.k_x * e_x - self.gains.k_v * e_v - e3 * (m * g) + reference.rho_r[2] * m;
         let mut diag = Diagnostics {
             rho_e: rho_e(r_r, &reference.rho_r[0], &state.rho),
             nu_e: nu_e(r_r, &reference.nu_r, &v),
@@ -99,10 +115,13 @@ impl LeeController {
             ..Diagnostics::default()
         };
         let n = force.norm();
-        if !(n > FORCE_FLOOR_FRACTION * m * g) {
+        if n.is_nan() || n <= FORCE_FLOOR_FRACTION * m * g {
             diag.thrust_floor_hit = true;
             let tau = -self.gains.k_omega * omega + omega.cross(&(j * omega));
-            return ControlOutput { wrench: Wrench { f: 0.0, tau }, diag };
+            return ControlOutput {
+                wrench: Wrench { f: 0.0, tau },
+                diag,
+            };
         }
         let b3d = -force / n;
         let mut f = -force.dot(&(r * e3));
@@ -142,7 +161,12 @@ impl LeeController {
 }
 
 impl TrackingController for LeeController {
-    fn step(&mut self, state: &RigidBodyState, reference: &ReferenceSample, _dt: f64) -> ControlOutput {
+    fn step(
+        &mut self,
+        state: &RigidBodyState,
+        reference: &ReferenceSample,
+        _dt: f64,
+    ) -> ControlOutput {
         self.evaluate(state, reference)
     }
 
@@ -171,13 +195,24 @@ mod tests {
     #[test]
     fn lee_on_the_reference_commands_the_reference_wrench() {
         // On the trajectory R_d = R_r, f = f_r and τ = τ_r (with Ω_d = ω_r, Ω_d' = ω_r').
-        let law = LeeController::new(LeeGains::matched(M_HAT, &j_paper()), M_HAT, j_paper(), G).expect("valid");
+        let law = LeeController::new(LeeGains::matched(M_HAT, &j_paper()), M_HAT, j_paper(), G)
+            .expect("valid");
         for &t in &[0.0, 1.3, 4.0] {
             let r = paper_reference(t);
-            let x = RigidBodyState { rho: r.rho_r[0], r: r.r_r, nu: r.nu_r, omega: r.omega_r };
+            let x = RigidBodyState {
+                rho: r.rho_r[0],
+                r: r.r_r,
+                nu: r.nu_r,
+                omega: r.omega_r,
+            };
             let out = law.evaluate(&x, &r);
             assert!((out.wrench.f - r.f_r).abs() < 1e-12);
-            assert!((out.wrench.tau - r.tau_r).norm() < 1e-12, "{} vs {}", out.wrench.tau, r.tau_r);
+            assert!(
+                (out.wrench.tau - r.tau_r).norm() < 1e-12,
+                "{} vs {}",
+                out.wrench.tau,
+                r.tau_r
+            );
             assert!(so3::angle(&out.diag.r_e) < 1e-7 && out.diag.u.norm() < 1e-12);
         }
     }
@@ -195,11 +230,19 @@ mod tests {
         // The contrast of the frame-invariance test: inertial-frame errors with anisotropic gains.
         let q = so3::rot_z(std::f64::consts::FRAC_PI_2);
         for (name, law) in [
-            ("k_v = m diag(1.5, 2.5, 2)", lee(Vector3::repeat(3.0), Vector3::new(1.5, 2.5, 2.0))),
-            ("k_x = m diag(2, 4, 3)", lee(Vector3::new(2.0, 4.0, 3.0), Vector3::repeat(2.0))),
+            (
+                "k_v = m diag(1.5, 2.5, 2)",
+                lee(Vector3::repeat(3.0), Vector3::new(1.5, 2.5, 2.0)),
+            ),
+            (
+                "k_x = m diag(2, 4, 3)",
+                lee(Vector3::new(2.0, 4.0, 3.0), Vector3::repeat(2.0)),
+            ),
         ] {
             let (df, dtau) = twin_run(law, law, &q);
-            eprintln!("lee, anisotropic {name}: max |df| = {df:.3e} N, max |dtau| = {dtau:.3e} N m");
+            eprintln!(
+                "lee, anisotropic {name}: max |df| = {df:.3e} N, max |dtau| = {dtau:.3e} N m"
+            );
             assert!(df > 1e-3 && dtau > 1e-4, "{df:e} {dtau:e}");
         }
     }
@@ -207,7 +250,8 @@ mod tests {
     #[test]
     fn lee_tracks_the_paper_reference_with_the_model_mass() {
         let body = Body::new(M_HAT, j_paper());
-        let mut law = LeeController::new(LeeGains::matched(M_HAT, &j_paper()), M_HAT, j_paper(), G).expect("valid");
+        let mut law = LeeController::new(LeeGains::matched(M_HAT, &j_paper()), M_HAT, j_paper(), G)
+            .expect("valid");
         let mut x = PaperTrajectory::vehicle_initial_state();
         let dt = 2e-3;
         for k in 0..15_000 {
@@ -224,11 +268,17 @@ mod tests {
 
     #[test]
     fn lee_flags_negative_thrust_and_non_finite_input() {
-        let law = LeeController::new(LeeGains::matched(M_HAT, &j_paper()), M_HAT, j_paper(), G).expect("valid");
+        let law = LeeController::new(LeeGains::matched(M_HAT, &j_paper()), M_HAT, j_paper(), G)
+            .expect("valid");
         let r = paper_reference(0.0);
         // Upside down relative to the commanded thrust: −Aᵀ R e3 < 0 → clamped at 0 and flagged.
         let flip = Matrix3::from_diagonal(&Vector3::new(1.0, -1.0, -1.0));
-        let x = RigidBodyState { rho: r.rho_r[0], r: r.r_r * flip, nu: r.nu_r, omega: r.omega_r };
+        let x = RigidBodyState {
+            rho: r.rho_r[0],
+            r: r.r_r * flip,
+            nu: r.nu_r,
+            omega: r.omega_r,
+        };
         let out = law.evaluate(&x, &r);
         assert!(out.diag.thrust_floor_hit && out.wrench.f == 0.0 && out.wrench.is_finite());
         let mut bad = x;

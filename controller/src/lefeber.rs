@@ -39,7 +39,9 @@ use se3_core::so3::{e3, rmin, rmin_omega, skew};
 use se3_core::{RigidBodyState, Wrench};
 use serde::Deserialize;
 
-use crate::config::{ConfigError, fmt_vec, validate_distinct_positive, validate_positive, validate_spd};
+use crate::config::{
+    ConfigError, fmt_vec, validate_distinct_positive, validate_positive, validate_spd,
+};
 use crate::flatness::ReferenceSample;
 use crate::law::{ControlOutput, Diagnostics, TrackingController, invalid_input_output};
 
@@ -113,15 +115,24 @@ pub struct IntegratorState {
 
 impl IntegratorState {
     pub fn zero() -> Self {
-        Self { p_big: Vector3::zeros(), p: Vector3::zeros() }
+        Self {
+            p_big: Vector3::zeros(),
+            p: Vector3::zeros(),
+        }
     }
 
     pub fn is_finite(&self) -> bool {
-        self.p_big.iter().chain(self.p.iter()).all(|x| x.is_finite())
+        self.p_big
+            .iter()
+            .chain(self.p.iter())
+            .all(|x| x.is_finite())
     }
 
     fn axpy(&self, h: f64, d: &Self) -> Self {
-        Self { p_big: self.p_big + d.p_big * h, p: self.p + d.p * h }
+        Self {
+            p_big: self.p_big + d.p_big * h,
+            p: self.p + d.p * h,
+        }
     }
 }
 
@@ -142,7 +153,16 @@ pub struct Remark11Violation {
 /// Checks Remark 11, `u_bound < f_r_min / m̂`; the caller decides whether to warn or refuse.
 pub fn check_remark11(u_bound: f64, f_r_min: f64, m_hat: f64) -> Result<(), Remark11Violation> {
     let limit = f_r_min / m_hat;
-    if u_bound < limit { Ok(()) } else { Err(Remark11Violation { u_bound, limit, f_r_min, m_hat }) }
+    if u_bound < limit {
+        Ok(())
+    } else {
+        Err(Remark11Violation {
+            u_bound,
+            limit,
+            f_r_min,
+            m_hat,
+        })
+    }
 }
 
 // ---------------------------------------------------------------------------
@@ -161,27 +181,48 @@ pub struct PositionGains<T: RealField + Copy> {
 impl PositionGains<f64> {
     fn cast<T: RealField + Copy>(&self) -> PositionGains<T> {
         let c = |m: &Matrix3<f64>| m.map(|x| T::from_subset(&x));
-        PositionGains { k_pp: c(&self.k_pp), k_pi: c(&self.k_pi), k_rho: T::from_subset(&self.k_rho), k_nu: c(&self.k_nu) }
+        PositionGains {
+            k_pp: c(&self.k_pp),
+            k_pi: c(&self.k_pi),
+            k_rho: T::from_subset(&self.k_rho),
+            k_nu: c(&self.k_nu),
+        }
     }
 }
 
 /// Position error `ρ_e = R_rᵀ (ρ_r − ρ)`, (10).
-pub fn rho_e<T: RealField + Copy>(r_r: &Matrix3<T>, rho_r: &Vector3<T>, rho: &Vector3<T>) -> Vector3<T> {
+pub fn rho_e<T: RealField + Copy>(
+    r_r: &Matrix3<T>,
+    rho_r: &Vector3<T>,
+    rho: &Vector3<T>,
+) -> Vector3<T> {
     r_r.tr_mul(&(rho_r - rho))
 }
 
 /// Velocity error `ν_e = ν_r − R_rᵀ R ν = ν_r − R_rᵀ v`, (10) (`v` inertial velocity).
-pub fn nu_e<T: RealField + Copy>(r_r: &Matrix3<T>, nu_r: &Vector3<T>, v: &Vector3<T>) -> Vector3<T> {
+pub fn nu_e<T: RealField + Copy>(
+    r_r: &Matrix3<T>,
+    nu_r: &Vector3<T>,
+    v: &Vector3<T>,
+) -> Vector3<T> {
     nu_r - r_r.tr_mul(v)
 }
 
 /// `ρ̄ = ρ_e + R_rᵀ P_e`, (14).
-pub fn rho_bar<T: RealField + Copy>(rho_e: &Vector3<T>, r_r: &Matrix3<T>, p_big_e: &Vector3<T>) -> Vector3<T> {
+pub fn rho_bar<T: RealField + Copy>(
+    rho_e: &Vector3<T>,
+    r_r: &Matrix3<T>,
+    p_big_e: &Vector3<T>,
+) -> Vector3<T> {
     rho_e + r_r.tr_mul(p_big_e)
 }
 
 /// `ν̄ = ν_e + R_rᵀ p_e`, (14).
-pub fn nu_bar<T: RealField + Copy>(nu_e: &Vector3<T>, r_r: &Matrix3<T>, p_e: &Vector3<T>) -> Vector3<T> {
+pub fn nu_bar<T: RealField + Copy>(
+    nu_e: &Vector3<T>,
+    r_r: &Matrix3<T>,
+    p_e: &Vector3<T>,
+) -> Vector3<T> {
     nu_e + r_r.tr_mul(p_e)
 }
 
@@ -237,7 +278,11 @@ struct PositionLaw<T: RealField + Copy> {
 }
 
 /// (10), (14), (13a), (13c) on jets of `T`.
-fn position_law<T: RealField + Copy>(gains: &PositionGains<f64>, sigma: Sigma, x: &PositionArgs<T>) -> PositionLaw<T> {
+fn position_law<T: RealField + Copy>(
+    gains: &PositionGains<f64>,
+    sigma: Sigma,
+    x: &PositionArgs<T>,
+) -> PositionLaw<T> {
     let g = gains.cast::<T>();
     let rho_e = rho_e(&x.r_r, &x.rho_r, &x.rho);
     let nu_e = nu_e(&x.r_r, &x.nu_r, &x.v);
@@ -339,47 +384,67 @@ fn l1_sampling(fast: f64, slow: f64) -> Option<(f64, usize)> {
     Some((dt, (horizon / dt).ceil() as usize))
 }
 
-/// L1 norm of the impulse response from `w` to `y = K_P P_e + K_p p_e` of
-/// `P_e' = p_e, p_e' = −K_P P_e − K_p p_e + w` (the integrator of (13)).
-/// Per axis when both gains are diagonal; otherwise of the spectral norm of the
-/// 3×3 response (a valid, possibly conservative bound).
+/// `γ = ∫_0^∞ ‖H(t)‖₂ dt`, the L1 norm of the 3×3 impulse response `H(t) = [K_P K_p] e^{At} B`
+/// from `w` to `y = K_P P_e + K_p p_e` of `P_e' = p_e, p_e' = −K_P P_e − K_p p_e + w`
+/// (the integrator of (13)), so that `|y(t)| ≤ γ sup |w|` from zero initial states.
+///
+/// With diagonal gains `H = diag(h_i)` and `‖H‖₂ = max_i |h_i|`, propagated per axis
+/// (2×2); otherwise the 6×6 system with the spectral norm of `H`. Exact propagation
+/// (`exp(A dt/2)`), Simpson's rule on a grid of `1e-3` of the fastest time constant
+/// over 45 of the slowest; accurate to ~1e-6, returned with a 1e-4 relative margin.
+/// `f64::INFINITY` if the integrator is not exponentially stable.
 pub fn integrator_l1_gain(k_pp: &Matrix3<f64>, k_pi: &Matrix3<f64>) -> f64 {
     let diagonal = |m: &Matrix3<f64>| (0..3).all(|i| (0..3).all(|j| i == j || m[(i, j)] == 0.0));
-    let gamma = if diagonal(k_pp) && diagonal(k_pi) {
-        let mut gamma: f64 = 0.0;
-        for i in 0..3 {
-            let (kp_big, kp) = (k_pp[(i, i)], k_pi[(i, i)]);
-            let a = Matrix2::new(0.0, 1.0, -kp_big, -kp);
-            let eig = a.complex_eigenvalues();
-            let fast = eig.iter().map(|z| z.norm()).fold(0.0, f64::max);
-            let slow = eig.iter().map(|z| -z.re).fold(f64::INFINITY, f64::min);
-            let Some((dt, n)) = l1_sampling(fast, slow) else { return f64::INFINITY };
-            let e_half = (a * (dt / 2.0)).exp();
-            let l1 = l1_of_impulse_response(
-                Vector2::new(0.0, 1.0),
-                |x| e_half * x,
-                |x| (kp_big * x[0] + kp * x[1]).abs(),
-                dt,
-                n,
-            );
-            gamma = gamma.max(l1);
-        }
-        gamma
-    } else {
-        let mut a = Matrix6::zeros();
-        a.fixed_view_mut::<3, 3>(0, 3).copy_from(&Matrix3::identity());
-        a.fixed_view_mut::<3, 3>(3, 0).copy_from(&(-k_pp));
-        a.fixed_view_mut::<3, 3>(3, 3).copy_from(&(-k_pi));
-        let eig = a.complex_eigenvalues();
+    let rates = |eig: &[nalgebra::Complex<f64>]| {
         let fast = eig.iter().map(|z| z.norm()).fold(0.0, f64::max);
         let slow = eig.iter().map(|z| -z.re).fold(f64::INFINITY, f64::min);
-        let Some((dt, n)) = l1_sampling(fast, slow) else { return f64::INFINITY };
+        (fast, slow)
+    };
+    let gamma = if diagonal(k_pp) && diagonal(k_pi) {
+        let axes: [Matrix2<f64>; 3] =
+            std::array::from_fn(|i| Matrix2::new(0.0, 1.0, -k_pp[(i, i)], -k_pi[(i, i)]));
+        let (mut fast, mut slow) = (0.0_f64, f64::INFINITY);
+        for a in &axes {
+            let (f, s) = rates(a.complex_eigenvalues().as_slice());
+            fast = fast.max(f);
+            slow = slow.min(s);
+        }
+        let Some((dt, n)) = l1_sampling(fast, slow) else {
+            return f64::INFINITY;
+        };
+        let e_half = axes.map(|a| (a * (dt / 2.0)).exp());
+        l1_of_impulse_response(
+            [Vector2::new(0.0, 1.0); 3],
+            |x| std::array::from_fn(|i| e_half[i] * x[i]),
+            |x| {
+                (0..3)
+                    .map(|i| (k_pp[(i, i)] * x[i][0] + k_pi[(i, i)] * x[i][1]).abs())
+                    .fold(0.0, f64::max)
+            },
+            dt,
+            n,
+        )
+    } else {
+        let mut a = Matrix6::zeros();
+        a.fixed_view_mut::<3, 3>(0, 3)
+            .copy_from(&Matrix3::identity());
+        a.fixed_view_mut::<3, 3>(3, 0).copy_from(&(-k_pp));
+        a.fixed_view_mut::<3, 3>(3, 3).copy_from(&(-k_pi));
+        let (fast, slow) = rates(a.complex_eigenvalues().as_slice());
+        let Some((dt, n)) = l1_sampling(fast, slow) else {
+            return f64::INFINITY;
+        };
         let e_half = (a * (dt / 2.0)).exp();
         let mut x0 = SMatrix::<f64, 6, 3>::zeros();
-        x0.fixed_view_mut::<3, 3>(3, 0).copy_from(&Matrix3::identity());
+        x0.fixed_view_mut::<3, 3>(3, 0)
+            .copy_from(&Matrix3::identity());
         let norm_h = |x: &SMatrix<f64, 6, 3>| {
             let h = k_pp * x.fixed_view::<3, 3>(0, 0) + k_pi * x.fixed_view::<3, 3>(3, 0);
-            (h.transpose() * h).symmetric_eigenvalues().max().max(0.0).sqrt()
+            (h.transpose() * h)
+                .symmetric_eigenvalues()
+                .max()
+                .max(0.0)
+                .sqrt()
         };
         l1_of_impulse_response(x0, |x| e_half * x, norm_h, dt, n)
     };
@@ -412,7 +477,12 @@ impl PartialEq for PositionGains<f64> {
 impl LefeberController {
     /// Validates the gains (symmetric positive definite matrices, `k_ρ > 0`,
     /// distinct `k_i > 0`), `m_hat > 0` (kg), `j_hat` positive definite (kg m²), `g > 0` (m/s²).
-    pub fn new(gains: LefeberGains, m_hat: f64, j_hat: Matrix3<f64>, g: f64) -> Result<Self, ConfigError> {
+    pub fn new(
+        gains: LefeberGains,
+        m_hat: f64,
+        j_hat: Matrix3<f64>,
+        g: f64,
+    ) -> Result<Self, ConfigError> {
         validate_positive("controller.mass_kg", m_hat)?;
         validate_positive("controller.gravity_m_s2", g)?;
         validate_spd("controller.inertia_kg_m2", &j_hat)?;
@@ -423,15 +493,25 @@ impl LefeberController {
         validate_spd("controller.lefeber.k_omega", &gains.k_omega)?;
         validate_spd("controller.lefeber.k_r", &gains.k_r)?;
         validate_distinct_positive("controller.lefeber.k", gains.k.as_slice())?;
-        let j_inv = j_hat.try_inverse().ok_or_else(|| ConfigError::NotPositiveDefinite {
-            field: "controller.inertia_kg_m2".into(),
-            value: crate::config::fmt_matrix(&j_hat),
-        })?;
-        let (k_pp, k_pi) =
-            if gains.integral { (gains.k_pp, gains.k_pi) } else { (Matrix3::zeros(), Matrix3::zeros()) };
+        let j_inv = j_hat
+            .try_inverse()
+            .ok_or_else(|| ConfigError::NotPositiveDefinite {
+                field: "controller.inertia_kg_m2".into(),
+                value: crate::config::fmt_matrix(&j_hat),
+            })?;
+        let (k_pp, k_pi) = if gains.integral {
+            (gains.k_pp, gains.k_pi)
+        } else {
+            (Matrix3::zeros(), Matrix3::zeros())
+        };
         Ok(Self {
             gains,
-            position: PositionGains { k_pp, k_pi, k_rho: gains.k_rho, k_nu: gains.k_nu },
+            position: PositionGains {
+                k_pp,
+                k_pi,
+                k_rho: gains.k_rho,
+                k_nu: gains.k_nu,
+            },
             m_hat,
             j_hat,
             j_inv,
@@ -477,9 +557,9 @@ impl LefeberController {
     /// From (13a), `|u| ≤ |K_P P_e + K_p p_e| + |K_P| |σ1| + k_ρ |σ2| + |K_ν| |σ3|`.
     /// `(P_e, p_e)` obey `x' = A x + B w` with `A = [[0, I], [−K_P, −K_p]]`,
     /// `B = [0; I]` and the input `w = K_P R_r σ1(ρ̄)`, `|w| < |K_P|`; from `x(0) = 0`,
-    /// `y = K_P P_e + K_p p_e = ∫ h(t − s) w(s) ds` with `h(t) = [K_P K_p] e^{At} B`, so
-    /// `|y| ≤ γ |K_P|` with `γ = ∫_0^∞ |h(t)| dt` (the L1 norm of the impulse
-    /// response, which is attained by a bang-bang `w`; [`integrator_l1_gain`]). Hence
+    /// `y = K_P P_e + K_p p_e = ∫ H(t − s) w(s) ds` with `H(t) = [K_P K_p] e^{At} B`, so
+    /// `|y| ≤ γ |K_P|` with `γ = ∫_0^∞ ‖H(t)‖ dt` (the L1 norm of the impulse
+    /// response, attained by a bang-bang `w` for isotropic gains; [`integrator_l1_gain`]). Hence
     /// `|u| < γ |K_P| + |K_P| + k_ρ + |K_ν|` (spectral norms). Without integral
     /// action it is `k_ρ + |K_ν|`.
     pub fn u_bound(&self) -> f64 {
@@ -504,7 +584,10 @@ impl LefeberController {
         integ: &IntegratorState,
     ) -> (ControlOutput, IntegratorState) {
         if !(state.is_finite() && reference.is_finite() && integ.is_finite()) {
-            return (invalid_input_output(reference, self.m_hat, self.g), IntegratorState::zero());
+            return (
+                invalid_input_output(reference, self.m_hat, self.g),
+                IntegratorState::zero(),
+            );
         }
         let (m_hat, g) = (self.m_hat, self.g);
         let e3 = e3::<f64>();
@@ -516,9 +599,20 @@ impl LefeberController {
         let ref_r = reference;
 
         // Stage 0: u, p_e' (13), T, f, f_d (16), (17a).
-        let x0 = PositionArgs { rho_r: ref_r.rho_r[0], r_r: ref_r.r_r, nu_r: ref_r.nu_r, rho: state.rho, v, p_big, p };
+        let x0 = PositionArgs {
+            rho_r: ref_r.rho_r[0],
+            r_r: ref_r.r_r,
+            nu_r: ref_r.nu_r,
+            rho: state.rho,
+            v,
+            p_big,
+            p,
+        };
         let s0 = position_law(&self.position, self.gains.sigma, &x0);
-        let integ_dot = IntegratorState { p_big: p, p: s0.p_e_dot };
+        let integ_dot = IntegratorState {
+            p_big: p,
+            p: s0.p_e_dot,
+        };
         let thrust = thrust_vector(ref_r.f_r, &s0.u, m_hat);
         let f = thrust.norm();
         let f_d = thrust / f;
@@ -587,7 +681,10 @@ impl LefeberController {
         diag.omega_e = omega_e;
         let wrench = Wrench { f, tau };
         if !wrench.is_finite() {
-            return (invalid_input_output(reference, m_hat, g), IntegratorState::zero());
+            return (
+                invalid_input_output(reference, m_hat, g),
+                IntegratorState::zero(),
+            );
         }
         (ControlOutput { wrench, diag }, integ_dot)
     }
@@ -608,7 +705,8 @@ impl LefeberController {
     ) -> Vector3<f64> {
         let j = &self.j_hat;
         let (omega, omega_r) = (&state.omega, &reference.omega_r);
-        let feedback = -self.gains.k_omega * omega_e + self.gains.k_r * attitude_torque_term(&self.gains.k, r_e);
+        let feedback = -self.gains.k_omega * omega_e
+            + self.gains.k_r * attitude_torque_term(&self.gains.k, r_e);
         let gyro = skew(&(j * omega)) * omega;
         let desired = j * r_e.tr_mul(&(omega_d.cross(&r_d.tr_mul(omega_r)) - omega_d_dot));
         let coriolis = j * omega_e.cross(&(omega - omega_e));
@@ -620,22 +718,43 @@ impl LefeberController {
 
     /// Safe output when `f_d` is undefined: thrust `f` (≥ 0) and a torque that
     /// damps the body rates (`J ω' = −K_ω ω`).
-    fn rate_damping_output(&self, state: &RigidBodyState, f: f64, diag: Diagnostics) -> ControlOutput {
+    fn rate_damping_output(
+        &self,
+        state: &RigidBodyState,
+        f: f64,
+        diag: Diagnostics,
+    ) -> ControlOutput {
         let omega = &state.omega;
         let tau = -self.gains.k_omega * omega - skew(&(self.j_hat * omega)) * omega;
         let f = if f.is_finite() { f.max(0.0) } else { 0.0 };
-        ControlOutput { wrench: Wrench { f, tau }, diag }
+        ControlOutput {
+            wrench: Wrench { f, tau },
+            diag,
+        }
     }
 
     /// `(P_e', p_e')` of (13b)–(13c) with `ρ_e` and `R_r` held.
-    fn integrator_rhs(&self, r_r: &Matrix3<f64>, rho_e: &Vector3<f64>, x: &IntegratorState) -> IntegratorState {
+    fn integrator_rhs(
+        &self,
+        r_r: &Matrix3<f64>,
+        rho_e: &Vector3<f64>,
+        x: &IntegratorState,
+    ) -> IntegratorState {
         let s = self.gains.sigma.apply(&rho_bar(rho_e, r_r, &x.p_big));
-        IntegratorState { p_big: x.p, p: p_e_dot(&self.position, r_r, &x.p_big, &x.p, &s) }
+        IntegratorState {
+            p_big: x.p,
+            p: p_e_dot(&self.position, r_r, &x.p_big, &x.p, &s),
+        }
     }
 }
 
 impl TrackingController for LefeberController {
-    fn step(&mut self, state: &RigidBodyState, reference: &ReferenceSample, dt: f64) -> ControlOutput {
+    fn step(
+        &mut self,
+        state: &RigidBodyState,
+        reference: &ReferenceSample,
+        dt: f64,
+    ) -> ControlOutput {
         let (out, _) = self.evaluate(state, reference, &self.integ);
         if self.gains.integral && !out.diag.input_invalid && dt.is_finite() && dt > 0.0 {
             // RK4 of (13b)–(13c), ρ_e and R_r held over the step.
@@ -689,12 +808,17 @@ mod tests {
     use super::*;
     use crate::reference::{Circle, Heading, PaperTrajectory, Trajectory};
     use crate::test_support::{
-        Body, ClosedLoop, G, LoopState, M_HAT, M_TRUE, j_paper, paper_controller, paper_reference, twin_run,
+        Body, ClosedLoop, G, LoopState, M_HAT, M_TRUE, j_paper, paper_controller, paper_reference,
+        twin_run,
     };
     use se3_core::so3::{self, vee};
 
     fn start() -> LoopState {
-        LoopState { t: 0.0, x: PaperTrajectory::vehicle_initial_state(), integ: IntegratorState::zero() }
+        LoopState {
+            t: 0.0,
+            x: PaperTrajectory::vehicle_initial_state(),
+            integ: IntegratorState::zero(),
+        }
     }
 
     /// Per-step record of a closed-loop run.
@@ -709,14 +833,35 @@ mod tests {
     }
 
     /// A model-matched (m = m̂, J = Ĵ) continuous-time closed-loop run with RK4 step `h`.
-    fn record(ctrl: LefeberController, traj: &dyn Trajectory, s0: LoopState, h: f64, duration: f64) -> Vec<Rec> {
-        let cl = ClosedLoop { ctrl, traj, body: Body::new(ctrl.m_hat(), *ctrl.j_hat()) };
+    fn record(
+        ctrl: LefeberController,
+        traj: &dyn Trajectory,
+        s0: LoopState,
+        h: f64,
+        duration: f64,
+    ) -> Vec<Rec> {
+        let cl = ClosedLoop {
+            ctrl,
+            traj,
+            body: Body::new(ctrl.m_hat(), *ctrl.j_hat()),
+        };
         let n = (duration / h).round() as usize;
         let mut rec = Vec::with_capacity(n + 1);
         cl.run(s0, h, n, |s, out| {
-            assert!(!out.diag.thrust_floor_hit && !out.diag.input_invalid, "degenerate output at t = {}", s.t);
+            assert!(
+                !out.diag.thrust_floor_hit && !out.diag.input_invalid,
+                "degenerate output at t = {}",
+                s.t
+            );
             let d = &out.diag;
-            rec.push(Rec { t: s.t, r_d: d.r_d, omega_d: d.omega_d, omega_d_dot: d.omega_d_dot, r_e: d.r_e, omega_e: d.omega_e });
+            rec.push(Rec {
+                t: s.t,
+                r_d: d.r_d,
+                omega_d: d.omega_d,
+                omega_d_dot: d.omega_d_dot,
+                r_e: d.r_e,
+                omega_e: d.omega_e,
+            });
         });
         rec
     }
@@ -748,12 +893,18 @@ mod tests {
         let h = 1e-4;
         let rec = record(paper_controller(), &PaperTrajectory, start(), h, 4.0);
         let (e1, e2, e3) = derivative_errors(&rec, h);
-        eprintln!("paper loop: omega_d rel err {e1:.2e}, omega_d' rel err {e2:.2e} (R_d'') / {e3:.2e} (omega_d')");
-        assert!(e1 <= 1e-5 && e2 <= 1e-5 && e3 <= 1e-5, "{e1:e} {e2:e} {e3:e}");
+        eprintln!(
+            "paper loop: omega_d rel err {e1:.2e}, omega_d' rel err {e2:.2e} (R_d'') / {e3:.2e} (omega_d')"
+        );
+        assert!(
+            e1 <= 1e-5 && e2 <= 1e-5 && e3 <= 1e-5,
+            "{e1:e} {e2:e} {e3:e}"
+        );
     }
 
     #[test]
-    fn exact_omega_d_and_its_derivative_match_finite_differences_with_heading_and_anisotropic_gains() {
+    fn exact_omega_d_and_its_derivative_match_finite_differences_with_heading_and_anisotropic_gains()
+     {
         // A circle with tangent heading (ψ_r' ≠ 0), anisotropic K_ν and K_R, and non-zero
         // initial integrator states so that every term of the chain is exercised.
         let h = 1e-4;
@@ -761,15 +912,28 @@ mod tests {
         gains.k_nu = Matrix3::from_diagonal(&Vector3::new(1.5, 2.5, 2.0));
         gains.k_r = j_paper() * Matrix3::from_diagonal(&Vector3::new(60.0, 70.0, 80.0));
         let ctrl = LefeberController::new(gains, M_HAT, j_paper(), G).expect("valid");
-        let circle = Circle { center: Vector3::new(0.0, 0.0, 2.0), radius_m: 1.5, period_s: 5.0, heading: Heading::Tangent };
+        let circle = Circle {
+            center: Vector3::new(0.0, 0.0, 2.0),
+            radius_m: 1.5,
+            period_s: 5.0,
+            heading: Heading::Tangent,
+        };
         let s0 = LoopState {
-            integ: IntegratorState { p_big: Vector3::new(0.3, -0.2, 0.1), p: Vector3::new(-0.1, 0.2, 0.05) },
+            integ: IntegratorState {
+                p_big: Vector3::new(0.3, -0.2, 0.1),
+                p: Vector3::new(-0.1, 0.2, 0.05),
+            },
             ..start()
         };
         let rec = record(ctrl, &circle, s0, h, 4.0);
         let (e1, e2, e3) = derivative_errors(&rec, h);
-        eprintln!("circle loop: omega_d rel err {e1:.2e}, omega_d' rel err {e2:.2e} (R_d'') / {e3:.2e} (omega_d')");
-        assert!(e1 <= 1e-5 && e2 <= 1e-5 && e3 <= 1e-5, "{e1:e} {e2:e} {e3:e}");
+        eprintln!(
+            "circle loop: omega_d rel err {e1:.2e}, omega_d' rel err {e2:.2e} (R_d'') / {e3:.2e} (omega_d')"
+        );
+        assert!(
+            e1 <= 1e-5 && e2 <= 1e-5 && e3 <= 1e-5,
+            "{e1:e} {e2:e} {e3:e}"
+        );
     }
 
     #[test]
@@ -783,7 +947,11 @@ mod tests {
         for i in 1..rec.len() - 1 {
             let (m, c, p) = (&rec[i - 1], &rec[i], &rec[i + 1]);
             let omega_e_dot = (p.omega_e - m.omega_e) / (2.0 * h);
-            let terms = [j * omega_e_dot, g.k_omega * c.omega_e, g.k_r * attitude_torque_term(&g.k, &c.r_e)];
+            let terms = [
+                j * omega_e_dot,
+                g.k_omega * c.omega_e,
+                g.k_r * attitude_torque_term(&g.k, &c.r_e),
+            ];
             let residual = terms[0] + terms[1] - terms[2];
             let scale = terms.iter().map(|x| x.norm()).sum::<f64>();
             worst = worst.max(residual.norm() / scale);
@@ -791,7 +959,9 @@ mod tests {
             let omega_fd = vee(&(c.r_e.transpose() * r_e_dot));
             worst_r = worst_r.max((omega_fd - c.omega_e).norm() / c.omega_e.norm().max(1e-3));
         }
-        eprintln!("attitude error dynamics: relative residual {worst:.2e}, R_e' residual {worst_r:.2e}");
+        eprintln!(
+            "attitude error dynamics: relative residual {worst:.2e}, R_e' residual {worst_r:.2e}"
+        );
         assert!(worst < 1e-5 && worst_r < 1e-5, "{worst:e} {worst_r:e}");
         // And the attitude error actually decays (Theorem 4).
         let last = rec.last().expect("non-empty");
@@ -831,10 +1001,22 @@ mod tests {
         let law = paper_controller();
         let bound = law.u_bound();
         let two_pi = 2.0 * std::f64::consts::PI;
-        let feas = crate::flatness::check_feasibility(&PaperTrajectory, 0.0, two_pi, 1e-3, M_HAT, &j_paper(), G, 1.0)
-            .expect("feasible");
+        let feas = crate::flatness::check_feasibility(
+            &PaperTrajectory,
+            0.0,
+            two_pi,
+            1e-3,
+            M_HAT,
+            &j_paper(),
+            G,
+            1.0,
+        )
+        .expect("feasible");
         let limit = feas.f_r_min / M_HAT;
-        eprintln!("u_bound = {bound:.4} m/s^2, f_r_min = {:.4} N, f_r_min / m_hat = {limit:.4} m/s^2", feas.f_r_min);
+        eprintln!(
+            "u_bound = {bound:.4} m/s^2, f_r_min = {:.4} N, f_r_min / m_hat = {limit:.4} m/s^2",
+            feas.f_r_min
+        );
         assert!((feas.f_r_min - 4.26).abs() < 0.01);
         assert!(bound.is_finite() && bound < limit);
         // k_rho + |K_nu| + |K_P| = 5.0, plus γ |K_P| with γ > 1 (DC gain 1, and h changes sign).
@@ -872,7 +1054,8 @@ mod tests {
     #[test]
     fn integrator_l1_gain_is_attained_by_a_bang_bang_input() {
         for (kp_big, kp) in [(0.4, 1.0), (2.0, 0.5), (0.3, 3.0)] {
-            let gamma = integrator_l1_gain(&(Matrix3::identity() * kp_big), &(Matrix3::identity() * kp));
+            let gamma =
+                integrator_l1_gain(&(Matrix3::identity() * kp_big), &(Matrix3::identity() * kp));
             // The worst input for y(T) is w(s) = sign h(T − s): then y(T) = ∫ |h| (up to the tail beyond T).
             let (h, horizon) = (1e-3, 80.0);
             let n = (horizon / h) as usize;
@@ -891,14 +1074,46 @@ mod tests {
             }
             let y = kp_big * x[0] + kp * x[1];
             eprintln!("K_P = {kp_big}, K_p = {kp}: gamma = {gamma:.6}, bang-bang y(T) = {y:.6}");
-            assert!(gamma >= y && gamma - y < 1e-3 * gamma, "gamma {gamma} vs attained {y}");
+            assert!(
+                gamma >= y && gamma - y < 1e-3 * gamma,
+                "gamma {gamma} vs attained {y}"
+            );
             assert!(gamma > 1.0, "the DC gain is 1 and h changes sign");
         }
         // Non-diagonal gains take the spectral-norm path; for rotated isotropic gains it agrees.
         let u = so3::exp(&Vector3::new(0.3, -0.5, 0.9));
         let iso = integrator_l1_gain(&(Matrix3::identity() * 0.4), &Matrix3::identity());
-        let rotated = integrator_l1_gain(&(u * Matrix3::identity() * 0.4 * u.transpose()), &(u * u.transpose()));
+        let rotated = integrator_l1_gain(
+            &(u * Matrix3::identity() * 0.4 * u.transpose()),
+            &(u * u.transpose()),
+        );
         assert!((iso - rotated).abs() < 1e-5 * iso, "{iso} vs {rotated}");
+        // Anisotropic diagonal gains: γ = ∫ max_i |h_i|, at least every axis's own L1 norm,
+        // and the same through the general path when the gains are expressed in a rotated basis.
+        let (kp_big, kp) = (Vector3::new(0.4, 2.0, 0.3), Vector3::new(1.0, 0.5, 3.0));
+        let diag = integrator_l1_gain(
+            &Matrix3::from_diagonal(&kp_big),
+            &Matrix3::from_diagonal(&kp),
+        );
+        let general = integrator_l1_gain(
+            &(u * Matrix3::from_diagonal(&kp_big) * u.transpose()),
+            &(u * Matrix3::from_diagonal(&kp) * u.transpose()),
+        );
+        let per_axis_max = (0..3)
+            .map(|i| {
+                integrator_l1_gain(
+                    &(Matrix3::identity() * kp_big[i]),
+                    &(Matrix3::identity() * kp[i]),
+                )
+            })
+            .fold(0.0, f64::max);
+        eprintln!(
+            "anisotropic: gamma = {diag:.6} (general path {general:.6}), largest single axis {per_axis_max:.6}"
+        );
+        assert!(
+            diag >= per_axis_max && (diag - general).abs() < 1e-5 * diag,
+            "{diag} {general} {per_axis_max}"
+        );
     }
 
     /// ε of (8).
@@ -914,10 +1129,19 @@ mod tests {
     fn paper_scenario_reproduces_the_reference_numbers() {
         // m = 0.456 kg, m̂ = 0.48 kg, ideal sensing and actuation, 30 s (math doc, Section VII).
         let ctrl = paper_controller();
-        let cl = ClosedLoop { ctrl, traj: &PaperTrajectory, body: Body::new(M_TRUE, j_paper()) };
-        let (mut f_min, mut f_max, mut fd3_min, mut u_max) = (f64::INFINITY, 0.0_f64, 1.0_f64, 0.0_f64);
+        let cl = ClosedLoop {
+            ctrl,
+            traj: &PaperTrajectory,
+            body: Body::new(M_TRUE, j_paper()),
+        };
+        let (mut f_min, mut f_max, mut fd3_min, mut u_max) =
+            (f64::INFINITY, 0.0_f64, 1.0_f64, 0.0_f64);
         let (mut tau_max, mut t_tau_max) = (0.0_f64, 0.0);
+        let mut att_err_late = 0.0_f64;
         let end = cl.run(start(), 1e-3, 30_000, |s, out| {
+            if s.t > 20.0 {
+                att_err_late = att_err_late.max(so3::angle(&out.diag.r_e));
+            }
             f_min = f_min.min(out.wrench.f);
             f_max = f_max.max(out.wrench.f);
             fd3_min = fd3_min.min(out.diag.f_d.z);
@@ -940,12 +1164,22 @@ mod tests {
         assert!((fd3_min - 0.95).abs() < 0.01);
         assert!((err - 0.029).abs() < 0.002 && (eps - 0.063).abs() < 0.003);
         assert!(u_max < ctrl.u_bound());
+        // With m̂ ≠ m, ω_d, ω_d' are model-based: a residual |log R_e| of about 0.004° remains.
+        eprintln!(
+            "max |log R_e| over t > 20 s: {:.5} deg",
+            att_err_late.to_degrees()
+        );
+        assert!(att_err_late.to_degrees() > 0.001 && att_err_late.to_degrees() < 0.01);
     }
 
     #[test]
     fn errors_converge_to_zero_with_the_model_mass() {
         let ctrl = paper_controller();
-        let cl = ClosedLoop { ctrl, traj: &PaperTrajectory, body: Body::new(M_HAT, j_paper()) };
+        let cl = ClosedLoop {
+            ctrl,
+            traj: &PaperTrajectory,
+            body: Body::new(M_HAT, j_paper()),
+        };
         let end = cl.run(start(), 2e-3, 20_000, |_, _| {});
         let eps = epsilon(&end.x, &cl.reference(end.t));
         eprintln!("model-matched run: eps at 40 s = {eps:.2e}");
@@ -957,7 +1191,11 @@ mod tests {
         let mut gains = LefeberGains::paper(&j_paper());
         gains.integral = integral;
         let ctrl = LefeberController::new(gains, M_HAT, j_paper(), G).expect("valid");
-        let cl = ClosedLoop { ctrl, traj: &PaperTrajectory, body: Body::new(M_TRUE, j_paper()) };
+        let cl = ClosedLoop {
+            ctrl,
+            traj: &PaperTrajectory,
+            body: Body::new(M_TRUE, j_paper()),
+        };
         let h = 2e-3;
         let t_from = duration - periods * 2.0 * std::f64::consts::PI;
         let (mut sum, mut count) = (0.0, 0usize);
@@ -978,7 +1216,9 @@ mod tests {
         // Without: k_ρ σ(x) = g (1 − m/m̂) gives x ≈ 0.192 m above the reference.
         let s = G * (1.0 - M_TRUE / M_HAT) / 2.6;
         let x = s / (1.0 - s * s).sqrt();
-        eprintln!("mean altitude offset: without integral {without:.4} m (predicted {x:.4}), with {with:.4} m");
+        eprintln!(
+            "mean altitude offset: without integral {without:.4} m (predicted {x:.4}), with {with:.4} m"
+        );
         assert!((without - x).abs() < 0.01 * x, "{without} vs {x}");
         assert!(with.abs() < 0.01 && with.abs() < 0.05 * without, "{with}");
     }
@@ -1007,9 +1247,16 @@ mod tests {
         let mut gains = LefeberGains::paper(&j_paper());
         gains.sigma = Sigma::Identity;
         let law = LefeberController::new(gains, M_HAT, j_paper(), G).expect("valid");
-        let hover = crate::reference::Hover { position: Vector3::zeros() };
-        let r = crate::flatness::reference_sample(&hover.flat_output(0.0), 0.0, M_HAT, &j_paper(), G).expect("ok");
-        let x = RigidBodyState { rho: Vector3::new(0.0, 0.0, -10.0), ..RigidBodyState::at_rest() };
+        let hover = crate::reference::Hover {
+            position: Vector3::zeros(),
+        };
+        let r =
+            crate::flatness::reference_sample(&hover.flat_output(0.0), 0.0, M_HAT, &j_paper(), G)
+                .expect("ok");
+        let x = RigidBodyState {
+            rho: Vector3::new(0.0, 0.0, -10.0),
+            ..RigidBodyState::at_rest()
+        };
         let (out, _) = law.evaluate(&x, &r, &IntegratorState::zero());
         assert!(out.diag.thrust_floor_hit && out.wrench.is_finite());
         // The same state with the saturating σ is fine (Remark 11).

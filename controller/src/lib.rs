@@ -35,6 +35,8 @@ pub mod node;
 pub mod reference;
 
 #[cfg(test)]
+mod alloc_counter;
+#[cfg(test)]
 mod test_support;
 
 pub use config::{AnyController, ConfigError, ControllerConfig, ControllerKind};

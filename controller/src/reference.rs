@@ -53,7 +53,9 @@ impl PaperTrajectory {
     /// (polar projection, orthonormal to round-off) of the printed initial
     /// attitude, which is not a rotation (see the math doc).
     pub fn vehicle_initial_state() -> RigidBodyState {
-        let printed = Matrix3::new(-0.25, -0.433, 0.866, 0.533, -0.808, -0.25, 0.808, 0.34, 0.433);
+        let printed = Matrix3::new(
+            -0.25, -0.433, 0.866, 0.533, -0.808, -0.25, 0.808, 0.34, 0.433,
+        );
         // The math doc's 9-digit projection, used only if the SVD were to fail.
         let projected = Matrix3::new(
             -0.260629004,
@@ -162,7 +164,8 @@ impl Trajectory for Lissajous {
         let mut rho = [Vector3::zeros(); 5];
         for (k, r) in rho.iter_mut().enumerate() {
             *r = Vector3::from_fn(|i, _| {
-                self.amplitude[i] * sin_derivative(self.frequency_rad_s[i], t, self.phase[i], k as i32)
+                self.amplitude[i]
+                    * sin_derivative(self.frequency_rad_s[i], t, self.phase[i], k as i32)
             });
         }
         rho[0] += self.center;
@@ -207,12 +210,12 @@ fn default_frequency() -> [f64; 3] {
 /// period_s = 6.283185307179586
 /// heading = "tangent"           # or "fixed" (default) with heading_rad = 0.0
 /// ```
-#[derive(Clone, Debug, Default, PartialEq, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
 pub enum ReferenceConfig {
-    /// The paper's `[cos t, sin t, 1.5 + sin t]`.
-    #[default]
-    Paper,
+    /// The paper's `[cos t, sin t, 1.5 + sin t]` (a struct variant so that
+    /// `deny_unknown_fields` also applies to it).
+    Paper {},
     /// Hold `position_m` (NED, m; default the origin).
     Hover {
         #[serde(default)]
@@ -246,27 +249,50 @@ pub enum ReferenceConfig {
     },
 }
 
+impl Default for ReferenceConfig {
+    /// The paper's reference.
+    fn default() -> Self {
+        ReferenceConfig::Paper {}
+    }
+}
+
 fn finite_vec(field: &str, v: [f64; 3]) -> Result<Vector3<f64>, ConfigError> {
     if v.iter().all(|x| x.is_finite()) {
         Ok(Vector3::from(v))
     } else {
-        Err(ConfigError::NotFinite { field: field.to_string(), value: crate::config::fmt_vec(&v) })
+        Err(ConfigError::NotFinite {
+            field: field.to_string(),
+            value: crate::config::fmt_vec(&v),
+        })
     }
 }
 
 fn positive(field: &str, x: f64) -> Result<f64, ConfigError> {
-    if x.is_finite() && x > 0.0 { Ok(x) } else { Err(ConfigError::NotPositive { field: field.to_string(), value: x }) }
+    if x.is_finite() && x > 0.0 {
+        Ok(x)
+    } else {
+        Err(ConfigError::NotPositive {
+            field: field.to_string(),
+            value: x,
+        })
+    }
 }
 
 impl ReferenceConfig {
     /// Validates the table and builds the trajectory.
     pub fn build(&self) -> Result<Box<dyn Trajectory>, ConfigError> {
         Ok(match *self {
-            ReferenceConfig::Paper => Box::new(PaperTrajectory),
-            ReferenceConfig::Hover { position_m } => {
-                Box::new(Hover { position: finite_vec("reference.position_m", position_m)? })
-            }
-            ReferenceConfig::Circle { center_m, radius_m, period_s, heading, heading_rad } => {
+            ReferenceConfig::Paper {} => Box::new(PaperTrajectory),
+            ReferenceConfig::Hover { position_m } => Box::new(Hover {
+                position: finite_vec("reference.position_m", position_m)?,
+            }),
+            ReferenceConfig::Circle {
+                center_m,
+                radius_m,
+                period_s,
+                heading,
+                heading_rad,
+            } => {
                 let center = finite_vec("reference.center_m", center_m)?;
                 let radius_m = positive("reference.radius_m", radius_m)?;
                 let period_s = positive("reference.period_s", period_s)?;
@@ -290,9 +316,19 @@ impl ReferenceConfig {
                         });
                     }
                 };
-                Box::new(Circle { center, radius_m, period_s, heading })
+                Box::new(Circle {
+                    center,
+                    radius_m,
+                    period_s,
+                    heading,
+                })
             }
-            ReferenceConfig::Lissajous { center_m, amplitude_m, frequency_rad_s, phase_rad } => {
+            ReferenceConfig::Lissajous {
+                center_m,
+                amplitude_m,
+                frequency_rad_s,
+                phase_rad,
+            } => {
                 let frequency = finite_vec("reference.frequency_rad_s", frequency_rad_s)?;
                 if frequency.iter().any(|w| *w < 0.0) {
                     return Err(ConfigError::Invalid {
@@ -321,7 +357,9 @@ mod tests {
     fn shipped() -> Vec<Box<dyn Trajectory>> {
         vec![
             Box::new(PaperTrajectory),
-            Box::new(Hover { position: Vector3::new(1.0, -2.0, -3.0) }),
+            Box::new(Hover {
+                position: Vector3::new(1.0, -2.0, -3.0),
+            }),
             Box::new(Circle {
                 center: Vector3::new(0.5, 0.2, -2.0),
                 radius_m: 1.5,
@@ -348,16 +386,28 @@ mod tests {
         let h = 1e-5;
         for traj in shipped() {
             for &t in &[0.0, 0.37, 1.3, 4.2, 11.9] {
-                let (p, m, c) = (traj.flat_output(t + h), traj.flat_output(t - h), traj.flat_output(t));
+                let (p, m, c) = (
+                    traj.flat_output(t + h),
+                    traj.flat_output(t - h),
+                    traj.flat_output(t),
+                );
                 for k in 0..4 {
                     let fd = (p.rho[k] - m.rho[k]) / (2.0 * h);
                     let err = (fd - c.rho[k + 1]).norm();
-                    assert!(err <= 1e-8 * (1.0 + c.rho[k + 1].norm()), "{traj:?} t={t} rho[{}]: err {err}", k + 1);
+                    assert!(
+                        err <= 1e-8 * (1.0 + c.rho[k + 1].norm()),
+                        "{traj:?} t={t} rho[{}]: err {err}",
+                        k + 1
+                    );
                 }
                 for k in 0..2 {
                     let fd = (p.psi[k] - m.psi[k]) / (2.0 * h);
                     let err = (fd - c.psi[k + 1]).abs();
-                    assert!(err <= 1e-8 * (1.0 + c.psi[k + 1].abs()), "{traj:?} t={t} psi[{}]: err {err}", k + 1);
+                    assert!(
+                        err <= 1e-8 * (1.0 + c.psi[k + 1].abs()),
+                        "{traj:?} t={t} psi[{}]: err {err}",
+                        k + 1
+                    );
                 }
             }
         }
@@ -380,7 +430,12 @@ mod tests {
 
     #[test]
     fn tangent_heading_follows_the_velocity() {
-        let c = Circle { center: Vector3::zeros(), radius_m: 2.0, period_s: 5.0, heading: Heading::Tangent };
+        let c = Circle {
+            center: Vector3::zeros(),
+            radius_m: 2.0,
+            period_s: 5.0,
+            heading: Heading::Tangent,
+        };
         for &t in &[0.0, 1.0, 2.6, 4.9] {
             let out = c.flat_output(t);
             let v = out.rho[1];
@@ -392,18 +447,45 @@ mod tests {
     #[test]
     fn reference_config_parses_each_kind_and_refuses_bad_values() {
         let parse = |s: &str| toml::from_str::<ReferenceConfig>(s);
-        assert_eq!(parse("").map_err(|e| e.to_string()).ok(), None, "kind is required in a table");
-        assert_eq!(parse("kind = \"paper\"").ok(), Some(ReferenceConfig::Paper));
+        assert!(
+            parse("").is_err(),
+            "kind is required in a [reference] table"
+        );
+        let err = parse("kind = \"paper\"\nradius_m = 1.0")
+            .expect_err("paper takes no keys")
+            .to_string();
+        assert!(err.contains("radius_m"), "{err}");
+        assert_eq!(
+            parse("kind = \"paper\"").ok(),
+            Some(ReferenceConfig::Paper {})
+        );
         assert!(parse("kind = \"hover\"\nposition_m = [1.0, 2.0, -3.0]").is_ok());
-        let circle = parse("kind = \"circle\"\nperiod_s = 4.0\nheading = \"tangent\"").expect("circle parses");
+        let circle = parse("kind = \"circle\"\nperiod_s = 4.0\nheading = \"tangent\"")
+            .expect("circle parses");
         assert!(circle.build().is_ok());
-        assert!(parse("kind = \"lissajous\"\nphase_rad = [0.0, 1.0, 0.0]").expect("parses").build().is_ok());
-        let err = parse("kind = \"circle\"\nradius = 2.0").expect_err("unknown key refused").to_string();
+        assert!(
+            parse("kind = \"lissajous\"\nphase_rad = [0.0, 1.0, 0.0]")
+                .expect("parses")
+                .build()
+                .is_ok()
+        );
+        let err = parse("kind = \"circle\"\nradius = 2.0")
+            .expect_err("unknown key refused")
+            .to_string();
         assert!(err.contains("radius"), "{err}");
-        let err = parse("kind = \"spiral\"").expect_err("unknown kind refused").to_string();
+        let err = parse("kind = \"spiral\"")
+            .expect_err("unknown kind refused")
+            .to_string();
         assert!(err.contains("spiral"), "{err}");
-        let err = parse("kind = \"circle\"\nperiod_s = 0.0").expect("parses").build().err().map(|e| e.to_string());
-        assert_eq!(err.as_deref(), Some("reference.period_s must be positive, got 0"));
+        let err = parse("kind = \"circle\"\nperiod_s = 0.0")
+            .expect("parses")
+            .build()
+            .err()
+            .map(|e| e.to_string());
+        assert_eq!(
+            err.as_deref(),
+            Some("reference.period_s must be positive, got 0")
+        );
         let err = parse("kind = \"circle\"\nheading = \"tangent\"\nheading_rad = 1.0")
             .expect("parses")
             .build()

@@ -20,7 +20,8 @@ pub fn j_paper() -> Matrix3<f64> {
 }
 
 pub fn paper_controller() -> LefeberController {
-    LefeberController::new(LefeberGains::paper(&j_paper()), M_HAT, j_paper(), G).expect("paper gains are valid")
+    LefeberController::new(LefeberGains::paper(&j_paper()), M_HAT, j_paper(), G)
+        .expect("paper gains are valid")
 }
 
 /// The rigid body of (6) with true mass `m` and inertia `j`.
@@ -33,7 +34,11 @@ pub struct Body {
 
 impl Body {
     pub fn new(m: f64, j: Matrix3<f64>) -> Self {
-        Self { m, j, j_inv: j.try_inverse().expect("invertible") }
+        Self {
+            m,
+            j,
+            j_inv: j.try_inverse().expect("invertible"),
+        }
     }
 
     /// `(ρ', R', ν', ω')` of (6), packed in a `RigidBodyState`.
@@ -58,7 +63,12 @@ impl Body {
 }
 
 pub fn axpy(x: &RigidBodyState, h: f64, d: &RigidBodyState) -> RigidBodyState {
-    RigidBodyState { rho: x.rho + d.rho * h, r: x.r + d.r * h, nu: x.nu + d.nu * h, omega: x.omega + d.omega * h }
+    RigidBodyState {
+        rho: x.rho + d.rho * h,
+        r: x.r + d.r * h,
+        nu: x.nu + d.nu * h,
+        omega: x.omega + d.omega * h,
+    }
 }
 
 fn combine(
@@ -96,7 +106,14 @@ pub struct ClosedLoop<'a> {
 
 impl ClosedLoop<'_> {
     pub fn reference(&self, t: f64) -> ReferenceSample {
-        reference_sample(&self.traj.flat_output(t), t, self.ctrl.m_hat(), self.ctrl.j_hat(), G).expect("feasible")
+        reference_sample(
+            &self.traj.flat_output(t),
+            t,
+            self.ctrl.m_hat(),
+            self.ctrl.j_hat(),
+            G,
+        )
+        .expect("feasible")
     }
 
     pub fn output(&self, s: &LoopState) -> ControlOutput {
@@ -112,7 +129,10 @@ impl ClosedLoop<'_> {
         let shift = |d: &(RigidBodyState, IntegratorState), a: f64| LoopState {
             t: s.t + a,
             x: axpy(&s.x, a, &d.0),
-            integ: IntegratorState { p_big: s.integ.p_big + d.1.p_big * a, p: s.integ.p + d.1.p * a },
+            integ: IntegratorState {
+                p_big: s.integ.p_big + d.1.p_big * a,
+                p: s.integ.p + d.1.p * a,
+            },
         };
         let k1 = self.rhs(s);
         let k2 = self.rhs(&shift(&k1, h / 2.0));
@@ -123,14 +143,21 @@ impl ClosedLoop<'_> {
             t: s.t + h,
             x: combine(&s.x, h, &k1.0, &k2.0, &k3.0, &k4.0),
             integ: IntegratorState {
-                p_big: s.integ.p_big + (k1.1.p_big + (k2.1.p_big + k3.1.p_big) * 2.0 + k4.1.p_big) * c,
+                p_big: s.integ.p_big
+                    + (k1.1.p_big + (k2.1.p_big + k3.1.p_big) * 2.0 + k4.1.p_big) * c,
                 p: s.integ.p + (k1.1.p + (k2.1.p + k3.1.p) * 2.0 + k4.1.p) * c,
             },
         }
     }
 
     /// Integrates from `s0` for `n` steps of `h`, calling `visit` at every step boundary (including the first).
-    pub fn run(&self, s0: LoopState, h: f64, n: usize, mut visit: impl FnMut(&LoopState, &ControlOutput)) -> LoopState {
+    pub fn run(
+        &self,
+        s0: LoopState,
+        h: f64,
+        n: usize,
+        mut visit: impl FnMut(&LoopState, &ControlOutput),
+    ) -> LoopState {
         let mut s = s0;
         for _ in 0..n {
             visit(&s, &self.output(&s));
@@ -168,5 +195,6 @@ pub fn twin_run(
 }
 
 pub fn paper_reference(t: f64) -> ReferenceSample {
-    crate::flatness::reference_sample(&PaperTrajectory.flat_output(t), t, M_HAT, &j_paper(), G).expect("feasible")
+    crate::flatness::reference_sample(&PaperTrajectory.flat_output(t), t, M_HAT, &j_paper(), G)
+        .expect("feasible")
 }

@@ -68,9 +68,15 @@ pub fn rmin_omega<T: RealField + Copy>(b: &Vector3<T>, b_dot: &Vector3<T>) -> Ve
 pub fn exp(theta: &Vector3<f64>) -> Matrix3<f64> {
     let angle2 = theta.norm_squared();
     let k = skew(theta);
-    let (a, b) = if angle2 < 1e-8 {
-        // Taylor series to well below f64 round-off for |theta| < 1e-4.
-        (1.0 - angle2 / 6.0 + angle2 * angle2 / 120.0, 0.5 - angle2 / 24.0 + angle2 * angle2 / 720.0)
+    let (a, b) = if angle2 < 1e-4 {
+        // sin(θ)/θ and (1 − cos θ)/θ² by their Taylor series: for |θ| < 0.01 the
+        // first omitted terms (θ⁸/9!, θ⁸/10!) are below 1e-21, far under f64
+        // round-off, and this avoids sin/cos in the integrator's many tiny steps.
+        let x = angle2;
+        (
+            1.0 - x / 6.0 * (1.0 - x / 20.0 * (1.0 - x / 42.0)),
+            0.5 - x / 24.0 * (1.0 - x / 30.0 * (1.0 - x / 56.0)),
+        )
     } else {
         let angle = angle2.sqrt();
         (angle.sin() / angle, (1.0 - angle.cos()) / angle2)
@@ -170,6 +176,16 @@ mod tests {
             let r_dot = (rmin(&b_of(h)) - rmin(&b_of(-h))) / (2.0 * h);
             let omega_fd = vee(&(rmin(&b).transpose() * r_dot));
             assert_relative_eq!(rmin_omega(&b, &b_dot), omega_fd, epsilon = 1e-6, max_relative = 1e-6);
+        }
+    }
+
+    #[test]
+    fn exp_series_and_closed_form_agree_at_the_switch() {
+        for angle in [0.5e-2_f64, 0.99999e-2, 1.00001e-2, 2e-2] {
+            let theta = Vector3::new(0.3, -0.5, 0.8).normalize() * angle;
+            let k = skew(&theta);
+            let closed = Matrix3::identity() + k * (angle.sin() / angle) + k * k * ((1.0 - angle.cos()) / (angle * angle));
+            assert_relative_eq!(exp(&theta), closed, epsilon = 1e-15);
         }
     }
 

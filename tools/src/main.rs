@@ -132,7 +132,10 @@ fn write_plots(dir: &std::path::Path, scenario: &se3_tools::scenario::Scenario, 
     fn fail(what: &'static str) -> impl Fn(Box<dyn std::error::Error>) -> anyhow::Error {
         move |e| anyhow::anyhow!("cannot draw {what}: {e}")
     }
-    plots::position_errors(&dir.join("fig1_position_error.png"), with, without).map_err(fail("Fig. 1"))?;
+    plots::position_errors(&dir.join("fig1_position_error.png"), with, without, 0.0).map_err(fail("Fig. 1"))?;
+    let steady = (scenario.sim.duration_s / 3.0).min(10.0);
+    plots::position_errors(&dir.join("fig1b_position_error_steady.png"), with, without, steady)
+        .map_err(fail("Fig. 1 (steady state)"))?;
     plots::attitude_errors(&dir.join("fig2_attitude_error.png"), &run.records).map_err(fail("Fig. 2"))?;
     plots::path_3d(&dir.join("path_3d.png"), &run.records).map_err(fail("the 3-D path"))?;
     eprintln!("plots written to {}", dir.display());

@@ -12,28 +12,33 @@ type PlotResult = Result<(), Box<dyn std::error::Error>>;
 
 const SIZE: (u32, u32) = (1200, 900);
 
-/// Fig. 1: `ρ_r − ρ` per axis, with integral action and without.
-pub fn position_errors(path: &Path, with_integral: &[TickRecord], without: &[TickRecord]) -> PlotResult {
+/// Fig. 1: `ρ_r − ρ` per axis, with integral action and without, from
+/// `t_from` on (0: the whole run as in the paper; later: the steady state,
+/// where the offsets are centimetres).
+pub fn position_errors(path: &Path, with_integral: &[TickRecord], without: &[TickRecord], t_from: f64) -> PlotResult {
     let root = BitMapBackend::new(path, SIZE).into_drawing_area();
     root.fill(&WHITE)?;
     let (title, body) = root.split_vertically(40);
-    title.titled("Position error ρ_r − ρ (NED), paper scenario", ("sans-serif", 26))?;
+    let caption = if t_from > 0.0 {
+        format!("Position error ρ_r − ρ (NED) after t = {t_from} s, paper scenario")
+    } else {
+        "Position error ρ_r − ρ (NED), paper scenario".to_string()
+    };
+    title.titled(&caption, ("sans-serif", 26))?;
     let panels = body.split_evenly((3, 1));
     for (axis, panel) in panels.iter().enumerate() {
         let series = |recs: &[TickRecord]| -> Vec<(f64, f64)> {
-            recs.iter().map(|r| (r.t, r.rho_r[axis] - r.state.rho[axis])).collect()
+            recs.iter().filter(|r| r.t >= t_from).map(|r| (r.t, r.rho_r[axis] - r.state.rho[axis])).collect()
         };
         let (a, b) = (series(with_integral), series(without));
-        let t_end = a.iter().chain(&b).map(|p| p.0).fold(0.0, f64::max);
-        // Zoom on the steady state: the initial transient is metres, the offsets centimetres.
-        let tail = |v: &[(f64, f64)]| v.iter().filter(|p| p.0 > 5.0).map(|p| p.1.abs()).fold(0.0, f64::max);
-        let lim = (tail(&a).max(tail(&b)) * 1.3).max(0.05);
+        let t_end = a.iter().chain(&b).map(|p| p.0).fold(t_from, f64::max);
+        let lim = a.iter().chain(&b).map(|p| p.1.abs()).fold(0.01, f64::max) * 1.1;
         let mut chart = ChartBuilder::on(panel)
             .margin(10)
             .x_label_area_size(35)
             .y_label_area_size(70)
             .caption(format!("{} error [m]", ["x", "y", "z"][axis]), ("sans-serif", 20))
-            .build_cartesian_2d(0.0..t_end, -lim..lim)?;
+            .build_cartesian_2d(t_from..t_end, -lim..lim)?;
         chart.configure_mesh().x_desc("t [s]").draw()?;
         chart
             .draw_series(LineSeries::new(a, BLUE.stroke_width(2)))?
@@ -64,7 +69,7 @@ pub fn attitude_errors(path: &Path, recs: &[TickRecord]) -> PlotResult {
         .y_label_area_size(80)
         .caption("Attitude errors, paper scenario", ("sans-serif", 26))
         .build_cartesian_2d(0.0..t_end, (floor..top).log_scale())?;
-    chart.configure_mesh().x_desc("t [s]").y_desc("rad").draw()?;
+    chart.configure_mesh().x_desc("t [s]").y_desc("rad").y_label_formatter(&|y| format!("{y:.0e}")).draw()?;
     chart
         .draw_series(LineSeries::new(e, BLUE.stroke_width(2)))?
         .label("|log R_e|  (to the desired attitude R_r R_d)")

@@ -29,3 +29,19 @@ fn a_run_replays_from_its_seed() {
     assert_eq!(all.outcomes[2].final_epsilon, third.outcomes[0].final_epsilon);
     assert_ne!(all.outcomes[0].final_epsilon, all.outcomes[1].final_epsilon);
 }
+
+/// The contrast the paper draws: the Lee baseline also recovers from these
+/// starts, but only by letting its thrust fall to zero (clipped), which the
+/// paper's law provably avoids.
+#[test]
+fn the_lee_baseline_drops_its_thrust_to_zero_from_upside_down_starts() {
+    let mut s = Scenario::from_toml("", "paper").expect("valid");
+    s.controller.kind = se3_controller::config::ControllerKind::Lee;
+    let lee = montecarlo::run(&s, 0, 0, 2, |_, _| {}).expect("runs");
+    assert_eq!(lee.runs, 2);
+    assert_eq!(lee.runs_with_thrust_at_floor, 2, "{:?}", lee.outcomes);
+    s.controller.kind = se3_controller::config::ControllerKind::Lefeber;
+    let lefeber = montecarlo::run(&s, 0, 0, 2, |_, _| {}).expect("runs");
+    assert_eq!(lefeber.runs_with_thrust_at_floor, 0);
+    assert!(lefeber.min_thrust_n > 1.0, "{}", lefeber.min_thrust_n);
+}

@@ -47,6 +47,8 @@ pub struct RunOutcome {
     pub min_thrust_n: f64,
     pub max_position_excursion_m: f64,
     pub initial_attitude_error_deg: f64,
+    /// Control ticks at which the law's thrust hit its floor (`f ≤ 0` clipped).
+    pub thrust_floor_ticks: u64,
 }
 
 /// The report (`--json`).
@@ -62,6 +64,8 @@ pub struct Report {
     pub worst_attitude_below_90deg_s: Option<f64>,
     pub min_thrust_n: f64,
     pub max_position_excursion_m: f64,
+    /// Runs in which the law's thrust hit its floor at least once.
+    pub runs_with_thrust_at_floor: usize,
     /// The starts that did not converge (random ones with their seed).
     pub non_converged: Vec<Start>,
     pub wall_time_s: f64,
@@ -138,6 +142,7 @@ pub fn run_one(scenario: &Scenario, start: Start) -> Result<RunOutcome, SimError
         min_thrust_n: s.min_thrust_n,
         max_position_excursion_m: s.max_position_error_m,
         initial_attitude_error_deg,
+        thrust_floor_ticks: s.thrust_floor_ticks,
     })
 }
 
@@ -196,6 +201,7 @@ pub fn run(
         worst_attitude_below_90deg_s: max_opt(&mut outcomes.iter().map(|o| o.attitude_below_90deg_s)),
         min_thrust_n: outcomes.iter().map(|o| o.min_thrust_n).fold(f64::INFINITY, f64::min),
         max_position_excursion_m: outcomes.iter().map(|o| o.max_position_excursion_m).fold(0.0, f64::max),
+        runs_with_thrust_at_floor: outcomes.iter().filter(|o| o.thrust_floor_ticks > 0).count(),
         non_converged: outcomes.iter().filter(|o| !o.converged).map(|o| o.start).collect(),
         wall_time_s: start.elapsed().as_secs_f64(),
         outcomes,

@@ -9,7 +9,7 @@
 use std::cell::Cell;
 
 use iceoryx2::node::{Node, NodeView};
-use iceoryx2::port::listener::Listener;
+use iceoryx2::port::listener::{Listener, ListenerWaitError};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
@@ -159,17 +159,21 @@ impl<S: Service, M: Message> Inlet<S, M> {
     /// publisher was reported.
     pub fn clear_events(&self) -> Result<bool, ContractError> {
         let mut dead = false;
-        self.listener
-            .try_wait(|a| {
-                if a.id.as_value() == EVENT_PUBLISHER_DEAD {
-                    dead = true;
-                }
-            })
-            .map_err(|e| ContractError::Port {
-                service: self.service.clone(),
-                what: "waiting",
-                detail: format!("{e:?}"),
-            })?;
+        let result = self.listener.try_wait(|a| {
+            if a.id.as_value() == EVENT_PUBLISHER_DEAD {
+                dead = true;
+            }
+        });
+        match result {
+            Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
+            Err(e) => {
+                return Err(ContractError::Port {
+                    service: self.service.clone(),
+                    what: "waiting",
+                    detail: format!("{e:?}"),
+                });
+            }
+        }
         if dead {
             self.update(|c| c.publisher_deaths += 1);
         }
@@ -181,20 +185,25 @@ impl<S: Service, M: Message> Inlet<S, M> {
     /// dead publisher was reported.
     pub fn wait(&self, timeout: std::time::Duration) -> Result<bool, ContractError> {
         let mut dead = false;
-        self.listener
-            .timed_wait(
-                |a| {
-                    if a.id.as_value() == EVENT_PUBLISHER_DEAD {
-                        dead = true;
-                    }
-                },
-                timeout,
-            )
-            .map_err(|e| ContractError::Port {
-                service: self.service.clone(),
-                what: "waiting",
-                detail: format!("{e:?}"),
-            })?;
+        let result = self.listener.timed_wait(
+            |a| {
+                if a.id.as_value() == EVENT_PUBLISHER_DEAD {
+                    dead = true;
+                }
+            },
+            timeout,
+        );
+        match result {
+            // A signal (e.g. the SIGINT that stops the node) ends the wait early: not an error.
+            Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
+            Err(e) => {
+                return Err(ContractError::Port {
+                    service: self.service.clone(),
+                    what: "waiting",
+                    detail: format!("{e:?}"),
+                });
+            }
+        }
         if dead {
             self.update(|c| c.publisher_deaths += 1);
         }

@@ -33,6 +33,9 @@ struct Args {
     /// Spin on the input instead of sleeping (lowest latency, one core busy).
     #[arg(long)]
     busy_poll: bool,
+    /// Run on this CPU only (set by `se3 run` per `stack.cpu_pinning`).
+    #[arg(long)]
+    cpu: Option<usize>,
     /// Exit when the parent process dies (set by `se3 run`).
     #[arg(long)]
     die_with_parent: bool,
@@ -50,6 +53,7 @@ fn main() -> ExitCode {
         iceoryx_prefix: args.iceoryx_prefix,
         lockstep: args.lockstep,
         busy_poll: args.busy_poll,
+        cpu: args.cpu,
         wait_for_start: false,
     };
     let ctx = match NodeContext::new(ProcessKind::Controller, &opts) {

@@ -16,10 +16,15 @@ use std::time::Duration;
 
 /// `CLOCK_MONOTONIC` now, ns.
 pub fn monotonic_ns() -> u64 {
-    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
     // SAFETY: `ts` is a valid, writable timespec; CLOCK_MONOTONIC is always available on Linux.
     unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
-    (ts.tv_sec as u64).saturating_mul(1_000_000_000).saturating_add(ts.tv_nsec as u64)
+    (ts.tv_sec as u64)
+        .saturating_mul(1_000_000_000)
+        .saturating_add(ts.tv_nsec as u64)
 }
 
 /// Sleeps until `CLOCK_MONOTONIC` reaches `deadline_ns` (absolute, restarts after signals
@@ -32,7 +37,12 @@ pub fn sleep_until_ns(deadline_ns: u64, stop: impl Fn() -> bool) {
     loop {
         // SAFETY: `ts` is a valid timespec; a null remainder is allowed with TIMER_ABSTIME.
         let rc = unsafe {
-            libc::clock_nanosleep(libc::CLOCK_MONOTONIC, libc::TIMER_ABSTIME, &ts, std::ptr::null_mut())
+            libc::clock_nanosleep(
+                libc::CLOCK_MONOTONIC,
+                libc::TIMER_ABSTIME,
+                &ts,
+                std::ptr::null_mut(),
+            )
         };
         if rc != libc::EINTR || stop() {
             return;
@@ -58,9 +68,14 @@ pub struct RealtimeSetup {
 /// scheduling alone) and, if `lock_memory`, calls `mlockall(MCL_CURRENT | MCL_FUTURE)`.
 /// Failures are reported, not fatal (unprivileged runs stay at normal priority).
 pub fn try_realtime(priority: u32, lock_memory: bool) -> RealtimeSetup {
-    let mut out = RealtimeSetup { fifo: false, memory_locked: false };
+    let mut out = RealtimeSetup {
+        fifo: false,
+        memory_locked: false,
+    };
     if priority > 0 {
-        let param = libc::sched_param { sched_priority: priority.min(99) as libc::c_int };
+        let param = libc::sched_param {
+            sched_priority: priority.min(99) as libc::c_int,
+        };
         // SAFETY: `param` is a valid sched_param; pid 0 is the calling thread.
         out.fifo = unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) } == 0;
     }
@@ -69,6 +84,34 @@ pub fn try_realtime(priority: u32, lock_memory: bool) -> RealtimeSetup {
         out.memory_locked = unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) } == 0;
     }
     out
+}
+
+/// The CPUs this process may run on (`sched_getaffinity`), ascending.
+pub fn allowed_cpus() -> Vec<usize> {
+    // SAFETY: an all-zero cpu_set_t is a valid empty set.
+    let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
+    // SAFETY: `set` is a valid, writable cpu_set_t of the size passed.
+    let rc = unsafe { libc::sched_getaffinity(0, size_of::<libc::cpu_set_t>(), &mut set) };
+    if rc != 0 {
+        return Vec::new();
+    }
+    // SAFETY: CPU_ISSET only reads `set`; the index is below CPU_SETSIZE.
+    (0..libc::CPU_SETSIZE as usize)
+        .filter(|&c| unsafe { libc::CPU_ISSET(c, &set) })
+        .collect()
+}
+
+/// Restricts this process (its calling thread and the threads it creates
+/// afterwards) to `cpu`. Returns false if the kernel refused.
+pub fn pin_to_cpu(cpu: usize) -> bool {
+    if cpu >= libc::CPU_SETSIZE as usize {
+        return false;
+    }
+    // SAFETY: an all-zero cpu_set_t is a valid empty set; CPU_SET writes inside it.
+    let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
+    unsafe { libc::CPU_SET(cpu, &mut set) };
+    // SAFETY: `set` is a valid cpu_set_t of the size passed; pid 0 is the calling thread.
+    unsafe { libc::sched_setaffinity(0, size_of::<libc::cpu_set_t>(), &set) == 0 }
 }
 
 /// Asks the kernel to send `signal` to this process when its parent dies
@@ -91,7 +134,10 @@ impl TimeBase {
     /// From a tick rate in Hz (must be positive and finite; checked by the config).
     pub fn from_rate_hz(rate_hz: f64) -> Self {
         let dt_s = 1.0 / rate_hz;
-        Self { dt_s, dt_ns: (dt_s * 1e9).round() as u64 }
+        Self {
+            dt_s,
+            dt_ns: (dt_s * 1e9).round() as u64,
+        }
     }
 
     /// `t_k`, s, computed exactly as `se3 sim` does (`k as f64 · dt`).
@@ -107,7 +153,11 @@ impl TimeBase {
     /// A time in ns as seconds: `tick · dt` exactly (as `se3 sim` computes it)
     /// when it falls on a tick, else `ns · 1e-9`.
     pub fn seconds_of_ns(&self, ns: u64) -> f64 {
-        if self.dt_ns > 0 && ns % self.dt_ns == 0 { self.time_s(ns / self.dt_ns) } else { ns as f64 * 1e-9 }
+        if self.dt_ns > 0 && ns.is_multiple_of(self.dt_ns) {
+            self.time_s(ns / self.dt_ns)
+        } else {
+            ns as f64 * 1e-9
+        }
     }
 
     /// A time in s as ns, on the tick grid when it is within 1 µs of a tick.
@@ -156,7 +206,12 @@ pub struct PeriodicTimer {
 impl PeriodicTimer {
     /// The first deadline is one period after `start_ns`.
     pub fn new(start_ns: u64, period_ns: u64, late_threshold_ns: u64) -> Self {
-        Self { period_ns, next_ns: start_ns + period_ns, late_threshold_ns, stats: TickStats::default() }
+        Self {
+            period_ns,
+            next_ns: start_ns + period_ns,
+            late_threshold_ns,
+            stats: TickStats::default(),
+        }
     }
 
     /// The next deadline, ns.
@@ -216,6 +271,18 @@ mod tests {
         assert_eq!(tb.seconds_of_ns(tb.time_ns(777)), tb.time_s(777));
         assert_eq!(tb.ns_of_seconds(tb.time_s(777)), 1_554_000_000);
         assert_eq!(tb.ns_of_seconds(0.0012345), 1_234_500);
+    }
+
+    #[test]
+    fn this_process_may_run_on_some_cpu_and_can_be_pinned_to_it() {
+        let cpus = allowed_cpus();
+        assert!(!cpus.is_empty());
+        // Pin a helper thread (not the test harness) and check its affinity.
+        let last = *cpus.last().expect("one cpu");
+        let pinned =
+            std::thread::spawn(move || pin_to_cpu(last) && allowed_cpus() == vec![last]).join();
+        assert_eq!(pinned.ok(), Some(true));
+        assert!(!pin_to_cpu(1 << 20));
     }
 
     #[test]

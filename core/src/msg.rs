@@ -74,13 +74,20 @@ pub enum Invalid {
     #[error("{field} is not finite")]
     NonFinite { field: &'static str },
     #[error("{field} = {value} is out of range (limit {limit})")]
-    OutOfRange { field: &'static str, value: f64, limit: f64 },
+    OutOfRange {
+        field: &'static str,
+        value: f64,
+        limit: f64,
+    },
     #[error("{field} is not a unit quaternion (norm {norm})")]
     NotUnitQuaternion { field: &'static str, norm: f64 },
     #[error("{field} has the unknown value {value}")]
     UnknownValue { field: &'static str, value: u32 },
     #[error("{field} is inconsistent: {reason}")]
-    Inconsistent { field: &'static str, reason: &'static str },
+    Inconsistent {
+        field: &'static str,
+        reason: &'static str,
+    },
 }
 
 fn check_scalar(field: &'static str, value: f64, limit: f64) -> Result<(), Invalid> {
@@ -88,7 +95,11 @@ fn check_scalar(field: &'static str, value: f64, limit: f64) -> Result<(), Inval
         return Err(Invalid::NonFinite { field });
     }
     if value.abs() > limit {
-        return Err(Invalid::OutOfRange { field, value, limit });
+        return Err(Invalid::OutOfRange {
+            field,
+            value,
+            limit,
+        });
     }
     Ok(())
 }
@@ -98,10 +109,18 @@ fn check_range(field: &'static str, value: f64, min: f64, max: f64) -> Result<()
         return Err(Invalid::NonFinite { field });
     }
     if value < min {
-        return Err(Invalid::OutOfRange { field, value, limit: min });
+        return Err(Invalid::OutOfRange {
+            field,
+            value,
+            limit: min,
+        });
     }
     if value > max {
-        return Err(Invalid::OutOfRange { field, value, limit: max });
+        return Err(Invalid::OutOfRange {
+            field,
+            value,
+            limit: max,
+        });
     }
     Ok(())
 }
@@ -117,7 +136,11 @@ pub struct Vec3 {
 }
 
 impl Vec3 {
-    pub const ZERO: Vec3 = Vec3 { x: 0.0, y: 0.0, z: 0.0 };
+    pub const ZERO: Vec3 = Vec3 {
+        x: 0.0,
+        y: 0.0,
+        z: 0.0,
+    };
 
     pub fn new(x: f64, y: f64, z: f64) -> Self {
         Self { x, y, z }
@@ -134,7 +157,11 @@ impl Vec3 {
 
 impl From<Vector3<f64>> for Vec3 {
     fn from(v: Vector3<f64>) -> Self {
-        Self { x: v.x, y: v.y, z: v.z }
+        Self {
+            x: v.x,
+            y: v.y,
+            z: v.z,
+        }
     }
 }
 
@@ -162,7 +189,12 @@ impl Default for Quaternion {
 }
 
 impl Quaternion {
-    pub const IDENTITY: Quaternion = Quaternion { w: 1.0, x: 0.0, y: 0.0, z: 0.0 };
+    pub const IDENTITY: Quaternion = Quaternion {
+        w: 1.0,
+        x: 0.0,
+        y: 0.0,
+        z: 0.0,
+    };
 
     /// The quaternion of a rotation matrix (re-normalised, so a matrix that is
     /// orthonormal to round-off gives a unit quaternion).
@@ -202,7 +234,12 @@ impl Quaternion {
 
 impl From<UnitQuaternion<f64>> for Quaternion {
     fn from(q: UnitQuaternion<f64>) -> Self {
-        Self { w: q.w, x: q.i, y: q.j, z: q.k }
+        Self {
+            w: q.w,
+            x: q.i,
+            y: q.j,
+            z: q.k,
+        }
     }
 }
 
@@ -325,7 +362,10 @@ impl VehicleTruth {
 
     /// The wrench the rotors produced over the last step.
     pub fn achieved(&self) -> Wrench {
-        Wrench { f: self.achieved_thrust_n, tau: self.achieved_torque_nm.into() }
+        Wrench {
+            f: self.achieved_thrust_n,
+            tau: self.achieved_torque_nm.into(),
+        }
     }
 
     pub fn has_flag(&self, flag: u32) -> bool {
@@ -333,21 +373,36 @@ impl VehicleTruth {
     }
 
     pub fn validate(&self) -> Result<(), Invalid> {
-        self.position_m.check("truth.position_m", limits::POSITION_M)?;
+        self.position_m
+            .check("truth.position_m", limits::POSITION_M)?;
         self.attitude.check("truth.attitude")?;
-        self.velocity_body_m_s.check("truth.velocity_body_m_s", limits::VELOCITY_M_S)?;
+        self.velocity_body_m_s
+            .check("truth.velocity_body_m_s", limits::VELOCITY_M_S)?;
         // The plant's truth may tumble faster than a gyro measures; allow 10x.
-        self.angular_velocity_body_rad_s
-            .check("truth.angular_velocity_body_rad_s", 10.0 * limits::ANGULAR_VELOCITY_RAD_S)?;
-        self.specific_force_body_m_s2
-            .check("truth.specific_force_body_m_s2", 10.0 * limits::SPECIFIC_FORCE_M_S2)?;
-        check_range("truth.achieved_thrust_n", self.achieved_thrust_n, 0.0, limits::THRUST_N)?;
-        self.achieved_torque_nm.check("truth.achieved_torque_nm", limits::TORQUE_NM)?;
+        self.angular_velocity_body_rad_s.check(
+            "truth.angular_velocity_body_rad_s",
+            10.0 * limits::ANGULAR_VELOCITY_RAD_S,
+        )?;
+        self.specific_force_body_m_s2.check(
+            "truth.specific_force_body_m_s2",
+            10.0 * limits::SPECIFIC_FORCE_M_S2,
+        )?;
+        check_range(
+            "truth.achieved_thrust_n",
+            self.achieved_thrust_n,
+            0.0,
+            limits::THRUST_N,
+        )?;
+        self.achieved_torque_nm
+            .check("truth.achieved_torque_nm", limits::TORQUE_NM)?;
         for f in self.rotor_thrusts_n {
             check_range("truth.rotor_thrusts_n", f, 0.0, limits::ROTOR_THRUST_N)?;
         }
         if self.flags & !truth_flags::ALL != 0 {
-            return Err(Invalid::UnknownValue { field: "truth.flags", value: self.flags });
+            return Err(Invalid::UnknownValue {
+                field: "truth.flags",
+                value: self.flags,
+            });
         }
         Ok(())
     }
@@ -387,10 +442,15 @@ impl ImuSample {
     }
 
     pub fn validate(&self) -> Result<(), Invalid> {
-        self.gyro_rad_s.check("imu.gyro_rad_s", limits::ANGULAR_VELOCITY_RAD_S)?;
-        self.accel_m_s2.check("imu.accel_m_s2", limits::SPECIFIC_FORCE_M_S2)?;
+        self.gyro_rad_s
+            .check("imu.gyro_rad_s", limits::ANGULAR_VELOCITY_RAD_S)?;
+        self.accel_m_s2
+            .check("imu.accel_m_s2", limits::SPECIFIC_FORCE_M_S2)?;
         if self.flags & !imu_flags::ALL != 0 {
-            return Err(Invalid::UnknownValue { field: "imu.flags", value: self.flags });
+            return Err(Invalid::UnknownValue {
+                field: "imu.flags",
+                value: self.flags,
+            });
         }
         if self.attitude_valid() {
             self.attitude.check("imu.attitude")?;
@@ -427,8 +487,14 @@ impl PoseFix {
     }
 
     pub fn validate(&self) -> Result<(), Invalid> {
-        self.position_m.check("pose.position_m", limits::POSITION_M)?;
-        check_range("pose.noise_std_m", self.noise_std_m, 0.0, limits::POSITION_STD_M)?;
+        self.position_m
+            .check("pose.position_m", limits::POSITION_M)?;
+        check_range(
+            "pose.noise_std_m",
+            self.noise_std_m,
+            0.0,
+            limits::POSITION_STD_M,
+        )?;
         if self.measured_time_ns > self.header.sample_time_ns {
             return Err(Invalid::Inconsistent {
                 field: "pose.measured_time_ns",
@@ -496,18 +562,31 @@ impl StateEstimate {
     }
 
     pub fn validate(&self) -> Result<(), Invalid> {
-        self.position_m.check("estimate.position_m", limits::POSITION_M)?;
+        self.position_m
+            .check("estimate.position_m", limits::POSITION_M)?;
         self.attitude.check("estimate.attitude")?;
-        self.velocity_body_m_s.check("estimate.velocity_body_m_s", limits::VELOCITY_M_S)?;
-        self.angular_velocity_body_rad_s
-            .check("estimate.angular_velocity_body_rad_s", 10.0 * limits::ANGULAR_VELOCITY_RAD_S)?;
-        self.gyro_bias_rad_s.check("estimate.gyro_bias_rad_s", limits::BIAS)?;
-        self.accel_bias_m_s2.check("estimate.accel_bias_m_s2", limits::BIAS)?;
-        for v in [self.position_std_m.x, self.position_std_m.y, self.position_std_m.z] {
+        self.velocity_body_m_s
+            .check("estimate.velocity_body_m_s", limits::VELOCITY_M_S)?;
+        self.angular_velocity_body_rad_s.check(
+            "estimate.angular_velocity_body_rad_s",
+            10.0 * limits::ANGULAR_VELOCITY_RAD_S,
+        )?;
+        self.gyro_bias_rad_s
+            .check("estimate.gyro_bias_rad_s", limits::BIAS)?;
+        self.accel_bias_m_s2
+            .check("estimate.accel_bias_m_s2", limits::BIAS)?;
+        for v in [
+            self.position_std_m.x,
+            self.position_std_m.y,
+            self.position_std_m.z,
+        ] {
             check_range("estimate.position_std_m", v, 0.0, limits::POSITION_STD_M)?;
         }
         if self.flags & !estimate_flags::ALL != 0 {
-            return Err(Invalid::UnknownValue { field: "estimate.flags", value: self.flags });
+            return Err(Invalid::UnknownValue {
+                field: "estimate.flags",
+                value: self.flags,
+            });
         }
         Ok(())
     }
@@ -551,7 +630,10 @@ pub struct ActuatorCommand {
 
 impl ActuatorCommand {
     pub fn wrench(&self) -> Wrench {
-        Wrench { f: self.thrust_n, tau: self.torque_nm.into() }
+        Wrench {
+            f: self.thrust_n,
+            tau: self.torque_nm.into(),
+        }
     }
 
     pub fn set_wrench(&mut self, w: &Wrench) {
@@ -565,16 +647,25 @@ impl ActuatorCommand {
 
     pub fn validate(&self) -> Result<(), Invalid> {
         check_range("command.thrust_n", self.thrust_n, 0.0, limits::THRUST_N)?;
-        self.torque_nm.check("command.torque_nm", limits::TORQUE_NM)?;
+        self.torque_nm
+            .check("command.torque_nm", limits::TORQUE_NM)?;
         if self.flags & !command_flags::ALL != 0 {
-            return Err(Invalid::UnknownValue { field: "command.flags", value: self.flags });
+            return Err(Invalid::UnknownValue {
+                field: "command.flags",
+                value: self.flags,
+            });
         }
         if self.has_flag(command_flags::ROTORS_VALID) {
             for f in self.rotor_thrusts_n {
                 check_range("command.rotor_thrusts_n", f, 0.0, limits::ROTOR_THRUST_N)?;
             }
         }
-        check_range("command.attitude_error_rad", self.attitude_error_rad, 0.0, limits::ATTITUDE_ERROR_RAD)?;
+        check_range(
+            "command.attitude_error_rad",
+            self.attitude_error_rad,
+            0.0,
+            limits::ATTITUDE_ERROR_RAD,
+        )?;
         Ok(())
     }
 }
@@ -734,10 +825,17 @@ u32_enum!(
     ControlCommand, "control.command" {
         /// Start ticking (the plant waits for it when launched with `--wait-for-start`).
         Start = 1 => "start",
+        /// The launcher has recorded every tick up to `tick`: in lockstep the
+        /// plant stays at most [`RECORDER_WINDOW_TICKS`] ahead of it, so the
+        /// recording is complete however slow the recorder is scheduled.
+        Progress = 2 => "progress",
     }
 );
 
-/// `control`: launcher to plant. Only `Start` for now; shutdown is by signal.
+/// How far (ticks) a lockstep plant may run ahead of the launcher's recording.
+pub const RECORDER_WINDOW_TICKS: u64 = 4096;
+
+/// `control`: launcher to plant: `Start`, then `Progress`; shutdown is by signal.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
 #[type_name("se3::RunControl/1")]
@@ -746,6 +844,8 @@ pub struct RunControl {
     /// [`ControlCommand`].
     pub command: u32,
     pub reserved: u32,
+    /// `Progress`: the last tick recorded without a gap.
+    pub tick: u64,
 }
 
 impl RunControl {
@@ -764,7 +864,9 @@ mod tests {
     use proptest::prelude::*;
 
     fn paper_state() -> RigidBodyState {
-        let printed = Matrix3::new(-0.25, -0.433, 0.866, 0.533, -0.808, -0.25, 0.808, 0.34, 0.433);
+        let printed = Matrix3::new(
+            -0.25, -0.433, 0.866, 0.533, -0.808, -0.25, 0.808, 0.34, 0.433,
+        );
         RigidBodyState {
             rho: Vector3::new(-1.0, 0.7, 4.0),
             r: so3::nearest_rotation(&printed).expect("rotation"),
@@ -815,12 +917,25 @@ mod tests {
         let mut m = VehicleTruth::default();
         m.set_state(&paper_state());
         m.velocity_body_m_s.y = f64::NAN;
-        assert_eq!(m.validate(), Err(Invalid::NonFinite { field: "truth.velocity_body_m_s" }));
+        assert_eq!(
+            m.validate(),
+            Err(Invalid::NonFinite {
+                field: "truth.velocity_body_m_s"
+            })
+        );
 
-        let mut c = ActuatorCommand { thrust_n: 4.0, ..Default::default() };
+        let mut c = ActuatorCommand {
+            thrust_n: 4.0,
+            ..Default::default()
+        };
         assert_eq!(c.validate(), Ok(()));
         c.torque_nm.z = f64::INFINITY;
-        assert_eq!(c.validate(), Err(Invalid::NonFinite { field: "command.torque_nm" }));
+        assert_eq!(
+            c.validate(),
+            Err(Invalid::NonFinite {
+                field: "command.torque_nm"
+            })
+        );
         c.torque_nm.z = 0.0;
         c.thrust_n = f64::NAN;
         let err = c.validate().expect_err("NaN thrust");
@@ -828,39 +943,99 @@ mod tests {
 
         let mut e = StateEstimate::default();
         e.attitude.w = f64::NAN;
-        assert_eq!(e.validate(), Err(Invalid::NonFinite { field: "estimate.attitude" }));
+        assert_eq!(
+            e.validate(),
+            Err(Invalid::NonFinite {
+                field: "estimate.attitude"
+            })
+        );
     }
 
     #[test]
     fn out_of_range_values_are_rejected() {
-        let c = ActuatorCommand { thrust_n: -0.1, ..Default::default() };
-        assert!(matches!(c.validate(), Err(Invalid::OutOfRange { field: "command.thrust_n", .. })));
-        let i = ImuSample { gyro_rad_s: Vec3::new(0.0, 40.0, 0.0), ..Default::default() };
-        assert!(matches!(i.validate(), Err(Invalid::OutOfRange { field: "imu.gyro_rad_s", .. })));
+        let c = ActuatorCommand {
+            thrust_n: -0.1,
+            ..Default::default()
+        };
+        assert!(matches!(
+            c.validate(),
+            Err(Invalid::OutOfRange {
+                field: "command.thrust_n",
+                ..
+            })
+        ));
         let i = ImuSample {
-            attitude: Quaternion { w: 0.9, x: 0.0, y: 0.0, z: 0.0 },
+            gyro_rad_s: Vec3::new(0.0, 40.0, 0.0),
+            ..Default::default()
+        };
+        assert!(matches!(
+            i.validate(),
+            Err(Invalid::OutOfRange {
+                field: "imu.gyro_rad_s",
+                ..
+            })
+        ));
+        let i = ImuSample {
+            attitude: Quaternion {
+                w: 0.9,
+                x: 0.0,
+                y: 0.0,
+                z: 0.0,
+            },
             flags: imu_flags::ATTITUDE_VALID,
             ..Default::default()
         };
-        assert!(matches!(i.validate(), Err(Invalid::NotUnitQuaternion { field: "imu.attitude", .. })));
+        assert!(matches!(
+            i.validate(),
+            Err(Invalid::NotUnitQuaternion {
+                field: "imu.attitude",
+                ..
+            })
+        ));
         // Without the validity flag the attitude is not looked at.
-        let i = ImuSample { attitude: Quaternion { w: 0.0, x: 0.0, y: 0.0, z: 0.0 }, ..Default::default() };
+        let i = ImuSample {
+            attitude: Quaternion {
+                w: 0.0,
+                x: 0.0,
+                y: 0.0,
+                z: 0.0,
+            },
+            ..Default::default()
+        };
         assert_eq!(i.validate(), Ok(()));
-        let t = VehicleTruth { flags: 1 << 20, ..Default::default() };
-        assert!(matches!(t.validate(), Err(Invalid::UnknownValue { field: "truth.flags", .. })));
+        let t = VehicleTruth {
+            flags: 1 << 20,
+            ..Default::default()
+        };
+        assert!(matches!(
+            t.validate(),
+            Err(Invalid::UnknownValue {
+                field: "truth.flags",
+                ..
+            })
+        ));
     }
 
     #[test]
     fn a_pose_fix_from_the_future_is_inconsistent() {
         let mut p = PoseFix {
-            header: Header { sample_time_ns: 200_000_000, ..Default::default() },
+            header: Header {
+                sample_time_ns: 200_000_000,
+                ..Default::default()
+            },
             measured_time_ns: 100_000_000,
             ..Default::default()
         };
         assert_eq!(p.validate(), Ok(()));
         assert_relative_eq!(p.measured_time_s(), 0.1);
         p.measured_time_ns = 300_000_000;
-        assert!(matches!(p.validate(), Err(Invalid::Inconsistent { field: "pose.measured_time_ns", .. })));
+        assert!(matches!(
+            p.validate(),
+            Err(Invalid::Inconsistent {
+                field: "pose.measured_time_ns",
+                ..
+            })
+        ));
     }
 
     #[test]
@@ -874,8 +1049,20 @@ mod tests {
         assert_eq!(s.validate(), Ok(()));
         assert_eq!(s.process_kind(), Ok(ProcessKind::Plant));
         s.mode = 99;
-        assert_eq!(s.validate(), Err(Invalid::UnknownValue { field: "status.mode", value: 99 }));
-        assert_eq!(RunControl::default().validate(), Err(Invalid::UnknownValue { field: "control.command", value: 0 }));
+        assert_eq!(
+            s.validate(),
+            Err(Invalid::UnknownValue {
+                field: "status.mode",
+                value: 99
+            })
+        );
+        assert_eq!(
+            RunControl::default().validate(),
+            Err(Invalid::UnknownValue {
+                field: "control.command",
+                value: 0
+            })
+        );
     }
 
     #[test]
@@ -906,7 +1093,10 @@ mod tests {
     fn messages_have_no_implicit_padding() {
         // Every field is 8-byte sized or paired to 8 bytes, so the size is the sum of the fields.
         assert_eq!(size_of::<Header>(), 32);
-        assert_eq!(size_of::<VehicleTruth>(), 32 + 24 + 32 + 24 * 3 + 8 + 24 + 32 + 16 + 8);
+        assert_eq!(
+            size_of::<VehicleTruth>(),
+            32 + 24 + 32 + 24 * 3 + 8 + 24 + 32 + 16 + 8
+        );
         assert_eq!(size_of::<ImuSample>(), 32 + 24 * 2 + 32 + 8 + 8);
         assert_eq!(size_of::<ActuatorCommand>(), 32 + 8 + 24 + 32 + 8 + 8 + 8);
         assert_eq!(size_of::<Status>() % 8, 0);

@@ -10,21 +10,24 @@
 //!
 //! | topic      | type                         | rate            | publisher (max)      | subscribers                         | service buffer | overflow   |
 //! |------------|------------------------------|-----------------|----------------------|-------------------------------------|----------------|------------|
-//! | `truth`    | [`msg::VehicleTruth`]        | 500 Hz (tick)   | se3-plant (1)        | sensors, estimator¹, launcher (6)   | 2048           | safe       |
-//! | `imu`      | [`msg::ImuSample`]           | 500 Hz          | se3-sensors (1)      | estimator, launcher (6)             | 2048           | safe       |
-//! | `pose`     | [`msg::PoseFix`]             | 100 Hz, delayed | se3-sensors (1)      | estimator, launcher (6)             | 2048           | safe       |
-//! | `estimate` | [`msg::StateEstimate`]       | 500 Hz          | se3-estimator (1)    | controller, launcher (6)            | 2048           | safe       |
-//! | `command`  | [`msg::ActuatorCommand`]     | 500 Hz          | se3-controller (**1**) | plant, launcher (6)               | 2048           | safe       |
+//! | `truth`    | [`msg::VehicleTruth`]        | 500 Hz (tick)   | se3-plant (1)        | sensors, estimator¹, launcher (6)   | 8192           | safe       |
+//! | `imu`      | [`msg::ImuSample`]           | 500 Hz          | se3-sensors (1)      | estimator, monitors (6)             | 8192           | safe       |
+//! | `pose`     | [`msg::PoseFix`]             | 100 Hz, delayed | se3-sensors (1)      | estimator, monitors (6)             | 8192           | safe       |
+//! | `estimate` | [`msg::StateEstimate`]       | 500 Hz          | se3-estimator (1)    | controller, launcher (6)            | 8192           | safe       |
+//! | `command`  | [`msg::ActuatorCommand`]     | 500 Hz          | se3-controller (**1**) | plant, launcher (6)               | 8192           | safe       |
 //! | `status`   | [`msg::Status`]              | 10 Hz each      | every process (8)    | launcher, monitors (4)              | 256            | safe       |
-//! | `control`  | [`msg::RunControl`]          | once            | launcher (2)         | plant (4)                           | 8, history 1   | safe       |
+//! | `control`  | [`msg::RunControl`]          | start, 100 Hz   | launcher (2)         | plant (4)                           | 8, history 1   | safe       |
 //!
 //! ¹ only with estimator kind `passthrough`.
 //!
 //! Buffers: a subscriber chooses its own queue up to the service's maximum
 //! ([`Qos::max_buffer_size`]). The recorder (launcher) asks for the maximum,
-//! 2048 samples = 4 s at 500 Hz, so it loses nothing while it sleeps between
-//! its 10 ms drains, even in lockstep at tens of times real time; the pipeline
-//! nodes ask for [`PIPELINE_BUFFER`] (they handle every sample as it comes). The
+//! 8192 samples = 16 s at 500 Hz, so it loses nothing while it sleeps between
+//! its 10 ms drains; in lockstep (tens of thousands of ticks per second) the
+//! plant also stays within [`msg::RECORDER_WINDOW_TICKS`] of the recorder's
+//! `Progress`, so a descheduled recorder slows the run instead of losing
+//! samples. The pipeline nodes ask for [`PIPELINE_BUFFER`] (they handle every
+//! sample as it comes). The
 //! queues use safe overflow (the oldest sample is overwritten), so a stalled
 //! subscriber never blocks a publisher; what it misses shows up as a
 //! sequence gap, counted as lost. `command` admits exactly one publisher: a
@@ -42,7 +45,9 @@ use iceoryx2::node::Node;
 use iceoryx2::prelude::*;
 use iceoryx2::service::attribute::{AttributeKey, AttributeValue};
 use iceoryx2::service::builder::event::{EventOpenError, EventOpenOrCreateError};
-use iceoryx2::service::builder::publish_subscribe::{PublishSubscribeOpenError, PublishSubscribeOpenOrCreateError};
+use iceoryx2::service::builder::publish_subscribe::{
+    PublishSubscribeOpenError, PublishSubscribeOpenOrCreateError,
+};
 use iceoryx2::service::port_factory::{event, publish_subscribe};
 use serde::{Deserialize, Serialize};
 
@@ -90,8 +95,15 @@ pub struct Qos {
 }
 
 impl Topic {
-    pub const ALL: [Topic; 7] =
-        [Topic::Truth, Topic::Imu, Topic::Pose, Topic::Estimate, Topic::Command, Topic::Status, Topic::Control];
+    pub const ALL: [Topic; 7] = [
+        Topic::Truth,
+        Topic::Imu,
+        Topic::Pose,
+        Topic::Estimate,
+        Topic::Command,
+        Topic::Status,
+        Topic::Control,
+    ];
 
     /// The last component of the service name.
     pub fn name(self) -> &'static str {
@@ -111,17 +123,26 @@ impl Topic {
         let stream = Qos {
             max_publishers: 1,
             max_subscribers: 6,
-            max_buffer_size: 2048,
+            max_buffer_size: 8192,
             history_size: 0,
             safe_overflow: true,
             max_borrowed: 2,
         };
         match self {
             Topic::Truth | Topic::Imu | Topic::Pose | Topic::Estimate | Topic::Command => stream,
-            Topic::Status => Qos { max_publishers: 8, max_subscribers: 4, max_buffer_size: 256, ..stream },
-            Topic::Control => {
-                Qos { max_publishers: 2, max_subscribers: 4, max_buffer_size: 8, history_size: 1, ..stream }
-            }
+            Topic::Status => Qos {
+                max_publishers: 8,
+                max_subscribers: 4,
+                max_buffer_size: 256,
+                ..stream
+            },
+            Topic::Control => Qos {
+                max_publishers: 2,
+                max_subscribers: 4,
+                max_buffer_size: 8,
+                history_size: 1,
+                ..stream
+            },
         }
     }
 
@@ -152,13 +173,21 @@ pub enum ContractError {
     )]
     Incompatible { service: String, detail: String },
     #[error("service {service} already has its maximum of {max} publisher(s){hint}")]
-    PublisherLimit { service: String, max: usize, hint: &'static str },
+    PublisherLimit {
+        service: String,
+        max: usize,
+        hint: &'static str,
+    },
     #[error("service {service} has no room for another subscriber (max {max})")]
     SubscriberLimit { service: String, max: usize },
     #[error("cannot open service {service}: {detail}")]
     Open { service: String, detail: String },
     #[error("{what} on service {service} failed: {detail}")]
-    Port { service: String, what: &'static str, detail: String },
+    Port {
+        service: String,
+        what: &'static str,
+        detail: String,
+    },
     #[error("cannot create iceoryx2 node {name}: {detail}")]
     Node { name: String, detail: String },
 }
@@ -167,8 +196,14 @@ pub enum ContractError {
 pub fn validate_instance(instance: &str) -> Result<(), ContractError> {
     let ok = !instance.is_empty()
         && instance.len() <= 32
-        && instance.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-');
-    if ok { Ok(()) } else { Err(ContractError::BadInstance(instance.to_string())) }
+        && instance
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-');
+    if ok {
+        Ok(())
+    } else {
+        Err(ContractError::BadInstance(instance.to_string()))
+    }
 }
 
 /// `se3/<instance>/<topic>`.
@@ -180,7 +215,10 @@ pub fn service_name_string(instance: &str, topic: Topic) -> String {
 pub fn service_name(instance: &str, topic: Topic) -> Result<ServiceName, ContractError> {
     validate_instance(instance)?;
     let name = service_name_string(instance, topic);
-    ServiceName::new(&name).map_err(|e| ContractError::BadName { name, reason: format!("{e:?}") })
+    ServiceName::new(&name).map_err(|e| ContractError::BadName {
+        name,
+        reason: format!("{e:?}"),
+    })
 }
 
 /// Node name of a process of an instance: `se3/<instance>/<kind>`.
@@ -190,8 +228,15 @@ pub fn node_name_string(instance: &str, kind: ProcessKind) -> String {
 
 /// The process a node name belongs to, if it is one of this instance's.
 pub fn kind_of_node(instance: &str, node_name: &str) -> Option<ProcessKind> {
-    let rest = node_name.strip_prefix(SERVICE_ROOT)?.strip_prefix('/')?.strip_prefix(instance)?.strip_prefix('/')?;
-    ProcessKind::ALL.iter().copied().find(|k| k.as_str() == rest)
+    let rest = node_name
+        .strip_prefix(SERVICE_ROOT)?
+        .strip_prefix('/')?
+        .strip_prefix(instance)?
+        .strip_prefix('/')?;
+    ProcessKind::ALL
+        .iter()
+        .copied()
+        .find(|k| k.as_str() == rest)
 }
 
 /// An iceoryx2 config: the defaults, with `prefix` as file prefix (`None` or
@@ -200,8 +245,10 @@ pub fn kind_of_node(instance: &str, node_name: &str) -> Option<ProcessKind> {
 pub fn iceoryx_config(prefix: Option<&str>) -> Result<Config, ContractError> {
     let mut cfg = Config::default();
     if let Some(p) = prefix.filter(|p| !p.is_empty()) {
-        cfg.global.prefix = FileName::new(p.as_bytes())
-            .map_err(|e| ContractError::BadName { name: p.to_string(), reason: format!("{e:?}") })?;
+        cfg.global.prefix = FileName::new(p.as_bytes()).map_err(|e| ContractError::BadName {
+            name: p.to_string(),
+            reason: format!("{e:?}"),
+        })?;
     }
     Ok(cfg)
 }
@@ -218,30 +265,50 @@ pub fn init_process_logging() {
     quiet_iceoryx_logs();
     let filter = tracing_subscriber::EnvFilter::try_from_env("SE3_LOG")
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).try_init();
+    let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_ansi(ansi)
+        .with_writer(std::io::stderr)
+        .try_init();
 }
 
 /// Creates this process's iceoryx2 node `se3/<instance>/<kind>` (signals are
 /// handled by the process, not by iceoryx2).
-pub fn create_node<S: Service>(cfg: &Config, instance: &str, kind: ProcessKind) -> Result<Node<S>, ContractError> {
+pub fn create_node<S: Service>(
+    cfg: &Config,
+    instance: &str,
+    kind: ProcessKind,
+) -> Result<Node<S>, ContractError> {
     validate_instance(instance)?;
     let name = node_name_string(instance, kind);
-    let node_name =
-        NodeName::new(&name).map_err(|e| ContractError::BadName { name: name.clone(), reason: format!("{e:?}") })?;
+    let node_name = NodeName::new(&name).map_err(|e| ContractError::BadName {
+        name: name.clone(),
+        reason: format!("{e:?}"),
+    })?;
     NodeBuilder::new()
         .name(&node_name)
         .config(cfg)
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<S>()
-        .map_err(|e| ContractError::Node { name, detail: format!("{e:?}") })
+        .map_err(|e| ContractError::Node {
+            name,
+            detail: format!("{e:?}"),
+        })
 }
 
 fn contract_verifier() -> Result<AttributeVerifier, ContractError> {
-    let bad = |what: &str| ContractError::BadName { name: what.to_string(), reason: "attribute".to_string() };
-    let key = AttributeKey::try_from(CONTRACT_VERSION_KEY).map_err(|_| bad(CONTRACT_VERSION_KEY))?;
+    let bad = |what: &str| ContractError::BadName {
+        name: what.to_string(),
+        reason: "attribute".to_string(),
+    };
+    let key =
+        AttributeKey::try_from(CONTRACT_VERSION_KEY).map_err(|_| bad(CONTRACT_VERSION_KEY))?;
     let version = msg::CONTRACT_VERSION.to_string();
     let value = AttributeValue::try_from(version.as_str()).map_err(|_| bad(&version))?;
-    AttributeVerifier::new().require(&key, &value).map_err(|_| bad(CONTRACT_VERSION_KEY))
+    AttributeVerifier::new()
+        .require(&key, &value)
+        .map_err(|_| bad(CONTRACT_VERSION_KEY))
 }
 
 /// A topic's publish-subscribe service and its wake-up event service.
@@ -254,7 +321,10 @@ pub struct Channel<S: Service, M: Message> {
 
 /// Opens (or creates) the channel of message type `M` on `instance`, with the
 /// topic's QoS and the contract-version check.
-pub fn open_channel<S: Service, M: Message>(node: &Node<S>, instance: &str) -> Result<Channel<S, M>, ContractError> {
+pub fn open_channel<S: Service, M: Message>(
+    node: &Node<S>,
+    instance: &str,
+) -> Result<Channel<S, M>, ContractError> {
     let topic = M::TOPIC;
     let name = service_name(instance, topic)?;
     let service = name.as_str().to_string();
@@ -279,7 +349,12 @@ pub fn open_channel<S: Service, M: Message>(node: &Node<S>, instance: &str) -> R
         .notifier_dead_event(EventId::new(EVENT_PUBLISHER_DEAD))
         .open_or_create_with_attributes(&verifier)
         .map_err(|e| event_error(&service, e))?;
-    Ok(Channel { instance: instance.to_string(), service, pubsub, event })
+    Ok(Channel {
+        instance: instance.to_string(),
+        service,
+        pubsub,
+        event,
+    })
 }
 
 fn pubsub_error(service: &str, e: PublishSubscribeOpenOrCreateError) -> ContractError {
@@ -287,9 +362,18 @@ fn pubsub_error(service: &str, e: PublishSubscribeOpenOrCreateError) -> Contract
     let service = service.to_string();
     match e {
         PublishSubscribeOpenOrCreateError::PublishSubscribeOpenError(
-            o @ (O::IncompatibleTypes | O::IncompatibleAttributes | O::VersionMismatch | O::IncompatibleOverflowBehavior),
-        ) => ContractError::Incompatible { service, detail: format!("{o:?}") },
-        other => ContractError::Open { service, detail: format!("{other:?}") },
+            o @ (O::IncompatibleTypes
+            | O::IncompatibleAttributes
+            | O::VersionMismatch
+            | O::IncompatibleOverflowBehavior),
+        ) => ContractError::Incompatible {
+            service,
+            detail: format!("{o:?}"),
+        },
+        other => ContractError::Open {
+            service,
+            detail: format!("{other:?}"),
+        },
     }
 }
 
@@ -298,8 +382,14 @@ fn event_error(service: &str, e: EventOpenOrCreateError) -> ContractError {
     match e {
         EventOpenOrCreateError::EventOpenError(
             o @ (EventOpenError::IncompatibleAttributes | EventOpenError::VersionMismatch),
-        ) => ContractError::Incompatible { service: format!("{service} (event)"), detail: format!("{o:?}") },
-        other => ContractError::Open { service: format!("{service} (event)"), detail: format!("{other:?}") },
+        ) => ContractError::Incompatible {
+            service: format!("{service} (event)"),
+            detail: format!("{o:?}"),
+        },
+        other => ContractError::Open {
+            service: format!("{service} (event)"),
+            detail: format!("{other:?}"),
+        },
     }
 }
 
@@ -316,9 +406,17 @@ impl<S: Service, M: Message> Channel<S, M> {
                 } else {
                     ": another process already publishes this topic"
                 };
-                ContractError::PublisherLimit { service: self.service.clone(), max, hint }
+                ContractError::PublisherLimit {
+                    service: self.service.clone(),
+                    max,
+                    hint,
+                }
             } else {
-                ContractError::Port { service: self.service.clone(), what: "creating the publisher", detail }
+                ContractError::Port {
+                    service: self.service.clone(),
+                    what: "creating the publisher",
+                    detail,
+                }
             }
         })?;
         let notifier = self
@@ -339,19 +437,35 @@ impl<S: Service, M: Message> Channel<S, M> {
     pub fn inlet(&self, buffer: usize) -> Result<Inlet<S, M>, ContractError> {
         let max = M::TOPIC.qos().max_subscribers;
         let buffer = buffer.clamp(1, M::TOPIC.qos().max_buffer_size);
-        let subscriber = self.pubsub.subscriber_builder().buffer_size(buffer).create().map_err(|e| {
-            let detail = format!("{e:?}");
-            if detail.contains("ExceedsMaxSupportedSubscribers") {
-                ContractError::SubscriberLimit { service: self.service.clone(), max }
-            } else {
-                ContractError::Port { service: self.service.clone(), what: "creating the subscriber", detail }
-            }
-        })?;
-        let listener = self.event.listener_builder().create().map_err(|e| ContractError::Port {
-            service: self.service.clone(),
-            what: "creating the listener",
-            detail: format!("{e:?}"),
-        })?;
+        let subscriber = self
+            .pubsub
+            .subscriber_builder()
+            .buffer_size(buffer)
+            .create()
+            .map_err(|e| {
+                let detail = format!("{e:?}");
+                if detail.contains("ExceedsMaxSupportedSubscribers") {
+                    ContractError::SubscriberLimit {
+                        service: self.service.clone(),
+                        max,
+                    }
+                } else {
+                    ContractError::Port {
+                        service: self.service.clone(),
+                        what: "creating the subscriber",
+                        detail,
+                    }
+                }
+            })?;
+        let listener = self
+            .event
+            .listener_builder()
+            .create()
+            .map_err(|e| ContractError::Port {
+                service: self.service.clone(),
+                what: "creating the listener",
+                detail: format!("{e:?}"),
+            })?;
         Ok(Inlet::new(self.service.clone(), subscriber, listener))
     }
 
@@ -376,11 +490,18 @@ pub enum ConfigError {
     #[error("cannot read config {path}: {message}")]
     Read { path: String, message: String },
     #[error("invalid config {origin}: [{section}]: {message}")]
-    Parse { origin: String, section: String, message: String },
+    Parse {
+        origin: String,
+        section: String,
+        message: String,
+    },
 }
 
 fn invalid(field: &str, message: String) -> ConfigError {
-    ConfigError::Invalid { field: field.to_string(), message }
+    ConfigError::Invalid {
+        field: field.to_string(),
+        message,
+    }
 }
 
 /// What the plant applies while it has no fresh command.
@@ -394,6 +515,22 @@ pub enum FailsafeMode {
     Hover,
     /// Zero thrust, zero torque (the vehicle falls).
     MotorsOff,
+}
+
+/// When the launcher pins the four processes onto one CPU.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CpuPinning {
+    /// In lockstep only (default): the loop is a strict pipeline, one process
+    /// works at a time, so one CPU loses nothing and every hop is a plain
+    /// context switch instead of a cross-CPU wake-up (about 3x the throughput
+    /// on a 2-vCPU VM, where waking an idle vCPU is expensive).
+    #[default]
+    Lockstep,
+    /// In both clock modes.
+    Always,
+    /// Never: the scheduler places the processes.
+    Never,
 }
 
 /// `[stack]`: how the processes run and watch each other.
@@ -420,6 +557,10 @@ pub struct StackConfig {
     pub plant_realtime_priority: u32,
     /// Plant, realtime: lock memory with `mlockall` (default false).
     pub lock_memory: bool,
+    /// When `se3 run` pins its four processes onto one CPU (default `lockstep`).
+    pub cpu_pinning: CpuPinning,
+    /// That CPU; -1 = the highest-numbered CPU the launcher may use (default -1).
+    pub pinned_cpu: i32,
 }
 
 impl Default for StackConfig {
@@ -435,6 +576,8 @@ impl Default for StackConfig {
             status_rate_hz: 10.0,
             plant_realtime_priority: 0,
             lock_memory: false,
+            cpu_pinning: CpuPinning::Lockstep,
+            pinned_cpu: -1,
         }
     }
 }
@@ -452,6 +595,25 @@ pub struct StackParams {
     pub status_period: Duration,
     pub plant_realtime_priority: u32,
     pub lock_memory: bool,
+    pub cpu_pinning: CpuPinning,
+    /// `None`: the highest-numbered allowed CPU.
+    pub pinned_cpu: Option<usize>,
+}
+
+impl StackParams {
+    /// The CPU the launcher pins the stack to in this clock mode, if any.
+    pub fn cpu_for(&self, lockstep: bool) -> Option<usize> {
+        let pin = match self.cpu_pinning {
+            CpuPinning::Lockstep => lockstep,
+            CpuPinning::Always => true,
+            CpuPinning::Never => false,
+        };
+        if !pin {
+            return None;
+        }
+        self.pinned_cpu
+            .or_else(|| crate::clock::allowed_cpus().last().copied())
+    }
 }
 
 fn positive_ms(field: &str, v: f64, max: f64) -> Result<Duration, ConfigError> {
@@ -469,30 +631,59 @@ impl StackConfig {
         if let Some(p) = &prefix
             && (p.len() > 32 || !p.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'_'))
         {
-            return Err(invalid("stack.iceoryx_prefix", format!("must be up to 32 of [A-Za-z0-9_], got {p:?}")));
+            return Err(invalid(
+                "stack.iceoryx_prefix",
+                format!("must be up to 32 of [A-Za-z0-9_], got {p:?}"),
+            ));
         }
-        if !(self.status_rate_hz.is_finite() && self.status_rate_hz > 0.0 && self.status_rate_hz <= 1000.0) {
-            return Err(invalid("stack.status_rate_hz", format!("must be in (0, 1000], got {}", self.status_rate_hz)));
+        if !(self.status_rate_hz.is_finite()
+            && self.status_rate_hz > 0.0
+            && self.status_rate_hz <= 1000.0)
+        {
+            return Err(invalid(
+                "stack.status_rate_hz",
+                format!("must be in (0, 1000], got {}", self.status_rate_hz),
+            ));
         }
         if self.plant_realtime_priority > 99 {
             return Err(invalid(
                 "stack.plant_realtime_priority",
-                format!("must be 0 (off) or 1..=99, got {}", self.plant_realtime_priority),
+                format!(
+                    "must be 0 (off) or 1..=99, got {}",
+                    self.plant_realtime_priority
+                ),
+            ));
+        }
+        if self.pinned_cpu < -1 || self.pinned_cpu >= 1024 {
+            return Err(invalid(
+                "stack.pinned_cpu",
+                format!("must be -1 (auto) or a CPU number, got {}", self.pinned_cpu),
             ));
         }
         Ok(StackParams {
             instance: self.instance.clone(),
             iceoryx_prefix: prefix,
-            command_timeout: positive_ms("stack.command_timeout_ms", self.command_timeout_ms, 60_000.0)?,
-            lockstep_timeout: positive_ms("stack.lockstep_timeout_ms", self.lockstep_timeout_ms, 600_000.0)?,
+            command_timeout: positive_ms(
+                "stack.command_timeout_ms",
+                self.command_timeout_ms,
+                60_000.0,
+            )?,
+            lockstep_timeout: positive_ms(
+                "stack.lockstep_timeout_ms",
+                self.lockstep_timeout_ms,
+                600_000.0,
+            )?,
             failsafe: self.failsafe,
             peer_deadline: positive_ms("stack.peer_deadline_ms", self.peer_deadline_ms, 600_000.0)?,
             late_threshold: Duration::from_secs_f64(
-                positive_ms("stack.late_threshold_us", self.late_threshold_us, 1e6)?.as_secs_f64() * 1e-3,
+                positive_ms("stack.late_threshold_us", self.late_threshold_us, 1e6)?.as_secs_f64()
+                    * 1e-3,
             ),
             status_period: Duration::from_secs_f64(1.0 / self.status_rate_hz),
             plant_realtime_priority: self.plant_realtime_priority,
             lock_memory: self.lock_memory,
+            cpu_pinning: self.cpu_pinning,
+            pinned_cpu: usize::try_from(self.pinned_cpu).ok(),
         })
     }
 }
@@ -553,14 +744,26 @@ impl RunSection {
 
     /// Checks the section; returns the time base.
     pub fn validate(&self) -> Result<crate::clock::TimeBase, ConfigError> {
-        if !(self.control_rate_hz.is_finite() && self.control_rate_hz >= 1.0 && self.control_rate_hz <= 100_000.0) {
-            return Err(invalid("run.control_rate_hz", format!("must be in [1, 100000], got {}", self.control_rate_hz)));
+        if !(self.control_rate_hz.is_finite()
+            && self.control_rate_hz >= 1.0
+            && self.control_rate_hz <= 100_000.0)
+        {
+            return Err(invalid(
+                "run.control_rate_hz",
+                format!("must be in [1, 100000], got {}", self.control_rate_hz),
+            ));
         }
         if !(self.duration_s.is_finite() && self.duration_s > 0.0) {
-            return Err(invalid("run.duration_s", format!("must be positive, got {}", self.duration_s)));
+            return Err(invalid(
+                "run.duration_s",
+                format!("must be positive, got {}", self.duration_s),
+            ));
         }
         if self.seed > i64::MAX as u64 {
-            return Err(invalid("run.seed", format!("must be below 2^63, got {}", self.seed)));
+            return Err(invalid(
+                "run.seed",
+                format!("must be below 2^63, got {}", self.seed),
+            ));
         }
         self.initial_state()?;
         Ok(crate::clock::TimeBase::from_rate_hz(self.control_rate_hz))
@@ -571,7 +774,10 @@ impl RunSection {
         let rows = self.initial_attitude_rows;
         let r = nalgebra::Matrix3::from_fn(|i, j| rows[i][j]);
         if !crate::so3::is_rotation(&r, 1e-9) {
-            return Err(invalid("run.initial_attitude_rows", format!("must be a rotation, got {rows:?}")));
+            return Err(invalid(
+                "run.initial_attitude_rows",
+                format!("must be a rotation, got {rows:?}"),
+            ));
         }
         let s = crate::RigidBodyState {
             rho: self.initial_position_m.into(),
@@ -596,8 +802,10 @@ pub struct ResolvedConfig {
 
 impl ResolvedConfig {
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| ConfigError::Read { path: path.display().to_string(), message: e.to_string() })?;
+        let text = std::fs::read_to_string(path).map_err(|e| ConfigError::Read {
+            path: path.display().to_string(),
+            message: e.to_string(),
+        })?;
         Self::parse(&text, &path.display().to_string())
     }
 
@@ -607,18 +815,27 @@ impl ResolvedConfig {
             section: "*".to_string(),
             message: e.to_string(),
         })?;
-        Ok(Self { origin: origin.to_string(), table })
+        Ok(Self {
+            origin: origin.to_string(),
+            table,
+        })
     }
 
     /// Deserialises table `name` (its `Default` when absent).
-    pub fn section<T: serde::de::DeserializeOwned + Default>(&self, name: &str) -> Result<T, ConfigError> {
+    pub fn section<T: serde::de::DeserializeOwned + Default>(
+        &self,
+        name: &str,
+    ) -> Result<T, ConfigError> {
         match self.table.get(name) {
             None => Ok(T::default()),
-            Some(v) => v.clone().try_into().map_err(|e: toml::de::Error| ConfigError::Parse {
-                origin: self.origin.clone(),
-                section: name.to_string(),
-                message: e.to_string(),
-            }),
+            Some(v) => v
+                .clone()
+                .try_into()
+                .map_err(|e: toml::de::Error| ConfigError::Parse {
+                    origin: self.origin.clone(),
+                    section: name.to_string(),
+                    message: e.to_string(),
+                }),
         }
     }
 }
@@ -682,6 +899,8 @@ pub struct NodeOptions {
     pub busy_poll: bool,
     /// Plant: wait for a `Start` on the control topic before tick 0.
     pub wait_for_start: bool,
+    /// Run on this CPU only (`--cpu`, set by the launcher per `stack.cpu_pinning`).
+    pub cpu: Option<usize>,
 }
 
 /// Everything a node needs besides its own library's sections.
@@ -699,11 +918,20 @@ pub struct NodeContext {
 }
 
 impl NodeContext {
-    /// Reads the config file and applies the command-line overrides.
+    /// Reads the config file and applies the command-line overrides (and
+    /// `--cpu`: pins the calling thread, a warning if refused).
     pub fn new(kind: ProcessKind, opts: &NodeOptions) -> Result<Self, ConfigError> {
+        if let Some(cpu) = opts.cpu
+            && !crate::clock::pin_to_cpu(cpu)
+        {
+            tracing::warn!(cpu, "cannot pin to the CPU; running unpinned");
+        }
         let config = match &opts.config {
             Some(path) => ResolvedConfig::load(path)?,
-            None => ResolvedConfig { origin: "(defaults)".to_string(), table: toml::Table::new() },
+            None => ResolvedConfig {
+                origin: "(defaults)".to_string(),
+                table: toml::Table::new(),
+            },
         };
         let mut stack_cfg: StackConfig = config.section("stack")?;
         if let Some(i) = &opts.instance {
@@ -723,7 +951,11 @@ impl NodeContext {
             stack,
             run,
             time,
-            clock: if opts.lockstep { msg::ClockMode::Lockstep } else { msg::ClockMode::Realtime },
+            clock: if opts.lockstep {
+                msg::ClockMode::Lockstep
+            } else {
+                msg::ClockMode::Realtime
+            },
             busy_poll: opts.busy_poll,
             wait_for_start: opts.wait_for_start,
             iceoryx,
@@ -764,9 +996,18 @@ mod tests {
     fn service_names_live_under_the_instance() {
         assert_eq!(service_name_string("bench", Topic::Imu), "se3/bench/imu");
         assert!(service_name("bench-2_x", Topic::Command).is_ok());
-        assert!(matches!(service_name("a/b", Topic::Imu), Err(ContractError::BadInstance(_))));
-        assert!(matches!(service_name("", Topic::Imu), Err(ContractError::BadInstance(_))));
-        assert_eq!(kind_of_node("bench", "se3/bench/controller"), Some(ProcessKind::Controller));
+        assert!(matches!(
+            service_name("a/b", Topic::Imu),
+            Err(ContractError::BadInstance(_))
+        ));
+        assert!(matches!(
+            service_name("", Topic::Imu),
+            Err(ContractError::BadInstance(_))
+        ));
+        assert_eq!(
+            kind_of_node("bench", "se3/bench/controller"),
+            Some(ProcessKind::Controller)
+        );
         assert_eq!(kind_of_node("bench", "se3/other/controller"), None);
         assert_eq!(kind_of_node("bench", "se3/bench/nonsense"), None);
     }
@@ -780,7 +1021,7 @@ mod tests {
         }
         assert_eq!(Topic::Command.qos().max_publishers, 1);
         // 4 s of 500 Hz data for the recorder.
-        assert!(Topic::Truth.qos().max_buffer_size >= 2000);
+        assert!(Topic::Truth.qos().max_buffer_size >= 2 * msg::RECORDER_WINDOW_TICKS as usize);
     }
 
     #[test]
@@ -791,13 +1032,22 @@ mod tests {
         let _first = ch.outlet().expect("first publisher");
         let node2 = create_node::<ipc::Service>(&cfg, "t1", ProcessKind::Other).expect("node");
         let ch2 = open_channel::<_, ActuatorCommand>(&node2, "t1").expect("channel");
-        let err = ch2.outlet().err().expect("second publisher must be refused");
-        assert!(matches!(err, ContractError::PublisherLimit { max: 1, .. }), "{err}");
+        let err = ch2
+            .outlet()
+            .err()
+            .expect("second publisher must be refused");
+        assert!(
+            matches!(err, ContractError::PublisherLimit { max: 1, .. }),
+            "{err}"
+        );
         assert!(err.to_string().contains("another controller"), "{err}");
         // Other topics admit monitors as extra subscribers, and statuses several publishers.
         let st = open_channel::<_, Status>(&node2, "t1").expect("status");
         let _a = st.outlet().expect("status publisher 1");
-        let _b = open_channel::<_, Status>(&node, "t1").expect("status").outlet().expect("status publisher 2");
+        let _b = open_channel::<_, Status>(&node, "t1")
+            .expect("status")
+            .outlet()
+            .expect("status publisher 2");
     }
 
     #[test]
@@ -812,14 +1062,22 @@ mod tests {
             .publish_subscribe::<StateEstimate>()
             .max_publishers(1)
             .max_subscribers(6)
-            .subscriber_max_buffer_size(2048)
-            .create_with_attributes(&AttributeSpecifier::new().define(&key, &old).expect("define"))
+            .subscriber_max_buffer_size(8192)
+            .create_with_attributes(
+                &AttributeSpecifier::new()
+                    .define(&key, &old)
+                    .expect("define"),
+            )
             .expect("old service");
-        let err = open_channel::<_, StateEstimate>(&node, "t2").err().expect("must refuse");
+        let err = open_channel::<_, StateEstimate>(&node, "t2")
+            .err()
+            .expect("must refuse");
         assert!(matches!(err, ContractError::Incompatible { .. }), "{err}");
         assert!(err.to_string().contains("se3/t2/estimate"), "{err}");
         // And a different message layout under the same name is refused too.
-        let err = open_channel::<_, VehicleTruthAsEstimate>(&node, "t2").err().expect("must refuse");
+        let err = open_channel::<_, VehicleTruthAsEstimate>(&node, "t2")
+            .err()
+            .expect("must refuse");
         assert!(matches!(err, ContractError::Incompatible { .. }), "{err}");
     }
 
@@ -866,20 +1124,38 @@ mod tests {
         assert_eq!(ticks, vec![0, 4]);
         let c = inlet.counters();
         assert_eq!((c.received, c.rejected, c.lost), (2, 1, 2));
-        assert_eq!(inlet.last_rejection().map(|r| r.to_string()), Some("truth.position_m is not finite".into()));
+        assert_eq!(
+            inlet.last_rejection().map(|r| r.to_string()),
+            Some("truth.position_m is not finite".into())
+        );
     }
 
     #[test]
     fn stack_config_is_validated_with_field_names() {
         assert!(StackConfig::default().validate().is_ok());
-        let err = StackConfig { command_timeout_ms: -1.0, ..Default::default() }.validate().expect_err("bad");
-        assert!(err.to_string().starts_with("stack.command_timeout_ms"), "{err}");
-        let err = StackConfig { instance: "a b".into(), ..Default::default() }.validate().expect_err("bad");
+        let err = StackConfig {
+            command_timeout_ms: -1.0,
+            ..Default::default()
+        }
+        .validate()
+        .expect_err("bad");
+        assert!(
+            err.to_string().starts_with("stack.command_timeout_ms"),
+            "{err}"
+        );
+        let err = StackConfig {
+            instance: "a b".into(),
+            ..Default::default()
+        }
+        .validate()
+        .expect_err("bad");
         assert!(err.to_string().starts_with("stack.instance"), "{err}");
         let cfg = ResolvedConfig::parse("[stack]\ncommand_timeot_ms = 3\n", "t").expect("toml");
         let err = cfg.section::<StackConfig>("stack").expect_err("typo");
         assert!(err.to_string().contains("command_timeot_ms"), "{err}");
-        let cfg = ResolvedConfig::parse("[stack]\nfailsafe = \"motors_off\"\n[other]\nx = 1\n", "t").expect("toml");
+        let cfg =
+            ResolvedConfig::parse("[stack]\nfailsafe = \"motors_off\"\n[other]\nx = 1\n", "t")
+                .expect("toml");
         let s: StackConfig = cfg.section("stack").expect("valid");
         assert_eq!(s.failsafe, FailsafeMode::MotorsOff);
         let r: RunSection = cfg.section("run").expect("absent is default");
@@ -891,19 +1167,36 @@ mod tests {
         let mut s = crate::RigidBodyState::at_rest();
         s.r = crate::so3::exp(&nalgebra::Vector3::new(0.3, -1.2, 2.0));
         s.rho.x = 0.1 + 0.2;
-        let run = RunSection { seed: 42, ..Default::default() }.with_initial_state(&s);
+        let run = RunSection {
+            seed: 42,
+            ..Default::default()
+        }
+        .with_initial_state(&s);
         let text = toml::to_string(&toml::Table::from_iter([(
             "run".to_string(),
             toml::Value::try_from(&run).expect("value"),
         )]))
         .expect("toml");
-        let back: RunSection = ResolvedConfig::parse(&text, "t").expect("parse").section("run").expect("run");
+        let back: RunSection = ResolvedConfig::parse(&text, "t")
+            .expect("parse")
+            .section("run")
+            .expect("run");
         assert_eq!(back, run);
         assert_eq!(back.initial_state().expect("state"), s);
-        assert!(RunSection { control_rate_hz: 0.0, ..Default::default() }.validate().is_err());
+        assert!(
+            RunSection {
+                control_rate_hz: 0.0,
+                ..Default::default()
+            }
+            .validate()
+            .is_err()
+        );
         let mut bad = RunSection::default();
         bad.initial_attitude_rows[0][0] = 2.0;
         let err = bad.validate().expect_err("not a rotation");
-        assert!(err.to_string().starts_with("run.initial_attitude_rows"), "{err}");
+        assert!(
+            err.to_string().starts_with("run.initial_attitude_rows"),
+            "{err}"
+        );
     }
 }

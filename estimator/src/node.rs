@@ -20,14 +20,15 @@
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
-use iceoryx2::port::listener::Listener;
 use iceoryx2::prelude::*;
 use se3_core::clock::{TimeBase, monotonic_ns};
 use se3_core::msg::{
-    ImuSample, Mode, PoseFix, ProcessKind, Quaternion, StateEstimate, Status, Vec3, VehicleTruth, estimate_flags,
-    imu_flags,
+    ImuSample, Mode, PoseFix, ProcessKind, Quaternion, StateEstimate, Status, Vec3, VehicleTruth,
+    estimate_flags, imu_flags,
 };
-use se3_core::services::{self, NodeContext, NodeError, PIPELINE_BUFFER, PeerWatch, RateLimit, StatusReporter};
+use se3_core::services::{
+    self, NodeContext, NodeError, PIPELINE_BUFFER, PeerWatch, RateLimit, StatusReporter,
+};
 
 use crate::config::{EstimatorConfig, EstimatorKind, SensorConfig};
 use crate::filter::Estimator;
@@ -45,9 +46,21 @@ pub struct SensorsCore {
 
 impl SensorsCore {
     pub fn new(cfg: &SensorConfig, seed: u64, time: TimeBase) -> Result<Self, NodeError> {
-        let params = cfg.validate().map_err(|e| NodeError::Config(e.to_string()))?;
-        let noise_std_m = if params.ideal { 0.0 } else { params.position_noise_std_m };
-        Ok(Self { model: SensorModel::new(&params, seed), time, noise_std_m, last_tick: None, late: 0 })
+        let params = cfg
+            .validate()
+            .map_err(|e| NodeError::Config(e.to_string()))?;
+        let noise_std_m = if params.ideal {
+            0.0
+        } else {
+            params.position_noise_std_m
+        };
+        Ok(Self {
+            model: SensorModel::new(&params, seed),
+            time,
+            noise_std_m,
+            last_tick: None,
+            late: 0,
+        })
     }
 
     /// The fix released at this tick (if any) and the IMU sample, for a validated truth.
@@ -59,14 +72,20 @@ impl SensorsCore {
         }
         self.last_tick = Some(k);
         let t = self.time.time_s(k);
-        let out = self.model.sample(t, &truth.state(), &truth.specific_force_body_m_s2.into());
+        let out = self
+            .model
+            .sample(t, &truth.state(), &truth.specific_force_body_m_s2.into());
         let pose = out.position.map(|p| PoseFix {
             measured_time_ns: self.time.ns_of_seconds(p.t_measured),
             position_m: p.position.into(),
             noise_std_m: self.noise_std_m,
             ..Default::default()
         });
-        let mut imu = ImuSample { gyro_rad_s: out.imu.gyro.into(), accel_m_s2: out.imu.accel.into(), ..Default::default() };
+        let mut imu = ImuSample {
+            gyro_rad_s: out.imu.gyro.into(),
+            accel_m_s2: out.imu.accel.into(),
+            ..Default::default()
+        };
         if let Some(a) = out.attitude {
             imu.attitude = Quaternion::from_rotation_matrix(&a.r);
             imu.attitude_time_ns = self.time.ns_of_seconds(a.t);
@@ -92,9 +111,18 @@ pub struct EstimatorCore {
 
 impl EstimatorCore {
     pub fn new(cfg: &EstimatorConfig, time: TimeBase) -> Result<Self, NodeError> {
-        let params = cfg.validate().map_err(|e| NodeError::Config(e.to_string()))?;
+        let params = cfg
+            .validate()
+            .map_err(|e| NodeError::Config(e.to_string()))?;
         let filter = (params.kind == EstimatorKind::Filter).then(|| Estimator::new(&params));
-        Ok(Self { filter, time, pending: [None; PENDING], last_tick: None, late: 0, pending_overflow: 0 })
+        Ok(Self {
+            filter,
+            time,
+            pending: [None; PENDING],
+            last_tick: None,
+            late: 0,
+            pending_overflow: 0,
+        })
     }
 
     pub fn is_passthrough(&self) -> bool {
@@ -113,8 +141,10 @@ impl EstimatorCore {
         } else {
             // Full: drop the oldest.
             self.pending_overflow += 1;
-            if let Some(oldest) =
-                self.pending.iter_mut().min_by_key(|p| p.map_or(u64::MAX, |f| f.header.tick))
+            if let Some(oldest) = self
+                .pending
+                .iter_mut()
+                .min_by_key(|p| p.map_or(u64::MAX, |f| f.header.tick))
             {
                 *oldest = Some(fix);
             }
@@ -139,7 +169,11 @@ impl EstimatorCore {
         }
         self.last_tick = Some(k);
         let time = self.time;
-        let reading = ImuReading { t: time.time_s(k), gyro: imu.gyro_rad_s.into(), accel: imu.accel_m_s2.into() };
+        let reading = ImuReading {
+            t: time.time_s(k),
+            gyro: imu.gyro_rad_s.into(),
+            accel: imu.accel_m_s2.into(),
+        };
         let mut fixes = [None; PENDING];
         let mut n = 0;
         while let Some(f) = self.take_due_fix(k) {
@@ -150,11 +184,17 @@ impl EstimatorCore {
         // Rejections are counted by the filter itself (`rejected_count`).
         let _ = filter.on_imu(&reading);
         if imu.attitude_valid() {
-            let a = AttitudeReading { t: time.seconds_of_ns(imu.attitude_time_ns), r: imu.attitude.to_rotation_matrix() };
+            let a = AttitudeReading {
+                t: time.seconds_of_ns(imu.attitude_time_ns),
+                r: imu.attitude.to_rotation_matrix(),
+            };
             let _ = filter.on_attitude(&a);
         }
         for f in fixes.iter().flatten() {
-            let p = PositionReading { t_measured: time.seconds_of_ns(f.measured_time_ns), position: f.position_m.into() };
+            let p = PositionReading {
+                t_measured: time.seconds_of_ns(f.measured_time_ns),
+                position: f.position_m.into(),
+            };
             let _ = filter.on_position(&p);
         }
         let e = filter.estimate();
@@ -162,15 +202,25 @@ impl EstimatorCore {
             gyro_bias_rad_s: e.gyro_bias.into(),
             accel_bias_m_s2: e.accel_bias.into(),
             position_std_m: e.position_std.into(),
-            flags: if filter.initialized() { estimate_flags::INITIALIZED } else { 0 },
+            flags: if filter.initialized() {
+                estimate_flags::INITIALIZED
+            } else {
+                0
+            },
             ..Default::default()
         };
         msg.set_state(&e.state);
         // Before initialisation the KF's covariance may exceed the contract's range.
         msg.position_std_m = Vec3::new(
-            msg.position_std_m.x.min(se3_core::msg::limits::POSITION_STD_M),
-            msg.position_std_m.y.min(se3_core::msg::limits::POSITION_STD_M),
-            msg.position_std_m.z.min(se3_core::msg::limits::POSITION_STD_M),
+            msg.position_std_m
+                .x
+                .min(se3_core::msg::limits::POSITION_STD_M),
+            msg.position_std_m
+                .y
+                .min(se3_core::msg::limits::POSITION_STD_M),
+            msg.position_std_m
+                .z
+                .min(se3_core::msg::limits::POSITION_STD_M),
         );
         Some(msg)
     }
@@ -194,13 +244,6 @@ impl EstimatorCore {
     }
 }
 
-fn waitset<S: Service>() -> Result<WaitSet<S>, NodeError> {
-    WaitSetBuilder::new()
-        .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<S>()
-        .map_err(|e| NodeError::Runtime(format!("cannot create the WaitSet: {e:?}")))
-}
-
 /// Silent-input bookkeeping shared by the two nodes.
 struct Silence {
     log: RateLimit,
@@ -208,22 +251,27 @@ struct Silence {
 }
 
 impl Silence {
+    /// After every wake-up: an input silent for longer than the deadline is a
+    /// silent peer (one miss per silence episode; data coming back ends it).
     fn check<S: Service>(
         &mut self,
-        missed: bool,
         last_rx_ns: u64,
         peer: &str,
         status: &mut StatusReporter<S>,
     ) -> Result<(), NodeError> {
         let now = monotonic_ns();
         let silent_for = now.saturating_sub(last_rx_ns);
-        if last_rx_ns > 0 && (missed || silent_for > self.deadline_ns) {
-            status.status.deadline_misses += 1;
+        if last_rx_ns > 0 && silent_for > self.deadline_ns {
             if status.mode() == Mode::Running {
+                status.status.deadline_misses += 1;
                 status.set_mode(Mode::PeerLost)?;
             }
             if let Some(suppressed) = self.log.allow(now) {
-                tracing::warn!(suppressed, "no input from {peer} for {:.0} ms (silent peer)", silent_for as f64 * 1e-6);
+                tracing::warn!(
+                    suppressed,
+                    "no input from {peer} for {:.0} ms (silent peer)",
+                    silent_for as f64 * 1e-6
+                );
             }
         }
         Ok(())
@@ -231,41 +279,35 @@ impl Silence {
 }
 
 /// Runs the sensor node until `shutdown` is set.
-pub fn run_sensors<S: Service>(ctx: &NodeContext, shutdown: &AtomicBool) -> Result<(), NodeError>
-where
-    Listener<S>: SynchronousMultiplexing,
-{
+pub fn run_sensors<S: Service>(ctx: &NodeContext, shutdown: &AtomicBool) -> Result<(), NodeError> {
     let cfg: SensorConfig = ctx.config.section("sensors")?;
     let mut core = SensorsCore::new(&cfg, ctx.run.seed, ctx.time)?;
     let instance = ctx.instance();
     let node = services::create_node::<S>(&ctx.iceoryx, instance, ProcessKind::Sensors)?;
-    let truth_in = services::open_channel::<S, VehicleTruth>(&node, instance)?.inlet(PIPELINE_BUFFER)?;
+    let truth_in =
+        services::open_channel::<S, VehicleTruth>(&node, instance)?.inlet(PIPELINE_BUFFER)?;
     let mut imu_out = services::open_channel::<S, ImuSample>(&node, instance)?.outlet()?;
     let mut pose_out = services::open_channel::<S, PoseFix>(&node, instance)?.outlet()?;
     let statuses = services::open_channel::<S, Status>(&node, instance)?;
-    let mut status = StatusReporter::new(statuses.outlet()?, ProcessKind::Sensors, ctx.clock, ctx.stack.status_period);
+    let mut status = StatusReporter::new(
+        statuses.outlet()?,
+        ProcessKind::Sensors,
+        ctx.clock,
+        ctx.stack.status_period,
+    );
     let mut peers = PeerWatch::new(instance, Duration::from_millis(500));
     let deadline = ctx.input_deadline();
-    let mut silence = Silence { log: RateLimit::new(1_000_000_000), deadline_ns: deadline.as_nanos() as u64 };
-    let ws = waitset::<S>()?;
-    let guard = ws
-        .attach_deadline(truth_in.listener(), deadline)
-        .map_err(|e| NodeError::Runtime(format!("cannot attach the truth listener: {e:?}")))?;
+    let mut silence = Silence {
+        log: RateLimit::new(1_000_000_000),
+        deadline_ns: deadline.as_nanos() as u64,
+    };
     tracing::info!(instance, ideal = cfg.ideal, seed = ctx.run.seed, clock = %ctx.clock, "se3-sensors ready: truth -> imu, pose");
     status.publish_now()?;
     while !shutdown.load(Ordering::Relaxed) {
-        let mut missed = false;
         if ctx.busy_poll {
-            std::hint::spin_loop();
+            std::thread::yield_now();
         } else {
-            ws.wait_and_process_once_with_timeout(
-                |id| {
-                    missed |= id.has_missed_deadline(&guard);
-                    CallbackProgression::Continue
-                },
-                Duration::from_millis(50),
-            )
-            .map_err(|e| NodeError::Runtime(format!("WaitSet: {e:?}")))?;
+            truth_in.wait(Duration::from_millis(50))?;
         }
         if truth_in.clear_events()? {
             tracing::warn!("the truth publisher (se3-plant) died");
@@ -283,7 +325,7 @@ where
                 (status.tick, status.sample_time_ns) = (k, t_ns);
             }
         }
-        silence.check(missed && !ctx.busy_poll, truth_in.last_receive_ns(), "se3-plant (truth)", &mut status)?;
+        silence.check(truth_in.last_receive_ns(), "se3-plant (truth)", &mut status)?;
         let c = truth_in.counters();
         let s = &mut status.status;
         (s.received, s.rejected, s.lost, s.late) = (c.received, c.rejected, c.lost, core.late);
@@ -294,25 +336,37 @@ where
     }
     status.set_mode(Mode::Stopped)?;
     status.publish_now()?;
-    tracing::info!(received = status.status.received, rejected = status.status.rejected, "se3-sensors stopped");
+    tracing::info!(
+        received = status.status.received,
+        rejected = status.status.rejected,
+        "se3-sensors stopped"
+    );
     Ok(())
 }
 
 /// Runs the estimator node until `shutdown` is set.
-pub fn run_estimator<S: Service>(ctx: &NodeContext, shutdown: &AtomicBool) -> Result<(), NodeError>
-where
-    Listener<S>: SynchronousMultiplexing,
-{
+pub fn run_estimator<S: Service>(
+    ctx: &NodeContext,
+    shutdown: &AtomicBool,
+) -> Result<(), NodeError> {
     let cfg: EstimatorConfig = ctx.config.section("estimator")?;
     let mut core = EstimatorCore::new(&cfg, ctx.time)?;
     let instance = ctx.instance();
     let node = services::create_node::<S>(&ctx.iceoryx, instance, ProcessKind::Estimator)?;
     let mut estimate_out = services::open_channel::<S, StateEstimate>(&node, instance)?.outlet()?;
     let statuses = services::open_channel::<S, Status>(&node, instance)?;
-    let mut status = StatusReporter::new(statuses.outlet()?, ProcessKind::Estimator, ctx.clock, ctx.stack.status_period);
+    let mut status = StatusReporter::new(
+        statuses.outlet()?,
+        ProcessKind::Estimator,
+        ctx.clock,
+        ctx.stack.status_period,
+    );
     let mut peers = PeerWatch::new(instance, Duration::from_millis(500));
     let deadline = ctx.input_deadline();
-    let mut silence = Silence { log: RateLimit::new(1_000_000_000), deadline_ns: deadline.as_nanos() as u64 };
+    let mut silence = Silence {
+        log: RateLimit::new(1_000_000_000),
+        deadline_ns: deadline.as_nanos() as u64,
+    };
     tracing::info!(
         instance,
         kind = if core.is_passthrough() { "passthrough" } else { "filter" },
@@ -321,25 +375,14 @@ where
         if core.is_passthrough() { "truth -> estimate" } else { "imu, pose -> estimate" }
     );
     status.publish_now()?;
-    let ws = waitset::<S>()?;
     if core.is_passthrough() {
-        let truth_in = services::open_channel::<S, VehicleTruth>(&node, instance)?.inlet(PIPELINE_BUFFER)?;
-        let guard = ws
-            .attach_deadline(truth_in.listener(), deadline)
-            .map_err(|e| NodeError::Runtime(format!("cannot attach the truth listener: {e:?}")))?;
+        let truth_in =
+            services::open_channel::<S, VehicleTruth>(&node, instance)?.inlet(PIPELINE_BUFFER)?;
         while !shutdown.load(Ordering::Relaxed) {
-            let mut missed = false;
             if ctx.busy_poll {
-                std::hint::spin_loop();
+                std::thread::yield_now();
             } else {
-                ws.wait_and_process_once_with_timeout(
-                    |id| {
-                        missed |= id.has_missed_deadline(&guard);
-                        CallbackProgression::Continue
-                    },
-                    Duration::from_millis(50),
-                )
-                .map_err(|e| NodeError::Runtime(format!("WaitSet: {e:?}")))?;
+                truth_in.wait(Duration::from_millis(50))?;
             }
             if truth_in.clear_events()? {
                 tracing::warn!("the truth publisher (se3-plant) died");
@@ -350,10 +393,11 @@ where
                 }
                 if let Some(e) = core.on_truth(&truth) {
                     estimate_out.publish(e, truth.header.tick, truth.header.sample_time_ns)?;
-                    (status.tick, status.sample_time_ns) = (truth.header.tick, truth.header.sample_time_ns);
+                    (status.tick, status.sample_time_ns) =
+                        (truth.header.tick, truth.header.sample_time_ns);
                 }
             }
-            silence.check(missed && !ctx.busy_poll, truth_in.last_receive_ns(), "se3-plant (truth)", &mut status)?;
+            silence.check(truth_in.last_receive_ns(), "se3-plant (truth)", &mut status)?;
             let c = truth_in.counters();
             let s = &mut status.status;
             (s.received, s.rejected, s.lost, s.late) = (c.received, c.rejected, c.lost, core.late);
@@ -363,27 +407,15 @@ where
             peers.poll(&node, now, |e| tracing::warn!("peer lost: {e}"));
         }
     } else {
-        let imu_in = services::open_channel::<S, ImuSample>(&node, instance)?.inlet(PIPELINE_BUFFER)?;
-        let pose_in = services::open_channel::<S, PoseFix>(&node, instance)?.inlet(PIPELINE_BUFFER)?;
-        let imu_guard = ws
-            .attach_deadline(imu_in.listener(), deadline)
-            .map_err(|e| NodeError::Runtime(format!("cannot attach the imu listener: {e:?}")))?;
-        let _pose_guard = ws
-            .attach_notification(pose_in.listener())
-            .map_err(|e| NodeError::Runtime(format!("cannot attach the pose listener: {e:?}")))?;
+        let imu_in =
+            services::open_channel::<S, ImuSample>(&node, instance)?.inlet(PIPELINE_BUFFER)?;
+        let pose_in =
+            services::open_channel::<S, PoseFix>(&node, instance)?.inlet(PIPELINE_BUFFER)?;
         while !shutdown.load(Ordering::Relaxed) {
-            let mut missed = false;
             if ctx.busy_poll {
-                std::hint::spin_loop();
+                std::thread::yield_now();
             } else {
-                ws.wait_and_process_once_with_timeout(
-                    |id| {
-                        missed |= id.has_missed_deadline(&imu_guard);
-                        CallbackProgression::Continue
-                    },
-                    Duration::from_millis(50),
-                )
-                .map_err(|e| NodeError::Runtime(format!("WaitSet: {e:?}")))?;
+                imu_in.wait(Duration::from_millis(50))?;
             }
             if imu_in.clear_events()? | pose_in.clear_events()? {
                 tracing::warn!("a sensor publisher (se3-sensors) died");
@@ -401,10 +433,11 @@ where
                 }
                 if let Some(e) = core.on_imu(&imu) {
                     estimate_out.publish(e, imu.header.tick, imu.header.sample_time_ns)?;
-                    (status.tick, status.sample_time_ns) = (imu.header.tick, imu.header.sample_time_ns);
+                    (status.tick, status.sample_time_ns) =
+                        (imu.header.tick, imu.header.sample_time_ns);
                 }
             }
-            silence.check(missed && !ctx.busy_poll, imu_in.last_receive_ns(), "se3-sensors (imu)", &mut status)?;
+            silence.check(imu_in.last_receive_ns(), "se3-sensors (imu)", &mut status)?;
             let (ci, cp) = (imu_in.counters(), pose_in.counters());
             let s = &mut status.status;
             s.received = ci.received + cp.received;
@@ -419,7 +452,11 @@ where
     }
     status.set_mode(Mode::Stopped)?;
     status.publish_now()?;
-    tracing::info!(received = status.status.received, rejected = status.status.rejected, "se3-estimator stopped");
+    tracing::info!(
+        received = status.status.received,
+        rejected = status.status.rejected,
+        "se3-estimator stopped"
+    );
     Ok(())
 }
 
@@ -431,7 +468,12 @@ mod tests {
 
     fn truth(tick: u64) -> VehicleTruth {
         let mut t = VehicleTruth {
-            header: Header { tick, seq: tick, sample_time_ns: tick * 2_000_000, ..Default::default() },
+            header: Header {
+                tick,
+                seq: tick,
+                sample_time_ns: tick * 2_000_000,
+                ..Default::default()
+            },
             specific_force_body_m_s2: Vec3::new(0.0, 0.0, -9.81),
             ..Default::default()
         };
@@ -464,7 +506,10 @@ mod tests {
     #[test]
     fn passthrough_forwards_the_truth_exactly() {
         let mut e = EstimatorCore::new(
-            &EstimatorConfig { kind: EstimatorKind::Passthrough, ..Default::default() },
+            &EstimatorConfig {
+                kind: EstimatorKind::Passthrough,
+                ..Default::default()
+            },
             TimeBase::from_rate_hz(500.0),
         )
         .expect("valid");
@@ -498,9 +543,16 @@ mod tests {
             last = Some(est);
         }
         // The first fix arrives after the 0.1 s delay (50 ticks).
-        assert!(initialized_at.is_some_and(|k| k >= 50), "{initialized_at:?}");
+        assert!(
+            initialized_at.is_some_and(|k| k >= 50),
+            "{initialized_at:?}"
+        );
         let est = last.expect("estimates");
         // At rest at the origin with 1 cm noise: a few cm after 2 s.
-        assert!(nalgebra::Vector3::from(est.position_m).norm() < 0.05, "{:?}", est.position_m);
+        assert!(
+            nalgebra::Vector3::from(est.position_m).norm() < 0.05,
+            "{:?}",
+            est.position_m
+        );
     }
 }

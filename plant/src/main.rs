@@ -36,6 +36,9 @@ struct Args {
     /// Wait for the launcher's start message before tick 0.
     #[arg(long)]
     wait_for_start: bool,
+    /// Run on this CPU only (set by `se3 run` per `stack.cpu_pinning`).
+    #[arg(long)]
+    cpu: Option<usize>,
     /// Exit when the parent process dies (set by `se3 run`).
     #[arg(long)]
     die_with_parent: bool,
@@ -53,6 +56,7 @@ fn main() -> ExitCode {
         iceoryx_prefix: args.iceoryx_prefix,
         lockstep: args.lockstep,
         busy_poll: args.busy_poll,
+        cpu: args.cpu,
         wait_for_start: args.wait_for_start,
     };
     let ctx = match NodeContext::new(ProcessKind::Plant, &opts) {

@@ -11,6 +11,9 @@
 //!   stale, a wake-up later than `stack.late_threshold_us` as a late tick.
 //! - `--lockstep`: publishes truth `k`, waits for the command of tick `k`,
 //!   steps, publishes `k+1`: as fast as the processes allow, deterministic.
+//!   Started by the launcher (`--wait-for-start`), it also stays within
+//!   `RECORDER_WINDOW_TICKS` of the launcher's `Progress`, so the recording is
+//!   complete even when the launcher is descheduled.
 //!
 //! Command timeout and failsafe: in realtime, when no valid command arrived
 //! for `stack.command_timeout_ms` (default 20 ms), the plant enters the
@@ -31,8 +34,8 @@ use std::time::Duration;
 use iceoryx2::prelude::*;
 use se3_core::clock::{self, PeriodicTimer, TimeBase, monotonic_ns};
 use se3_core::msg::{
-    ActuatorCommand, ClockMode, ControlCommand, Mode, ProcessKind, RunControl, Status,
-    VehicleTruth, truth_flags,
+    ActuatorCommand, ClockMode, ControlCommand, Mode, ProcessKind, RECORDER_WINDOW_TICKS,
+    RunControl, Status, VehicleTruth, truth_flags,
 };
 use se3_core::services::{
     self, FailsafeMode, NodeContext, NodeError, PIPELINE_BUFFER, PeerWatch, StatusReporter,
@@ -294,7 +297,13 @@ pub fn run<S: Service>(ctx: &NodeContext, shutdown: &AtomicBool) -> Result<(), N
     io.status.set_mode(Mode::Running)?;
     match ctx.clock {
         ClockMode::Realtime => run_realtime(ctx, &node, &mut core, &mut io, last_tick, shutdown)?,
-        ClockMode::Lockstep => run_lockstep(ctx, &node, &mut core, &mut io, last_tick, shutdown)?,
+        ClockMode::Lockstep => {
+            // Paced by the launcher's recording only when a launcher started us.
+            let recorder = ctx.wait_for_start.then_some(&control_in);
+            run_lockstep(
+                ctx, &node, &mut core, &mut io, last_tick, recorder, shutdown,
+            )?
+        }
     }
     if core.tick() >= last_tick {
         io.status.set_mode(Mode::Finished)?;
@@ -405,19 +414,46 @@ fn run_realtime<S: Service>(
     Ok(())
 }
 
+/// The newest `Progress` tick on the control topic (`current` if none).
+fn recorded_up_to<S: Service>(
+    control_in: &services::Inlet<S, RunControl>,
+    current: u64,
+) -> Result<u64, NodeError> {
+    let mut up_to = current;
+    while let Some(c) = control_in.take()? {
+        if ControlCommand::try_from(c.command) == Ok(ControlCommand::Progress) {
+            up_to = up_to.max(c.tick);
+        }
+    }
+    Ok(up_to)
+}
+
+#[allow(clippy::too_many_arguments)]
 fn run_lockstep<S: Service>(
     ctx: &NodeContext,
     node: &Node<S>,
     core: &mut PlantCore,
     io: &mut Io<S>,
     last_tick: u64,
+    recorder: Option<&services::Inlet<S, RunControl>>,
     shutdown: &AtomicBool,
 ) -> Result<(), NodeError> {
     let timeout_ns = ctx.stack.lockstep_timeout.as_nanos() as u64;
     let mut late = 0u64;
+    let mut recorded = 0u64;
     io.publish_truth(core)?;
     while core.tick() < last_tick && !shutdown.load(Ordering::Relaxed) {
         let k = core.tick();
+        // Stay within the recorder's window, so that it never loses a sample.
+        if let Some(control_in) = recorder {
+            if k.is_multiple_of(256) || k >= recorded + RECORDER_WINDOW_TICKS {
+                recorded = recorded_up_to(control_in, recorded)?;
+            }
+            while k >= recorded + RECORDER_WINDOW_TICKS && !shutdown.load(Ordering::Relaxed) {
+                control_in.wait(Duration::from_millis(10))?;
+                recorded = recorded_up_to(control_in, recorded)?;
+            }
+        }
         let published_ns = monotonic_ns();
         let mut command = None;
         loop {
@@ -443,7 +479,7 @@ fn run_lockstep<S: Service>(
                 break;
             }
             if ctx.busy_poll {
-                std::hint::spin_loop();
+                std::thread::yield_now();
             } else {
                 io.command_in.wait(Duration::from_millis(20))?;
             }
@@ -460,7 +496,7 @@ fn run_lockstep<S: Service>(
         core.step(command.as_ref());
         io.publish_truth(core)?;
         io.status.status.late = late;
-        if core.tick() % 64 == 0 {
+        if core.tick().is_multiple_of(64) {
             io.housekeeping(node, core, None)?;
         }
     }

@@ -1,1 +1,2 @@
 //! Cross-crate tests live in tests/.
+pub mod stack;

@@ -22,7 +22,8 @@ enum Command {
     Sim(SimArgs),
     /// Random initial conditions on the model-matched vehicle: the region of attraction.
     Montecarlo(MonteCarloArgs),
-    // LEAD-TODO: `Run(se3_tools::run::RunArgs)` once the launcher module lands.
+    /// The multi-process stack over iceoryx2 (plant, sensors, estimator, controller).
+    Run(se3_tools::run::RunArgs),
 }
 
 #[derive(clap::Args)]
@@ -70,6 +71,7 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Sim(a) => run_sim(a).map(|()| 0),
         Command::Montecarlo(a) => run_montecarlo(a).map(|()| 0),
+        Command::Run(a) => se3_tools::run::main(a),
     };
     match result {
         Ok(code) => ExitCode::from(code.clamp(0, 255) as u8),

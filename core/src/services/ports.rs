@@ -29,7 +29,11 @@ pub struct RateLimit {
 
 impl RateLimit {
     pub fn new(period_ns: u64) -> Self {
-        Self { period_ns, next_ns: 0, suppressed: 0 }
+        Self {
+            period_ns,
+            next_ns: 0,
+            suppressed: 0,
+        }
     }
 
     /// `Some(suppressed since the last line)` when a line may be logged now.
@@ -56,21 +60,43 @@ pub struct Outlet<S: Service, M: Message> {
 }
 
 impl<S: Service, M: Message> Outlet<S, M> {
-    pub(crate) fn new(service: String, publisher: Publisher<S, M, ()>, notifier: Notifier<S>) -> Self {
-        Self { service, publisher, notifier, seq: 0, published: 0 }
+    pub(crate) fn new(
+        service: String,
+        publisher: Publisher<S, M, ()>,
+        notifier: Notifier<S>,
+    ) -> Self {
+        Self {
+            service,
+            publisher,
+            notifier,
+            seq: 0,
+            published: 0,
+        }
     }
 
     /// Publishes `msg` for truth tick `tick` at simulated time `sample_time_ns`
     /// (the header is overwritten) and wakes the listeners. Returns the header sent.
-    pub fn publish(&mut self, mut msg: M, tick: u64, sample_time_ns: u64) -> Result<Header, ContractError> {
-        let header = Header { seq: self.seq, tick, sample_time_ns, publish_time_ns: monotonic_ns() };
+    pub fn publish(
+        &mut self,
+        mut msg: M,
+        tick: u64,
+        sample_time_ns: u64,
+    ) -> Result<Header, ContractError> {
+        let header = Header {
+            seq: self.seq,
+            tick,
+            sample_time_ns,
+            publish_time_ns: monotonic_ns(),
+        };
         *msg.header_mut() = header;
         self.seq += 1;
-        self.publisher.send_copy(msg).map_err(|e| ContractError::Port {
-            service: self.service.clone(),
-            what: "sending",
-            detail: format!("{e:?}"),
-        })?;
+        self.publisher
+            .send_copy(msg)
+            .map_err(|e| ContractError::Port {
+                service: self.service.clone(),
+                what: "sending",
+                detail: format!("{e:?}"),
+            })?;
         self.published += 1;
         self.notifier.notify().map_err(|e| ContractError::Port {
             service: self.service.clone(),
@@ -129,7 +155,11 @@ pub struct Inlet<S: Service, M: Message> {
 }
 
 impl<S: Service, M: Message> Inlet<S, M> {
-    pub(crate) fn new(service: String, subscriber: Subscriber<S, M, ()>, listener: Listener<S>) -> Self {
+    pub(crate) fn new(
+        service: String,
+        subscriber: Subscriber<S, M, ()>,
+        listener: Listener<S>,
+    ) -> Self {
         Self {
             service,
             subscriber,
@@ -219,7 +249,9 @@ impl<S: Service, M: Message> Inlet<S, M> {
                 what: "receiving",
                 detail: format!("{e:?}"),
             })?;
-            let Some(sample) = sample else { return Ok(None) };
+            let Some(sample) = sample else {
+                return Ok(None);
+            };
             let publisher = sample.header().publisher_id().value();
             let msg: M = *sample.payload();
             drop(sample);
@@ -261,7 +293,11 @@ impl<S: Service, M: Message> Inlet<S, M> {
 
     fn track_sequence(&self, publisher: u128, seq: u64) {
         let mut sources = self.sources.get();
-        if let Some(slot) = sources.iter_mut().flatten().find(|(id, _)| *id == publisher) {
+        if let Some(slot) = sources
+            .iter_mut()
+            .flatten()
+            .find(|(id, _)| *id == publisher)
+        {
             if seq > slot.1 + 1 {
                 let gap = seq - slot.1 - 1;
                 self.update(|c| c.lost += gap);
@@ -311,7 +347,12 @@ pub struct StatusReporter<S: Service> {
 }
 
 impl<S: Service> StatusReporter<S> {
-    pub fn new(outlet: Outlet<S, Status>, kind: ProcessKind, clock: ClockMode, period: std::time::Duration) -> Self {
+    pub fn new(
+        outlet: Outlet<S, Status>,
+        kind: ProcessKind,
+        clock: ClockMode,
+        period: std::time::Duration,
+    ) -> Self {
         let status = Status {
             process: kind.into(),
             mode: Mode::Starting.into(),
@@ -319,7 +360,14 @@ impl<S: Service> StatusReporter<S> {
             pid: std::process::id(),
             ..Default::default()
         };
-        Self { outlet, status, tick: 0, sample_time_ns: 0, period_ns: period.as_nanos() as u64, next_ns: 0 }
+        Self {
+            outlet,
+            status,
+            tick: 0,
+            sample_time_ns: 0,
+            period_ns: period.as_nanos() as u64,
+            next_ns: 0,
+        }
     }
 
     pub fn mode(&self) -> Mode {
@@ -337,12 +385,18 @@ impl<S: Service> StatusReporter<S> {
 
     /// Publishes if the period has elapsed.
     pub fn maybe_publish(&mut self, now_ns: u64) -> Result<(), ContractError> {
-        if now_ns >= self.next_ns { self.publish_now() } else { Ok(()) }
+        if now_ns >= self.next_ns {
+            self.publish_now()
+        } else {
+            Ok(())
+        }
     }
 
     pub fn publish_now(&mut self) -> Result<(), ContractError> {
         self.next_ns = monotonic_ns() + self.period_ns;
-        self.outlet.publish(self.status, self.tick, self.sample_time_ns).map(|_| ())
+        self.outlet
+            .publish(self.status, self.tick, self.sample_time_ns)
+            .map(|_| ())
     }
 }
 
@@ -350,7 +404,11 @@ impl<S: Service> StatusReporter<S> {
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub enum PeerEvent {
     /// A node of this instance died without cleaning up (e.g. `kill -9`).
-    Died { kind: ProcessKind, node: String, pid: i32 },
+    Died {
+        kind: ProcessKind,
+        node: String,
+        pid: i32,
+    },
 }
 
 impl core::fmt::Display for PeerEvent {
@@ -376,11 +434,21 @@ pub struct PeerWatch {
 
 impl PeerWatch {
     pub fn new(instance: &str, period: std::time::Duration) -> Self {
-        Self { instance: instance.to_string(), period_ns: period.as_nanos() as u64, next_ns: 0, alive: [false; 8] }
+        Self {
+            instance: instance.to_string(),
+            period_ns: period.as_nanos() as u64,
+            next_ns: 0,
+            alive: [false; 8],
+        }
     }
 
     /// Polls if the period has elapsed; calls `on_event` for each dead peer found.
-    pub fn poll<S: Service>(&mut self, node: &Node<S>, now_ns: u64, on_event: impl FnMut(PeerEvent)) {
+    pub fn poll<S: Service>(
+        &mut self,
+        node: &Node<S>,
+        now_ns: u64,
+        on_event: impl FnMut(PeerEvent),
+    ) {
         if now_ns < self.next_ns {
             return;
         }

@@ -1,1 +1,680 @@
-//! `se3 run`: the multi-process launcher (being written).
+//! `se3 run`: the multi-process launcher.
+//!
+//! 1. Resolves and validates the whole scenario ([`resolve`]) and runs the
+//!    preflight of `se3 sim` (feasibility, Remark 11) before anything starts.
+//! 2. Cleans up what dead processes of earlier runs left in shared memory
+//!    (iceoryx2 dead-node cleanup) and refuses to start if the instance is live.
+//! 3. Writes the resolved config to a temp file and starts `se3-sensors`,
+//!    `se3-estimator`, `se3-controller` and `se3-plant` from the directory of
+//!    its own executable ([`children`]).
+//! 4. Waits until every process reported and every service is connected,
+//!    then sends `Start` to the plant.
+//! 5. Records truth, estimate and command ([`recorder`]), prints a status line
+//!    once a second (sim time, tracking error, loop rate, late ticks), and
+//!    stops when the last tick is recorded, on Ctrl-C (within a second), or
+//!    when a child dies (reported by name with its exit status; the stack is
+//!    stopped and the exit code is non-zero).
+//! 6. Writes the CSV (the columns of `se3 sim`, then the stack's) and prints
+//!    the summary: the keys of `se3 sim` plus the stack's ([`RunSummary`]).
+//!
+//! Exit codes: 0 done; 4 a child died or refused to start; 5 the stack did
+//! not connect; 130 stopped by Ctrl-C/SIGTERM. Configuration errors are
+//! returned as errors (the `se3` binary exits with 2).
+
+pub mod children;
+pub mod recorder;
+pub mod resolve;
+
+use std::collections::{BTreeMap, HashMap};
+use std::io::{IsTerminal, Write};
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+use iceoryx2::prelude::ipc;
+use se3_core::clock::monotonic_ns;
+use se3_core::msg::{ControlCommand, Mode, ProcessKind, RunControl};
+use se3_core::services::{self, PeerWatch};
+use serde::Serialize;
+
+use crate::cli::{self, ScenarioArgs};
+use crate::metrics::{CSV_HEADER, Summary};
+use crate::sim::Loop;
+use children::{Children, Launch, STACK};
+use recorder::{EXTRA_CSV_HEADER, Recorder};
+use resolve::{Overrides, Resolved};
+
+/// Longest run the recorder keeps in memory, ticks.
+pub const MAX_RECORDED_TICKS: u64 = 1_800_000;
+
+/// Exit code: a child died (or refused to start) during the run.
+pub const EXIT_CHILD_DIED: i32 = 4;
+/// Exit code: the stack did not connect within the startup timeout.
+pub const EXIT_NOT_CONNECTED: i32 = 5;
+/// Exit code: stopped by Ctrl-C or SIGTERM.
+pub const EXIT_INTERRUPTED: i32 = 130;
+
+/// `se3 run [--config FILE] [--duration S] [--lockstep] [--seed N] [--csv FILE] [--json] [--instance NAME]`.
+#[derive(Clone, Debug, clap::Args)]
+pub struct RunArgs {
+    #[command(flatten)]
+    pub scenario: ScenarioArgs,
+    /// Lockstep clock: the plant advances only when the command of the last tick arrived
+    /// (as fast as the processes allow, deterministic).
+    #[arg(long, conflicts_with = "realtime")]
+    pub lockstep: bool,
+    /// Realtime clock (default): the plant ticks every period on the wall clock.
+    #[arg(long)]
+    pub realtime: bool,
+    /// Seed of the sensor noise (default 0).
+    #[arg(long, value_name = "N")]
+    pub seed: Option<u64>,
+    /// Write every tick as CSV (the columns of `se3 sim`, then the stack's).
+    #[arg(long, value_name = "FILE")]
+    pub csv: Option<PathBuf>,
+    /// Print the summary as one JSON object on stdout.
+    #[arg(long)]
+    pub json: bool,
+    /// Stack instance: services `se3/<instance>/...` (default: stack.instance, `default`).
+    #[arg(long, value_name = "NAME")]
+    pub instance: Option<String>,
+    /// iceoryx2 file prefix (isolates a stack completely; default: iceoryx2's).
+    #[arg(long, value_name = "PREFIX")]
+    pub iceoryx_prefix: Option<String>,
+    /// The processes spin on their inputs instead of sleeping (lowest latency, burns CPU).
+    #[arg(long)]
+    pub busy_poll: bool,
+    /// Restart policy: restart a dead sensors, estimator or controller process up to N
+    /// times (default 0: a dead child stops the run). The plant is never restarted.
+    #[arg(long, value_name = "N", default_value_t = 0)]
+    pub restart: u32,
+    /// Directory of the stack's binaries (default: next to this executable).
+    #[arg(long, value_name = "DIR", hide = true)]
+    pub bin_dir: Option<PathBuf>,
+}
+
+/// Per-process results.
+#[derive(Clone, Debug, Serialize)]
+pub struct ProcessReport {
+    pub pid: u32,
+    /// How it ended ("exit code 0", "killed by signal 9 (SIGKILL)").
+    pub exit: String,
+    /// It exited without being asked to.
+    pub unexpected: bool,
+    /// CPU time over the run's wall time, % of one core (from /proc, before it stopped).
+    pub cpu_percent: Option<f64>,
+    /// Its last status counters.
+    pub received: u64,
+    pub rejected: u64,
+    pub lost: u64,
+    pub late: u64,
+    pub deadline_misses: u64,
+    /// Times it was restarted (`--restart`).
+    pub restarts: u32,
+}
+
+/// The summary of `se3 run`: the keys of `se3 sim`, then the stack's.
+#[derive(Clone, Debug, Serialize)]
+pub struct RunSummary {
+    #[serde(flatten)]
+    pub base: Summary,
+    /// Achieved plant tick rate per wall second (lockstep: simulated ticks per wall second).
+    pub loop_rate_hz: f64,
+    /// Simulated seconds per wall second.
+    pub realtime_factor: f64,
+    /// Plant ticks that woke later than `stack.late_threshold_us` (realtime).
+    pub late_ticks: u64,
+    /// Messages lost (sequence gaps) over all processes and the recorder.
+    pub lost_messages: u64,
+    /// Messages rejected (non-finite, out of range) over all processes and the recorder.
+    pub rejected_messages: u64,
+    /// RMS of `|ρ̂ − ρ|` over the ticks with an initialized estimate, m.
+    pub estimator_position_rms_m: f64,
+    /// Plant steps whose command was not that of the previous tick.
+    pub stale_commands: u64,
+    /// Times the plant entered its command-timeout failsafe.
+    pub failsafe_entries: u64,
+    /// Wall time from the last command before the first failsafe tick to that tick, ms.
+    pub failsafe_latency_ms: Option<f64>,
+    /// Input deadlines missed (silent peers) over all processes.
+    pub deadline_misses: u64,
+    /// Plant wake-up latency after its deadline, µs (realtime; `null` in lockstep).
+    pub tick_latency_max_us: Option<f64>,
+    pub tick_latency_mean_us: Option<f64>,
+    /// Wall time from truth `k` to command `k` (the whole pipeline), µs.
+    pub loop_latency_p50_us: f64,
+    pub loop_latency_p99_us: f64,
+    pub loop_latency_max_us: f64,
+    /// Median latency of each hop of the loop.
+    pub hops: recorder::HopLatencies,
+    /// Ticks without a recorded truth or command (left out of the CSV; e.g. while a
+    /// controller restarts, or after a run was cut short).
+    pub ticks_missing: u64,
+    pub clock: String,
+    /// The CPU the four processes were pinned to (`stack.cpu_pinning`).
+    pub pinned_cpu: Option<usize>,
+    pub instance: String,
+    pub seed: u64,
+    /// Why the run ended early, if it did.
+    pub failures: Vec<String>,
+    /// Children restarted by `--restart` ("se3-controller pid 123: killed by signal 9 (SIGKILL)").
+    pub restarts: Vec<String>,
+    pub processes: BTreeMap<String, ProcessReport>,
+}
+
+/// A finished `se3 run`.
+pub struct RunOutcome {
+    pub summary: RunSummary,
+    pub records: Vec<crate::metrics::TickRecord>,
+    pub extra: Vec<recorder::ExtraRecord>,
+    pub exit_code: i32,
+    pub preflight_warning: Option<String>,
+}
+
+impl RunOutcome {
+    /// Writes the CSV: the 24 columns of `se3 sim`, then [`EXTRA_CSV_HEADER`].
+    pub fn write_csv(&self, path: &std::path::Path) -> Result<()> {
+        let file = std::fs::File::create(path)
+            .with_context(|| format!("cannot create CSV file {}", path.display()))?;
+        let mut w = std::io::BufWriter::new(file);
+        writeln!(w, "{CSV_HEADER},{EXTRA_CSV_HEADER}")?;
+        for (r, e) in self.records.iter().zip(&self.extra) {
+            writeln!(w, "{},{}", r.csv_line(), e.csv_fields())?;
+        }
+        w.flush()
+            .with_context(|| format!("cannot write CSV file {}", path.display()))
+    }
+}
+
+/// `se3 run`: installs the Ctrl-C handler, runs, prints; returns the exit code.
+pub fn main(args: RunArgs) -> Result<i32> {
+    let shutdown = Arc::new(AtomicBool::new(false));
+    let flag = shutdown.clone();
+    ctrlc::set_handler(move || flag.store(true, Ordering::Relaxed))
+        .context("cannot install the Ctrl-C handler")?;
+    let outcome = launch(&args, &shutdown)?;
+    if let Some(path) = &args.csv {
+        outcome.write_csv(path)?;
+    }
+    for f in &outcome.summary.failures {
+        eprintln!("se3 run: {f}");
+    }
+    if args.json {
+        println!("{}", serde_json::to_string(&outcome.summary)?);
+    } else {
+        let mut v = serde_json::to_value(&outcome.summary)?;
+        if let Some(m) = v.as_object_mut() {
+            m.remove("processes");
+        }
+        cli::print_human(&format!("se3 run: {} clock, instance {}", outcome.summary.clock, outcome.summary.instance), &v)?;
+        println!("processes");
+        for (name, report) in &outcome.summary.processes {
+            println!("  {name:<16} {report}");
+        }
+    }
+    Ok(outcome.exit_code)
+}
+
+fn percentile(sorted: &[f64], p: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let i = ((sorted.len() - 1) as f64 * p).round() as usize;
+    sorted[i.min(sorted.len() - 1)]
+}
+
+/// CPU time of a live process so far, s (utime + stime from `/proc/<pid>/stat`).
+fn cpu_seconds(pid: u32) -> Option<f64> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    // Fields after the command name (which is in parentheses and may contain spaces).
+    let rest = stat.rsplit_once(')')?.1;
+    let fields: Vec<&str> = rest.split_whitespace().collect();
+    let utime: f64 = fields.get(11)?.parse().ok()?;
+    let stime: f64 = fields.get(12)?.parse().ok()?;
+    Some((utime + stime) / 100.0) // USER_HZ is 100 on Linux
+}
+
+struct LiveLine {
+    tty: bool,
+    next: Instant,
+    last_tick: u64,
+    last_at: Instant,
+}
+
+impl LiveLine {
+    fn show(&mut self, rec: &Recorder<ipc::Service>, lp: &Loop, failsafe: bool) {
+        let now = Instant::now();
+        if now < self.next {
+            return;
+        }
+        self.next = now + Duration::from_secs(1);
+        let Some(t) = rec.newest_truth() else { return };
+        let k = t.header.tick;
+        let rate = (k - self.last_tick.min(k)) as f64
+            / now.duration_since(self.last_at).as_secs_f64().max(1e-9);
+        (self.last_tick, self.last_at) = (k, now);
+        let time = k as f64 * lp.dt;
+        let err = lp
+            .reference(time)
+            .map_or(f64::NAN, |r| (r.rho_r[0] - t.state().rho).norm());
+        let plant = rec.status(ProcessKind::Plant);
+        let late = plant.map_or(0, |s| s.late);
+        let (lost, rejected) = STACK
+            .iter()
+            .filter_map(|k| rec.status(*k))
+            .fold((0, 0), |(l, r), s| (l + s.lost, r + s.rejected));
+        let line = format!(
+            "t = {time:7.2} s  |ρ−ρ_r| = {err:.4} m  loop {rate:7.1} Hz  late {late}  lost {lost}  rejected {rejected}{}",
+            if failsafe { "  FAILSAFE" } else { "" }
+        );
+        if self.tty {
+            eprint!("\r\x1b[2K{line}");
+        } else {
+            eprintln!("{line}");
+        }
+    }
+
+    fn finish(&self) {
+        if self.tty {
+            eprintln!();
+        }
+    }
+}
+
+/// Runs the stack once (the library entry point: tests call it directly).
+pub fn launch(args: &RunArgs, shutdown: &AtomicBool) -> Result<RunOutcome> {
+    services::quiet_iceoryx_logs();
+    let overrides = Overrides {
+        seed: args.seed,
+        instance: args.instance.clone(),
+        iceoryx_prefix: args.iceoryx_prefix.clone(),
+    };
+    let resolved: Resolved = resolve::resolve(&args.scenario, &overrides)?;
+    let lp = Loop::new(&resolved.scenario)?;
+    if let Some(w) = &lp.preflight.warning {
+        tracing::warn!("{w}");
+    }
+    let preflight_warning = lp.preflight.warning.clone();
+    let instance = resolved.stack.instance.clone();
+    let bin_dir = match &args.bin_dir {
+        Some(d) => d.clone(),
+        None => children::own_bin_dir()?,
+    };
+    children::build_if_run_by_cargo(&bin_dir);
+    children::check_binaries(&bin_dir)?;
+
+    let iox = services::iceoryx_config(resolved.stack.iceoryx_prefix.as_deref())?;
+    let node = services::create_node::<ipc::Service>(&iox, &instance, ProcessKind::Launcher)?;
+    // Clean up what killed processes of an earlier run left behind, and refuse a live instance.
+    let mut peers = PeerWatch::new(&instance, Duration::from_millis(200));
+    peers.poll_now(&node, |e| {
+        tracing::info!("cleaned up after an earlier run: {e}")
+    });
+    if let Some(kind) = STACK.iter().find(|k| peers.is_alive(**k)) {
+        anyhow::bail!(
+            "instance {instance:?} is already running ({} is alive); stop it or use --instance",
+            kind.executable()
+        );
+    }
+    let last_tick = resolved.scenario.sim.duration_s / lp.dt;
+    let last_tick = last_tick.round() as u64;
+    // The recorder keeps every tick in memory (about 650 bytes each).
+    if last_tick > MAX_RECORDED_TICKS {
+        anyhow::bail!(
+            "sim.duration_s = {} s is {last_tick} ticks; se3 run records at most {MAX_RECORDED_TICKS} ticks (1 h at 500 Hz)",
+            resolved.scenario.sim.duration_s
+        );
+    }
+    let mut rec = Recorder::<ipc::Service>::new(&node, &instance, last_tick)?;
+    let channels = Connections::open(&node, &instance)?;
+    let mut control_out =
+        services::open_channel::<ipc::Service, RunControl>(&node, &instance)?.outlet()?;
+
+    let config_path = resolve::resolved_path(&instance);
+    resolved.write(&config_path)?;
+    let lockstep = args.lockstep;
+    let clock = if lockstep { "lockstep" } else { "realtime" };
+    // Spinning processes must not share a CPU: no pinning with --busy-poll.
+    let cpu = if args.busy_poll { None } else { resolved.stack.cpu_for(lockstep) };
+    let mut kids = Children::spawn(&Launch {
+        bin_dir: bin_dir.clone(),
+        config: config_path.clone(),
+        lockstep,
+        busy_poll: args.busy_poll,
+        cpu,
+    })?;
+    for (kind, pid) in kids.pids() {
+        tracing::info!(process = kind.executable(), pid, "started");
+    }
+    let mut failures: Vec<String> = Vec::new();
+    let mut exit_code = 0;
+    let mut unexpected: HashMap<ProcessKind, String> = HashMap::new();
+
+    // Wait until every process reported and every service is connected.
+    let start_wait = Instant::now();
+    let connected = loop {
+        rec.drain()?;
+        for (kind, status, by_us) in kids.poll_exits() {
+            if !by_us {
+                let what = children::describe(&status);
+                failures.push(format!(
+                    "{} exited during startup: {what}",
+                    kind.executable()
+                ));
+                unexpected.insert(kind, what);
+            }
+        }
+        if !unexpected.is_empty() {
+            exit_code = EXIT_CHILD_DIED;
+            break false;
+        }
+        if shutdown.load(Ordering::Relaxed) {
+            exit_code = EXIT_INTERRUPTED;
+            break false;
+        }
+        if STACK.iter().all(|k| rec.status(*k).is_some()) && channels.ready(resolved.passthrough())
+        {
+            break true;
+        }
+        if start_wait.elapsed() > Duration::from_secs(20) {
+            let missing: Vec<_> = STACK
+                .iter()
+                .filter(|k| rec.status(**k).is_none())
+                .map(|k| k.executable())
+                .collect();
+            failures.push(format!(
+                "the stack did not connect within 20 s (no status from: {missing:?})"
+            ));
+            exit_code = EXIT_NOT_CONNECTED;
+            break false;
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    };
+
+    let mut wall_start = Instant::now();
+    let mut cpu_at_stop: HashMap<ProcessKind, f64> = HashMap::new();
+    if connected {
+        tracing::info!(
+            instance,
+            clock,
+            ticks = last_tick,
+            cpu = ?cpu,
+            "stack connected in {:.0} ms: starting",
+            start_wait.elapsed().as_secs_f64() * 1e3
+        );
+        let cpu0: HashMap<ProcessKind, f64> = kids
+            .pids()
+            .into_iter()
+            .filter_map(|(k, pid)| Some((k, cpu_seconds(pid)?)))
+            .collect();
+        control_out.publish(
+            RunControl {
+                command: ControlCommand::Start.into(),
+                ..Default::default()
+            },
+            0,
+            0,
+        )?;
+        wall_start = Instant::now();
+        let mut live = LiveLine {
+            tty: std::io::stderr().is_terminal(),
+            next: Instant::now() + Duration::from_secs(1),
+            last_tick: 0,
+            last_at: Instant::now(),
+        };
+        let mut stop_at: Option<Instant> = None;
+        let mut progress_sent: Option<u64> = None;
+        let mut finished_at: Option<Instant> = None;
+        let grace = (resolved.stack.command_timeout * 5).max(Duration::from_millis(250));
+        loop {
+            rec.drain()?;
+            if let Some(c) = rec.contiguous()
+                && progress_sent != Some(c)
+            {
+                let msg = RunControl {
+                    command: ControlCommand::Progress.into(),
+                    tick: c,
+                    ..Default::default()
+                };
+                control_out.publish(msg, c, 0)?;
+                progress_sent = Some(c);
+            }
+            let failsafe = rec
+                .status(ProcessKind::Plant)
+                .is_some_and(|s| s.mode == u32::from(Mode::Failsafe));
+            live.show(&rec, &lp, failsafe);
+            if rec.complete() {
+                break;
+            }
+            if shutdown.load(Ordering::Relaxed) {
+                failures.push("stopped by Ctrl-C".to_string());
+                exit_code = EXIT_INTERRUPTED;
+                break;
+            }
+            for (kind, status, by_us) in kids.poll_exits() {
+                if !by_us && kind != ProcessKind::Plant && kids.restart_count(kind) < args.restart {
+                    let what = children::describe(&status);
+                    let n = kids.restart_count(kind) + 1;
+                    match kids.respawn(kind) {
+                        Ok(pid) => {
+                            tracing::warn!(
+                                "{} died: {what}; restarted it as pid {pid} ({n}/{})",
+                                kind.executable(),
+                                args.restart
+                            );
+                            continue;
+                        }
+                        Err(e) => tracing::error!("{e:#}"),
+                    }
+                }
+                if !by_us {
+                    let what = children::describe(&status);
+                    tracing::error!("{} died: {what}", kind.executable());
+                    failures.push(format!("{} died: {what}", kind.executable()));
+                    unexpected.insert(kind, what);
+                    exit_code = EXIT_CHILD_DIED;
+                    // Keep recording briefly so the plant's reaction (failsafe) is on record.
+                    stop_at.get_or_insert(Instant::now() + grace);
+                }
+            }
+            peers.poll(&node, monotonic_ns(), |e| tracing::warn!("peer lost: {e}"));
+            if stop_at.is_some_and(|t| Instant::now() >= t) {
+                break;
+            }
+            if rec
+                .status(ProcessKind::Plant)
+                .is_some_and(|s| s.mode == u32::from(Mode::Finished))
+            {
+                // The plant is done; the last command may still be on its way.
+                if finished_at.get_or_insert(Instant::now()).elapsed() > Duration::from_secs(2) {
+                    failures.push("the last tick's command never arrived".to_string());
+                    break;
+                }
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        live.finish();
+        for (kind, pid) in kids.pids() {
+            if let (Some(now), Some(before)) = (cpu_seconds(pid), cpu0.get(&kind)) {
+                cpu_at_stop.insert(kind, now - before);
+            }
+        }
+    }
+    let wall = wall_start.elapsed().as_secs_f64();
+    kids.stop(Duration::from_secs(1));
+    // Statuses sent on the way out, then a cleanup of whatever a killed child left.
+    std::thread::sleep(Duration::from_millis(20));
+    rec.drain()?;
+    let cleanup = node.try_cleanup_dead_nodes();
+    if cleanup.cleanups > 0 || cleanup.failed_cleanups > 0 {
+        tracing::info!(
+            cleanups = cleanup.cleanups,
+            failed = cleanup.failed_cleanups,
+            "dead-node cleanup"
+        );
+    }
+    let _ = std::fs::remove_file(&config_path);
+
+    // The outcome.
+    let built = rec.records(&lp);
+    let base = built
+        .summary
+        .as_ref()
+        .map(|s| s.finish(wall))
+        .context("no summary")?;
+    let mut processes = BTreeMap::new();
+    let mut totals = (0u64, 0u64, 0u64);
+    let all_exits: BTreeMap<u32, String> = kids
+        .list
+        .iter()
+        .filter_map(|c| Some((c.kind as u32, children::describe(&c.exit?))))
+        .collect();
+    for c in &kids.list {
+        let s = rec.status(c.kind).copied().unwrap_or_default();
+        totals.0 += s.lost;
+        totals.1 += s.rejected;
+        totals.2 += s.deadline_misses;
+        processes.insert(
+            c.kind.executable().to_string(),
+            ProcessReport {
+                pid: c.child.id(),
+                exit: all_exits
+                    .get(&(c.kind as u32))
+                    .cloned()
+                    .unwrap_or_else(|| "unknown".into()),
+                unexpected: unexpected.contains_key(&c.kind),
+                cpu_percent: cpu_at_stop.get(&c.kind).map(|s| 100.0 * s / wall.max(1e-9)),
+                received: s.received,
+                rejected: s.rejected,
+                lost: s.lost,
+                late: s.late,
+                deadline_misses: s.deadline_misses,
+                restarts: kids.restart_count(c.kind),
+            },
+        );
+    }
+    let own = rec.own_counters();
+    let plant = rec.status(ProcessKind::Plant).copied().unwrap_or_default();
+    let (loop_rate_hz, realtime_factor) = match rec.tick_span() {
+        Some((t0, t1, n)) if t1 > t0 && n > 0 => {
+            let rate = n as f64 / ((t1 - t0) as f64 * 1e-9);
+            (rate, rate * lp.dt)
+        }
+        _ => (f64::NAN, f64::NAN),
+    };
+    let mut lat = rec.loop_latencies_us();
+    lat.sort_by(f64::total_cmp);
+    let failsafe_latency_ms = rec.first_failsafe.and_then(|t| {
+        let c = rec.last_command_before(t.header.publish_time_ns)?;
+        Some(
+            t.header
+                .publish_time_ns
+                .saturating_sub(c.header.publish_time_ns) as f64
+                * 1e-6,
+        )
+    });
+    if !connected && failures.is_empty() {
+        failures.push("the stack did not start".to_string());
+    }
+    let summary = RunSummary {
+        base,
+        loop_rate_hz,
+        realtime_factor,
+        late_ticks: plant.late,
+        lost_messages: totals.0 + own.lost,
+        rejected_messages: totals.1 + own.rejected,
+        estimator_position_rms_m: built.estimator_position_rms_m,
+        stale_commands: plant.stale_commands,
+        failsafe_entries: plant.failsafe_entries,
+        failsafe_latency_ms,
+        deadline_misses: totals.2,
+        tick_latency_max_us: (!lockstep).then_some(plant.max_latency_ns as f64 * 1e-3),
+        tick_latency_mean_us: (!lockstep && plant.published > 1)
+            .then(|| plant.sum_latency_ns as f64 * 1e-3 / (plant.published - 1) as f64),
+        loop_latency_p50_us: percentile(&lat, 0.5),
+        loop_latency_p99_us: percentile(&lat, 0.99),
+        loop_latency_max_us: lat.last().copied().unwrap_or(f64::NAN),
+        hops: rec.hop_latencies_us(),
+        ticks_missing: built.ticks_missing,
+        clock: clock.to_string(),
+        pinned_cpu: cpu,
+        instance,
+        seed: resolved.run.seed,
+        failures,
+        restarts: kids
+            .restarts
+            .iter()
+            .map(|(k, pid, how)| format!("{} pid {pid}: {how}", k.executable()))
+            .collect(),
+        processes,
+    };
+    Ok(RunOutcome {
+        summary,
+        records: built.records,
+        extra: built.extra,
+        exit_code,
+        preflight_warning,
+    })
+}
+
+impl std::fmt::Display for ProcessReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "pid {:<7} {:<28} cpu {:>5}  received {} rejected {} lost {} late {}",
+            self.pid,
+            self.exit,
+            self.cpu_percent
+                .map_or("-".to_string(), |c| format!("{c:.1}%")),
+            self.received,
+            self.rejected,
+            self.lost,
+            self.late
+        )
+    }
+}
+
+/// Handles on every pub-sub service, to see who is connected.
+struct Connections {
+    truth: services::Channel<ipc::Service, se3_core::msg::VehicleTruth>,
+    imu: services::Channel<ipc::Service, se3_core::msg::ImuSample>,
+    pose: services::Channel<ipc::Service, se3_core::msg::PoseFix>,
+    estimate: services::Channel<ipc::Service, se3_core::msg::StateEstimate>,
+    command: services::Channel<ipc::Service, se3_core::msg::ActuatorCommand>,
+    control: services::Channel<ipc::Service, RunControl>,
+}
+
+impl Connections {
+    fn open(
+        node: &iceoryx2::node::Node<ipc::Service>,
+        instance: &str,
+    ) -> Result<Self, services::ContractError> {
+        Ok(Self {
+            truth: services::open_channel(node, instance)?,
+            imu: services::open_channel(node, instance)?,
+            pose: services::open_channel(node, instance)?,
+            estimate: services::open_channel(node, instance)?,
+            command: services::open_channel(node, instance)?,
+            control: services::open_channel(node, instance)?,
+        })
+    }
+
+    /// Every stream has its publisher and its subscribers (the recorder's included).
+    fn ready(&self, passthrough: bool) -> bool {
+        let truth_subs = if passthrough { 3 } else { 2 };
+        let (imu_subs, pose_subs) = if passthrough { (0, 0) } else { (1, 1) };
+        self.truth.publishers() == 1
+            && self.truth.subscribers() >= truth_subs
+            && self.imu.publishers() == 1
+            && self.imu.subscribers() >= imu_subs
+            && self.pose.publishers() == 1
+            && self.pose.subscribers() >= pose_subs
+            && self.estimate.publishers() == 1
+            && self.estimate.subscribers() >= 2
+            && self.command.publishers() == 1
+            && self.command.subscribers() >= 2
+            && self.control.subscribers() >= 1
+    }
+}

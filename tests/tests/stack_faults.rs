@@ -1,0 +1,261 @@
+//! Issue test 5: shutdown and faults, on the real binaries (`kill -9` needs
+//! processes): SIGINT to the launcher ends every child and leaves no stale
+//! iceoryx2 resources; `kill -9` of the controller makes the plant enter its
+//! failsafe within the command timeout and the launcher report the dead
+//! process by name, and a second run right after starts cleanly; a second
+//! command publisher is refused.
+
+use std::time::{Duration, Instant};
+
+use se3_core::msg::ProcessKind;
+use se3_tests::stack;
+
+#[test]
+fn sigint_to_the_launcher_stops_every_child_and_leaves_no_shared_memory() {
+    let tag = "int";
+    let mut child = stack::spawn_se3_run(
+        tag,
+        &[
+            "--config",
+            "config/stack.toml",
+            "--duration",
+            "60",
+            "--json",
+        ],
+    );
+    let launcher = child.id() as i32;
+    let pids = stack::wait_for_stack(&mut child, tag, Duration::from_secs(20));
+    std::thread::sleep(Duration::from_millis(500));
+    let name = stack::unique(tag);
+    assert!(
+        !stack::iceoryx_files(&stack::prefix_of(&name)).is_empty(),
+        "a running stack has shared memory"
+    );
+    let t0 = Instant::now();
+    stack::signal(launcher, libc::SIGINT);
+    let (status, json) = stack::finish_se3_run(child);
+    let stopped_in = t0.elapsed();
+    eprintln!("SIGINT -> launcher exit in {stopped_in:?}, status {status}");
+    assert_eq!(status.code(), Some(130), "interrupted runs exit with 130");
+    assert!(stopped_in < Duration::from_secs(3), "took {stopped_in:?}");
+    for (kind, pid) in &pids {
+        assert!(
+            !stack::alive(*pid),
+            "{} (pid {pid}) still alive",
+            kind.executable()
+        );
+    }
+    let left = stack::iceoryx_files(&stack::prefix_of(&name));
+    assert!(left.is_empty(), "stale iceoryx2 files: {left:?}");
+    let json = json.expect("a summary even when interrupted");
+    assert!(json["failures"].to_string().contains("Ctrl-C"), "{json}");
+    for p in [
+        "se3-plant",
+        "se3-sensors",
+        "se3-estimator",
+        "se3-controller",
+    ] {
+        assert_eq!(
+            json["processes"][p]["exit"], "exit code 0",
+            "{p} did not stop cleanly: {json}"
+        );
+    }
+}
+
+#[test]
+fn killing_the_controller_triggers_the_plant_failsafe_and_is_reported_and_the_next_run_starts_cleanly()
+ {
+    let tag = "k9";
+    let mut child = stack::spawn_se3_run(
+        tag,
+        &[
+            "--config",
+            "config/stack.toml",
+            "--duration",
+            "60",
+            "--json",
+        ],
+    );
+    let pids = stack::wait_for_stack(&mut child, tag, Duration::from_secs(20));
+    std::thread::sleep(Duration::from_secs(1));
+    let controller = pids
+        .iter()
+        .find(|(k, _)| *k == ProcessKind::Controller)
+        .map(|(_, p)| *p)
+        .expect("controller");
+    stack::signal(controller, libc::SIGKILL);
+    let (status, json) = stack::finish_se3_run(child);
+    let json = json.expect("a summary");
+    eprintln!(
+        "after kill -9: status {status}, failures {}, failsafe entries {}, failsafe latency {} ms",
+        json["failures"], json["failsafe_entries"], json["failsafe_latency_ms"]
+    );
+    assert_eq!(status.code(), Some(4), "a dead child is a failed run");
+    assert!(
+        json["failures"]
+            .to_string()
+            .contains("se3-controller died: killed by signal 9 (SIGKILL)"),
+        "the launcher names the dead process: {json}"
+    );
+    assert!(json["processes"]["se3-controller"]["unexpected"].as_bool() == Some(true));
+    assert!(
+        json["failsafe_entries"].as_u64() >= Some(1),
+        "the plant entered its failsafe: {json}"
+    );
+    // Command timeout 20 ms, checked every 2 ms tick; allow a few ms of scheduling.
+    let latency = json["failsafe_latency_ms"]
+        .as_f64()
+        .expect("failsafe latency measured");
+    assert!(
+        (20.0..=30.0).contains(&latency),
+        "failsafe after {latency} ms"
+    );
+    for (kind, pid) in &pids {
+        assert!(
+            !stack::alive(*pid),
+            "{} (pid {pid}) still alive",
+            kind.executable()
+        );
+    }
+    // The same instance and prefix again: the dead controller's resources are cleaned up.
+    let again = stack::spawn_se3_run(
+        tag,
+        &[
+            "--config",
+            "config/stack.toml",
+            "--lockstep",
+            "--duration",
+            "1",
+            "--json",
+        ],
+    );
+    let (status, json) = stack::finish_se3_run(again);
+    assert_eq!(status.code(), Some(0), "second run: {json:?}");
+    let json = json.expect("summary");
+    assert_eq!(json["ticks"], 501);
+    let left = stack::iceoryx_files(&stack::prefix_of(&stack::unique(tag)));
+    assert!(left.is_empty(), "stale iceoryx2 files: {left:?}");
+}
+
+#[test]
+fn a_second_controller_is_refused_while_the_first_commands() {
+    let tag = "c2";
+    let mut child = stack::spawn_se3_run(
+        tag,
+        &[
+            "--config",
+            "config/stack.toml",
+            "--duration",
+            "60",
+            "--json",
+        ],
+    );
+    let launcher = child.id() as i32;
+    stack::wait_for_stack(&mut child, tag, Duration::from_secs(20));
+    let name = stack::unique(tag);
+    let second = std::process::Command::new(stack::bin_dir().join("se3-controller"))
+        .args([
+            "--instance",
+            &name,
+            "--iceoryx-prefix",
+            &stack::prefix_of(&name),
+        ])
+        .output()
+        .expect("run a second controller");
+    let stderr = String::from_utf8_lossy(&second.stderr);
+    eprintln!("second controller: {} / {stderr}", second.status);
+    assert_eq!(second.status.code(), Some(3), "contract refusal exit code");
+    assert!(
+        stderr.contains("another controller is already commanding this vehicle"),
+        "{stderr}"
+    );
+    stack::signal(launcher, libc::SIGINT);
+    let (status, json) = stack::finish_se3_run(child);
+    assert_eq!(status.code(), Some(130));
+    // The first controller kept commanding: no failsafe.
+    assert_eq!(json.expect("summary")["failsafe_entries"], 0);
+}
+
+#[test]
+fn a_run_after_kill_minus_9_of_the_whole_stack_starts_cleanly() {
+    let tag = "all9";
+    let mut child = stack::spawn_se3_run(
+        tag,
+        &[
+            "--config",
+            "config/stack.toml",
+            "--duration",
+            "60",
+            "--json",
+        ],
+    );
+    let pids = stack::wait_for_stack(&mut child, tag, Duration::from_secs(20));
+    std::thread::sleep(Duration::from_millis(500));
+    // Everything at once, launcher included: nobody gets to clean up.
+    let mut all: Vec<String> = pids.iter().map(|(_, p)| p.to_string()).collect();
+    all.push(child.id().to_string());
+    let status = std::process::Command::new("kill")
+        .arg("-9")
+        .args(&all)
+        .status()
+        .expect("kill");
+    assert!(status.success());
+    let _ = child.wait();
+    let name = stack::unique(tag);
+    let prefix = stack::prefix_of(&name);
+    let stale = stack::iceoryx_files(&prefix);
+    eprintln!(
+        "after kill -9 of everything: {} stale iceoryx2 files",
+        stale.len()
+    );
+    assert!(
+        !stale.is_empty(),
+        "kill -9 leaves resources behind (or this test tests nothing)"
+    );
+    let again = stack::spawn_se3_run(
+        tag,
+        &[
+            "--config",
+            "config/stack.toml",
+            "--lockstep",
+            "--duration",
+            "1",
+            "--json",
+        ],
+    );
+    let (status, json) = stack::finish_se3_run(again);
+    assert_eq!(status.code(), Some(0), "run after kill -9: {json:?}");
+    assert_eq!(json.expect("summary")["ticks"], 501);
+    let left = stack::iceoryx_files(&prefix);
+    assert!(
+        left.is_empty(),
+        "stale iceoryx2 files after the clean run: {left:?}"
+    );
+}
+
+#[test]
+fn a_killed_controller_is_restarted_and_the_plant_leaves_its_failsafe() {
+    let tag = "rs";
+    let mut child = stack::spawn_se3_run(
+        tag,
+        &["--config", "config/stack.toml", "--duration", "6", "--restart", "1", "--json"],
+    );
+    let pids = stack::wait_for_stack(&mut child, tag, Duration::from_secs(20));
+    std::thread::sleep(Duration::from_secs(2));
+    let controller = pids.iter().find(|(k, _)| *k == ProcessKind::Controller).map(|(_, p)| *p).expect("controller");
+    stack::signal(controller, libc::SIGKILL);
+    let (status, json) = stack::finish_se3_run(child);
+    let json = json.expect("a summary");
+    eprintln!(
+        "restart: status {status}, restarts {}, failsafe entries {}, final error {} m",
+        json["restarts"], json["failsafe_entries"], json["final_position_error_m"]
+    );
+    assert_eq!(status.code(), Some(0), "the run completes: {json}");
+    assert_eq!(json["restarts"][0], format!("se3-controller pid {controller}: killed by signal 9 (SIGKILL)"));
+    assert_eq!(json["processes"]["se3-controller"]["restarts"], 1);
+    assert_eq!(json["failsafe_entries"], 1, "one failsafe episode, ended by the restarted controller");
+    // No command exists for the ticks while the controller was down (about 20 ms + its start-up).
+    let missing = json["ticks_missing"].as_u64().expect("ticks_missing");
+    assert!(missing < 250, "{missing} ticks without a command");
+    assert!(json["final_position_error_m"].as_f64().is_some_and(|e| e < 0.5), "tracks again: {json}");
+}

@@ -1,0 +1,54 @@
+//! Issue test 4: a 10 s realtime run of the noisy stack sustains 500 Hz
+//! (ticks counted, late ticks and wake-up latency reported) and the
+//! event-waiting processes use little CPU.
+//!
+//! The machine is a shared 2-vCPU VM: latency maxima of a few ms happen (host
+//! preemption), so late ticks are reported, not asserted; the rate over the
+//! run is exact because the plant ticks on absolute deadlines.
+
+use se3_tests::stack;
+
+#[test]
+fn realtime_run_sustains_500_hz_with_idle_waiting_processes() {
+    let mut args = stack::run_args(&stack::config("stack.toml"), "rt");
+    args.lockstep = false;
+    args.scenario.duration = Some(10.0);
+    let run = stack::launch(&args);
+    let s = &run.summary;
+    eprintln!(
+        "realtime 10 s: {:.2} Hz, {} ticks, late {} (> 0.5 ms), stale commands {}, wake-up latency mean {:.1} µs max {:.1} µs, \
+         loop truth->command p50 {:.1} µs p99 {:.1} µs max {:.1} µs",
+        s.loop_rate_hz,
+        s.base.ticks,
+        s.late_ticks,
+        s.stale_commands,
+        s.tick_latency_mean_us.unwrap_or(f64::NAN),
+        s.tick_latency_max_us.unwrap_or(f64::NAN),
+        s.loop_latency_p50_us,
+        s.loop_latency_p99_us,
+        s.loop_latency_max_us
+    );
+    for (name, p) in &s.processes {
+        eprintln!("  {name:<16} cpu {:?} %", p.cpu_percent);
+    }
+    assert_eq!(run.exit_code, 0, "{:?}", s.failures);
+    assert_eq!(s.base.ticks, 5001);
+    assert_eq!(s.ticks_missing, 0);
+    assert!(
+        (s.loop_rate_hz - 500.0).abs() < 2.5,
+        "loop rate {} Hz",
+        s.loop_rate_hz
+    );
+    assert_eq!(s.failsafe_entries, 0);
+    // From the paper's far-off start (3.4 m error) to tracking within 10 s, in realtime too.
+    assert!(
+        s.base.final_position_error_m < 0.1,
+        "final position error {}",
+        s.base.final_position_error_m
+    );
+    // Sleeping in listeners, not spinning: a busy-polling process would show ~100 %.
+    for (name, p) in &s.processes {
+        let cpu = p.cpu_percent.expect("cpu measured");
+        assert!(cpu < 25.0, "{name} used {cpu:.1} % of a core");
+    }
+}

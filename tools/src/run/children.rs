@@ -1,0 +1,267 @@
+//! The four child processes of `se3 run`: found next to the launcher's own
+//! executable, started with the resolved config, watched, and stopped.
+
+#![allow(unsafe_code)] // `kill(2)` to send SIGINT; one call with a SAFETY note.
+
+use std::os::unix::process::ExitStatusExt;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use se3_core::msg::ProcessKind;
+
+/// The processes of the stack, in start order (the plant last: it waits for the start anyway).
+pub const STACK: [ProcessKind; 4] = [
+    ProcessKind::Sensors,
+    ProcessKind::Estimator,
+    ProcessKind::Controller,
+    ProcessKind::Plant,
+];
+
+/// The directory of the running executable (where cargo puts every binary of the workspace).
+pub fn own_bin_dir() -> Result<PathBuf> {
+    let exe = std::env::current_exe().context("cannot locate the running executable")?;
+    exe.parent()
+        .map(Path::to_path_buf)
+        .context("the running executable has no directory")
+}
+
+/// Checks that every binary of the stack is in `dir`.
+pub fn check_binaries(dir: &Path) -> Result<()> {
+    let missing: Vec<_> = STACK
+        .iter()
+        .map(|k| k.executable())
+        .filter(|exe| !dir.join(exe).is_file())
+        .collect();
+    if !missing.is_empty() {
+        bail!(
+            "cannot find {} in {}: build the whole workspace first (`cargo build --release`, which builds every \
+             binary of the stack next to `se3`)",
+            missing.join(", "),
+            dir.display()
+        );
+    }
+    Ok(())
+}
+
+/// When `se3` itself was started by `cargo run` (which builds only the `se3`
+/// binary), builds the stack's binaries of the same profile first, so that
+/// `cargo run --release -p se3-tools -- run` works on a fresh clone. Cargo has
+/// released its lock by then; an up-to-date build takes well under a second.
+/// Failures are left to [`check_binaries`] to report.
+pub fn build_if_run_by_cargo(bin_dir: &Path) {
+    let (Some(cargo), Some(manifest_dir)) = (std::env::var_os("CARGO"), std::env::var_os("CARGO_MANIFEST_DIR")) else {
+        return;
+    };
+    // `cargo run -p se3-tools` sets this; a test of another package that starts `se3` does not.
+    if std::env::var("CARGO_PKG_NAME").ok().as_deref() != Some(env!("CARGO_PKG_NAME")) {
+        return;
+    }
+    let release = bin_dir.file_name().is_some_and(|n| n == "release");
+    let mut cmd = Command::new(cargo);
+    cmd.current_dir(manifest_dir).args(["build", "--quiet", "--bins"]);
+    if release {
+        cmd.arg("--release");
+    }
+    for p in ["se3-plant", "se3-estimator", "se3-controller"] {
+        cmd.args(["-p", p]);
+    }
+    tracing::info!("started by cargo: building the stack's binaries");
+    if let Err(e) = cmd.status() {
+        tracing::warn!("cannot run cargo to build the stack: {e}");
+    }
+}
+
+/// "exit code 3" / "killed by signal 9 (SIGKILL)".
+pub fn describe(status: &ExitStatus) -> String {
+    if let Some(code) = status.code() {
+        format!("exit code {code}")
+    } else if let Some(sig) = status.signal() {
+        let name = match sig {
+            libc::SIGKILL => " (SIGKILL)",
+            libc::SIGTERM => " (SIGTERM)",
+            libc::SIGINT => " (SIGINT)",
+            libc::SIGSEGV => " (SIGSEGV)",
+            libc::SIGABRT => " (SIGABRT)",
+            _ => "",
+        };
+        format!("killed by signal {sig}{name}")
+    } else {
+        "unknown status".to_string()
+    }
+}
+
+/// Sends `signal` to `pid`; false if the process is gone.
+pub fn send_signal(pid: u32, signal: i32) -> bool {
+    // SAFETY: kill(2) takes plain integers and touches no memory of ours.
+    unsafe { libc::kill(pid as libc::pid_t, signal) == 0 }
+}
+
+/// One child.
+pub struct ChildProcess {
+    pub kind: ProcessKind,
+    pub child: Child,
+    pub exit: Option<ExitStatus>,
+    /// The exit was asked for (the launcher stopped it).
+    pub stopped_by_us: bool,
+}
+
+/// How to start the children.
+#[derive(Clone, Debug)]
+pub struct Launch {
+    pub bin_dir: PathBuf,
+    pub config: PathBuf,
+    pub lockstep: bool,
+    pub busy_poll: bool,
+    /// Pin every child to this CPU.
+    pub cpu: Option<usize>,
+}
+
+impl Launch {
+    fn command(&self, kind: ProcessKind) -> Command {
+        let mut cmd = Command::new(self.bin_dir.join(kind.executable()));
+        cmd.arg("--config").arg(&self.config).arg("--die-with-parent");
+        cmd.arg(if self.lockstep { "--lockstep" } else { "--realtime" });
+        if self.busy_poll {
+            cmd.arg("--busy-poll");
+        }
+        if let Some(cpu) = self.cpu {
+            cmd.arg("--cpu").arg(cpu.to_string());
+        }
+        if kind == ProcessKind::Plant {
+            cmd.arg("--wait-for-start");
+        }
+        cmd.stdin(Stdio::null()).stdout(Stdio::null()).stderr(Stdio::inherit());
+        cmd
+    }
+}
+
+/// The running stack.
+pub struct Children {
+    pub list: Vec<ChildProcess>,
+    launch: Launch,
+    /// Restarts so far, per process: (old pid, how it ended).
+    pub restarts: Vec<(ProcessKind, u32, String)>,
+}
+
+impl Children {
+    /// Starts the four processes. Each dies with the launcher (`PR_SET_PDEATHSIG`).
+    pub fn spawn(launch: &Launch) -> Result<Self> {
+        check_binaries(&launch.bin_dir)?;
+        let mut out = Self { list: Vec::new(), launch: launch.clone(), restarts: Vec::new() };
+        for kind in STACK {
+            let child = match launch.command(kind).spawn() {
+                Ok(c) => c,
+                Err(e) => {
+                    out.stop(Duration::from_secs(1));
+                    return Err(e).with_context(|| format!("cannot start {}", kind.executable()));
+                }
+            };
+            tracing::debug!(process = kind.executable(), pid = child.id(), "started");
+            out.list.push(ChildProcess { kind, child, exit: None, stopped_by_us: false });
+        }
+        Ok(out)
+    }
+
+    /// Starts `kind` again after it exited (the restart policy); returns the new pid.
+    pub fn respawn(&mut self, kind: ProcessKind) -> Result<u32> {
+        let slot = self.list.iter_mut().find(|c| c.kind == kind).context("no such child")?;
+        let old = (slot.child.id(), slot.exit.as_ref().map_or_else(|| "running".to_string(), describe));
+        let child =
+            self.launch.command(kind).spawn().with_context(|| format!("cannot restart {}", kind.executable()))?;
+        let pid = child.id();
+        *slot = ChildProcess { kind, child, exit: None, stopped_by_us: false };
+        self.restarts.push((kind, old.0, old.1));
+        Ok(pid)
+    }
+
+    /// How often `kind` was restarted.
+    pub fn restart_count(&self, kind: ProcessKind) -> u32 {
+        self.restarts.iter().filter(|(k, _, _)| *k == kind).count() as u32
+    }
+
+    /// Children that exited since the last call, with their status.
+    pub fn poll_exits(&mut self) -> Vec<(ProcessKind, ExitStatus, bool)> {
+        let mut out = Vec::new();
+        for c in &mut self.list {
+            if c.exit.is_none()
+                && let Ok(Some(status)) = c.child.try_wait()
+            {
+                c.exit = Some(status);
+                out.push((c.kind, status, c.stopped_by_us));
+            }
+        }
+        out
+    }
+
+    pub fn all_exited(&self) -> bool {
+        self.list.iter().all(|c| c.exit.is_some())
+    }
+
+    pub fn pids(&self) -> Vec<(ProcessKind, u32)> {
+        self.list.iter().map(|c| (c.kind, c.child.id())).collect()
+    }
+
+    /// SIGINT to every running child, up to `grace` for them to exit, then SIGKILL.
+    pub fn stop(&mut self, grace: Duration) -> Vec<(ProcessKind, ExitStatus, bool)> {
+        for c in &mut self.list {
+            if c.exit.is_none() {
+                c.stopped_by_us = true;
+                send_signal(c.child.id(), libc::SIGINT);
+            }
+        }
+        let start = Instant::now();
+        let mut exits = Vec::new();
+        while !self.all_exited() && start.elapsed() < grace {
+            exits.extend(self.poll_exits());
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        for c in &mut self.list {
+            if c.exit.is_none() {
+                tracing::warn!(
+                    "{} did not stop within {grace:?}: killing it",
+                    c.kind.executable()
+                );
+                let _ = c.child.kill();
+                if let Ok(status) = c.child.wait() {
+                    c.exit = Some(status);
+                    exits.push((c.kind, status, true));
+                }
+            }
+        }
+        exits
+    }
+}
+
+impl Drop for Children {
+    fn drop(&mut self) {
+        if !self.all_exited() {
+            self.stop(Duration::from_secs(1));
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exit_statuses_are_described_with_their_signal() {
+        assert_eq!(describe(&ExitStatus::from_raw(3 << 8)), "exit code 3");
+        assert_eq!(
+            describe(&ExitStatus::from_raw(9)),
+            "killed by signal 9 (SIGKILL)"
+        );
+    }
+
+    #[test]
+    fn missing_binaries_are_named() {
+        let dir = std::env::temp_dir().join(format!("se3-empty-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        let err = check_binaries(&dir).expect_err("empty dir");
+        assert!(err.to_string().contains("se3-plant"), "{err}");
+        assert!(err.to_string().contains("cargo build --release"), "{err}");
+        let _ = std::fs::remove_dir(&dir);
+    }
+}

@@ -1,0 +1,277 @@
+//! Resolving the scenario for `se3 run`: the file (or the built-in default)
+//! plus the command-line overrides, validated as a whole before any process
+//! starts, and written back as the one resolved file every child reads.
+//!
+//! The process stack's own tables are `[sensors]`, `[estimator]` and `[stack]`
+//! (the process crates' configs); `[run]` is written by the launcher only (the
+//! values a child cannot resolve itself: the seed, the duration after
+//! `--duration`, the initial state projected onto SO(3)).
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+#[cfg(test)]
+use se3_core::services::StackConfig;
+use se3_core::services::{RunSection, StackParams};
+use se3_estimator::config::{EstimatorConfig, EstimatorKind, SensorConfig};
+
+use crate::cli::{ControllerChoice, ScenarioArgs};
+use crate::scenario::Scenario;
+
+/// The resolved run configuration.
+#[derive(Clone, Debug)]
+pub struct Resolved {
+    /// The in-process view (controller, plant, reference, initial state, sim).
+    pub scenario: Scenario,
+    pub sensors: SensorConfig,
+    pub estimator: EstimatorConfig,
+    pub stack: StackParams,
+    pub run: RunSection,
+    /// The resolved file's content, as written for the children.
+    pub table: toml::Table,
+}
+
+impl Resolved {
+    /// Whether the estimator forwards the truth (ideal-sensor runs).
+    pub fn passthrough(&self) -> bool {
+        self.estimator.kind == EstimatorKind::Passthrough
+    }
+
+    /// Writes the resolved file.
+    pub fn write(&self, path: &Path) -> Result<()> {
+        let text = toml::to_string(&self.table).context("cannot serialise the resolved config")?;
+        std::fs::write(path, text)
+            .with_context(|| format!("cannot write the resolved config {}", path.display()))
+    }
+}
+
+fn table_mut<'a>(t: &'a mut toml::Table, name: &str) -> Result<&'a mut toml::Table> {
+    let v = t
+        .entry(name.to_string())
+        .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+    v.as_table_mut()
+        .with_context(|| format!("[{name}] must be a table"))
+}
+
+fn set(t: &mut toml::Table, section: &str, key: &str, value: toml::Value) -> Result<()> {
+    table_mut(t, section)?.insert(key.to_string(), value);
+    Ok(())
+}
+
+/// Command-line values that end up in the resolved file.
+#[derive(Clone, Debug, Default)]
+pub struct Overrides {
+    pub seed: Option<u64>,
+    pub instance: Option<String>,
+    pub iceoryx_prefix: Option<String>,
+}
+
+/// Reads, overrides and validates; nothing is started.
+pub fn resolve(scenario_args: &ScenarioArgs, overrides: &Overrides) -> Result<Resolved> {
+    let (text, origin) = match &scenario_args.config {
+        Some(path) => (
+            std::fs::read_to_string(path)
+                .with_context(|| format!("cannot read config file {}", path.display()))?,
+            path.display().to_string(),
+        ),
+        None => (String::new(), "(built-in default)".to_string()),
+    };
+    resolve_text(&text, &origin, scenario_args, overrides)
+}
+
+/// As [`resolve`], from TOML text.
+pub fn resolve_text(
+    text: &str,
+    origin: &str,
+    args: &ScenarioArgs,
+    overrides: &Overrides,
+) -> Result<Resolved> {
+    let mut table: toml::Table =
+        toml::from_str(text).with_context(|| format!("invalid config {origin}"))?;
+    if table.contains_key("run") {
+        bail!(
+            "invalid config {origin}: [run] is written by `se3 run` itself; set the duration in [sim] or with --duration"
+        );
+    }
+    // Command-line overrides, applied to the file so that the children see them.
+    if let Some(d) = args.duration {
+        if !(d.is_finite() && d > 0.0) {
+            bail!("--duration must be a positive number of seconds, got {d}");
+        }
+        set(&mut table, "sim", "duration_s", toml::Value::Float(d))?;
+    }
+    if args.no_integral {
+        set(
+            &mut table,
+            "controller",
+            "integral",
+            toml::Value::Boolean(false),
+        )?;
+    }
+    if let Some(c) = args.controller {
+        let kind = match c {
+            ControllerChoice::Lefeber => "lefeber",
+            ControllerChoice::Lee => "lee",
+        };
+        set(
+            &mut table,
+            "controller",
+            "kind",
+            toml::Value::String(kind.to_string()),
+        )?;
+    }
+    if let Some(i) = &overrides.instance {
+        set(
+            &mut table,
+            "stack",
+            "instance",
+            toml::Value::String(i.clone()),
+        )?;
+    }
+    if let Some(p) = &overrides.iceoryx_prefix {
+        set(
+            &mut table,
+            "stack",
+            "iceoryx_prefix",
+            toml::Value::String(p.clone()),
+        )?;
+    }
+    // The whole file, the stack's tables included, is validated by `Scenario`.
+    let resolved_text = toml::to_string(&table).context("cannot re-serialise the config")?;
+    let scenario = Scenario::from_toml(&resolved_text, origin)?;
+    let sensors = scenario.sensors.clone();
+    let estimator = scenario.estimator.clone();
+    let stack = scenario
+        .stack
+        .validate()
+        .with_context(|| format!("invalid config {origin}"))?;
+    let initial = scenario.initial.state().map_err(|(field, message)| {
+        anyhow::anyhow!("invalid config {origin}: {field} {message}")
+    })?;
+    let run = RunSection {
+        control_rate_hz: scenario.sim.control_rate_hz,
+        seed: overrides.seed.unwrap_or(0),
+        duration_s: scenario.sim.duration_s,
+        ..RunSection::default()
+    }
+    .with_initial_state(&initial);
+    run.validate()
+        .with_context(|| format!("invalid config {origin}"))?;
+    table.insert(
+        "run".to_string(),
+        toml::Value::try_from(&run).context("cannot serialise [run]")?,
+    );
+    Ok(Resolved {
+        scenario,
+        sensors,
+        estimator,
+        stack,
+        run,
+        table,
+    })
+}
+
+/// Where the resolved file goes: the temp dir, per instance and launcher pid.
+pub fn resolved_path(instance: &str) -> PathBuf {
+    std::env::temp_dir().join(format!("se3-run-{instance}-{}.toml", std::process::id()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn args() -> ScenarioArgs {
+        ScenarioArgs {
+            config: None,
+            duration: None,
+            no_integral: false,
+            controller: None,
+        }
+    }
+
+    #[test]
+    fn the_default_is_the_paper_scenario_with_noisy_sensors() {
+        let r = resolve_text("", "t", &args(), &Overrides::default()).expect("valid");
+        assert!(!r.sensors.ideal);
+        assert!(!r.passthrough());
+        assert_eq!(r.stack.instance, "default");
+        assert_eq!(r.run.duration_s, 30.0);
+        assert_eq!(
+            r.run.initial_state().expect("state"),
+            r.scenario.initial.state().expect("state")
+        );
+    }
+
+    #[test]
+    fn overrides_reach_the_resolved_file() {
+        let a = ScenarioArgs {
+            duration: Some(2.5),
+            no_integral: true,
+            controller: Some(ControllerChoice::Lee),
+            ..args()
+        };
+        let o = Overrides {
+            seed: Some(9),
+            instance: Some("x1".into()),
+            iceoryx_prefix: None,
+        };
+        let r = resolve_text("[sensors]\nideal = true\n", "t", &a, &o).expect("valid");
+        let text = toml::to_string(&r.table).expect("toml");
+        let back = se3_core::services::ResolvedConfig::parse(&text, "back").expect("parse");
+        let run: RunSection = back.section("run").expect("run");
+        assert_eq!((run.duration_s, run.seed), (2.5, 9));
+        let stack: StackConfig = back.section("stack").expect("stack");
+        assert_eq!(stack.instance, "x1");
+        let c: se3_controller::config::ControllerConfig =
+            back.section("controller").expect("controller");
+        assert!(!c.integral);
+        assert_eq!(c.kind_name(), "lee");
+        let s: SensorConfig = back.section("sensors").expect("sensors");
+        assert!(s.ideal);
+    }
+
+    #[test]
+    fn bad_values_in_the_stack_tables_are_refused_with_their_name() {
+        let err = resolve_text(
+            "[stack]\ncommand_timeout_ms = 0\n",
+            "f.toml",
+            &args(),
+            &Overrides::default(),
+        )
+        .expect_err("bad");
+        assert!(
+            format!("{err:#}").contains("stack.command_timeout_ms"),
+            "{err:#}"
+        );
+        let err = resolve_text(
+            "[sensors.position]\nrate_hz = 0\n",
+            "f.toml",
+            &args(),
+            &Overrides::default(),
+        )
+        .expect_err("bad");
+        assert!(
+            format!("{err:#}").contains("sensors.position.rate_hz"),
+            "{err:#}"
+        );
+        let err = resolve_text(
+            "[estimator]\nkind = \"magic\"\n",
+            "f.toml",
+            &args(),
+            &Overrides::default(),
+        )
+        .expect_err("bad");
+        assert!(
+            format!("{err:#}").contains("unknown variant `magic`"),
+            "{err:#}"
+        );
+        let err = resolve_text(
+            "[run]\nseed = 1\n",
+            "f.toml",
+            &args(),
+            &Overrides::default(),
+        )
+        .expect_err("bad");
+        assert!(format!("{err:#}").contains("[run]"), "{err:#}");
+    }
+}

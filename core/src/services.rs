@@ -4,7 +4,9 @@
 //! Every topic is a publish-subscribe service `se3/<instance>/<topic>` plus an
 //! event service of the same name (event id [`EVENT_DATA`] after every sample,
 //! [`EVENT_PUBLISHER_DEAD`] when a dead publisher is cleaned up), so a
-//! subscriber can sleep in a WaitSet instead of polling. The instance prefix
+//! subscriber can sleep in its listener (or a WaitSet) instead of polling.
+//! The nodes use plain listener waits: on this 2-vCPU VM a WaitSet wake-up
+//! with a deadline attached cost about 25 µs more per hop. The instance prefix
 //! lets two stacks run side by side; an iceoryx2 file prefix
 //! ([`iceoryx_config`]) isolates tests completely.
 //!
@@ -895,7 +897,7 @@ pub struct NodeOptions {
     pub iceoryx_prefix: Option<String>,
     /// `--lockstep` (else realtime).
     pub lockstep: bool,
-    /// `--busy-poll`: spin on the inputs instead of sleeping in a WaitSet.
+    /// `--busy-poll`: poll the inputs (yielding the CPU between polls) instead of sleeping.
     pub busy_poll: bool,
     /// Plant: wait for a `Start` on the control topic before tick 0.
     pub wait_for_start: bool,

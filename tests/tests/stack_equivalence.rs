@@ -36,7 +36,26 @@ fn ideal_sensor_lockstep_run_reproduces_the_in_process_simulation() {
     );
     assert!(max_pos <= 1e-9, "positions differ by {max_pos:e} m");
     assert!(max_f <= 1e-9, "thrusts differ by {max_f:e} N");
-    // Same summary keys, same values.
+    // The summary has every key of `se3 sim --json`, plus the stack's.
+    let sim_json = serde_json::to_value(&sim.summary).expect("json");
+    let run_json = serde_json::to_value(&run.summary).expect("json");
+    for key in sim_json
+        .as_object()
+        .expect("object")
+        .keys()
+        .map(String::as_str)
+        .chain([
+            "preflight",
+            "loop_rate_hz",
+            "late_ticks",
+            "lost_messages",
+            "rejected_messages",
+            "estimator_position_rms_m",
+        ])
+    {
+        assert!(run_json.get(key).is_some(), "se3 run's summary lacks {key}");
+    }
+    // Same values.
     assert!(
         (run.summary.base.final_position_error_m - sim.summary.final_position_error_m).abs() < 1e-9
     );

@@ -238,11 +238,23 @@ fn a_killed_controller_is_restarted_and_the_plant_leaves_its_failsafe() {
     let tag = "rs";
     let mut child = stack::spawn_se3_run(
         tag,
-        &["--config", "config/stack.toml", "--duration", "6", "--restart", "1", "--json"],
+        &[
+            "--config",
+            "config/stack.toml",
+            "--duration",
+            "6",
+            "--restart",
+            "1",
+            "--json",
+        ],
     );
     let pids = stack::wait_for_stack(&mut child, tag, Duration::from_secs(20));
     std::thread::sleep(Duration::from_secs(2));
-    let controller = pids.iter().find(|(k, _)| *k == ProcessKind::Controller).map(|(_, p)| *p).expect("controller");
+    let controller = pids
+        .iter()
+        .find(|(k, _)| *k == ProcessKind::Controller)
+        .map(|(_, p)| *p)
+        .expect("controller");
     stack::signal(controller, libc::SIGKILL);
     let (status, json) = stack::finish_se3_run(child);
     let json = json.expect("a summary");
@@ -251,11 +263,22 @@ fn a_killed_controller_is_restarted_and_the_plant_leaves_its_failsafe() {
         json["restarts"], json["failsafe_entries"], json["final_position_error_m"]
     );
     assert_eq!(status.code(), Some(0), "the run completes: {json}");
-    assert_eq!(json["restarts"][0], format!("se3-controller pid {controller}: killed by signal 9 (SIGKILL)"));
+    assert_eq!(
+        json["restarts"][0],
+        format!("se3-controller pid {controller}: killed by signal 9 (SIGKILL)")
+    );
     assert_eq!(json["processes"]["se3-controller"]["restarts"], 1);
-    assert_eq!(json["failsafe_entries"], 1, "one failsafe episode, ended by the restarted controller");
+    assert_eq!(
+        json["failsafe_entries"], 1,
+        "one failsafe episode, ended by the restarted controller"
+    );
     // No command exists for the ticks while the controller was down (about 20 ms + its start-up).
     let missing = json["ticks_missing"].as_u64().expect("ticks_missing");
     assert!(missing < 250, "{missing} ticks without a command");
-    assert!(json["final_position_error_m"].as_f64().is_some_and(|e| e < 0.5), "tracks again: {json}");
+    assert!(
+        json["final_position_error_m"]
+            .as_f64()
+            .is_some_and(|e| e < 0.5),
+        "tracks again: {json}"
+    );
 }

@@ -210,8 +210,8 @@ impl<S: Service, M: Message> Inlet<S, M> {
         Ok(dead)
     }
 
-    /// Blocks until a wake-up arrives or `timeout` passes (single-input nodes
-    /// that do not need a WaitSet); consumes the wake-ups. Returns true if a
+    /// Blocks until a wake-up arrives or `timeout` passes (what the nodes sleep
+    /// in); consumes the wake-ups. Returns true if a
     /// dead publisher was reported.
     pub fn wait(&self, timeout: std::time::Duration) -> Result<bool, ContractError> {
         let mut dead = false;

@@ -51,7 +51,10 @@ pub fn check_binaries(dir: &Path) -> Result<()> {
 /// released its lock by then; an up-to-date build takes well under a second.
 /// Failures are left to [`check_binaries`] to report.
 pub fn build_if_run_by_cargo(bin_dir: &Path) {
-    let (Some(cargo), Some(manifest_dir)) = (std::env::var_os("CARGO"), std::env::var_os("CARGO_MANIFEST_DIR")) else {
+    let (Some(cargo), Some(manifest_dir)) = (
+        std::env::var_os("CARGO"),
+        std::env::var_os("CARGO_MANIFEST_DIR"),
+    ) else {
         return;
     };
     // `cargo run -p se3-tools` sets this; a test of another package that starts `se3` does not.
@@ -60,7 +63,8 @@ pub fn build_if_run_by_cargo(bin_dir: &Path) {
     }
     let release = bin_dir.file_name().is_some_and(|n| n == "release");
     let mut cmd = Command::new(cargo);
-    cmd.current_dir(manifest_dir).args(["build", "--quiet", "--bins"]);
+    cmd.current_dir(manifest_dir)
+        .args(["build", "--quiet", "--bins"]);
     if release {
         cmd.arg("--release");
     }
@@ -121,8 +125,14 @@ pub struct Launch {
 impl Launch {
     fn command(&self, kind: ProcessKind) -> Command {
         let mut cmd = Command::new(self.bin_dir.join(kind.executable()));
-        cmd.arg("--config").arg(&self.config).arg("--die-with-parent");
-        cmd.arg(if self.lockstep { "--lockstep" } else { "--realtime" });
+        cmd.arg("--config")
+            .arg(&self.config)
+            .arg("--die-with-parent");
+        cmd.arg(if self.lockstep {
+            "--lockstep"
+        } else {
+            "--realtime"
+        });
         if self.busy_poll {
             cmd.arg("--busy-poll");
         }
@@ -132,7 +142,9 @@ impl Launch {
         if kind == ProcessKind::Plant {
             cmd.arg("--wait-for-start");
         }
-        cmd.stdin(Stdio::null()).stdout(Stdio::null()).stderr(Stdio::inherit());
+        cmd.stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::inherit());
         cmd
     }
 }
@@ -149,7 +161,11 @@ impl Children {
     /// Starts the four processes. Each dies with the launcher (`PR_SET_PDEATHSIG`).
     pub fn spawn(launch: &Launch) -> Result<Self> {
         check_binaries(&launch.bin_dir)?;
-        let mut out = Self { list: Vec::new(), launch: launch.clone(), restarts: Vec::new() };
+        let mut out = Self {
+            list: Vec::new(),
+            launch: launch.clone(),
+            restarts: Vec::new(),
+        };
         for kind in STACK {
             let child = match launch.command(kind).spawn() {
                 Ok(c) => c,
@@ -159,19 +175,41 @@ impl Children {
                 }
             };
             tracing::debug!(process = kind.executable(), pid = child.id(), "started");
-            out.list.push(ChildProcess { kind, child, exit: None, stopped_by_us: false });
+            out.list.push(ChildProcess {
+                kind,
+                child,
+                exit: None,
+                stopped_by_us: false,
+            });
         }
         Ok(out)
     }
 
     /// Starts `kind` again after it exited (the restart policy); returns the new pid.
     pub fn respawn(&mut self, kind: ProcessKind) -> Result<u32> {
-        let slot = self.list.iter_mut().find(|c| c.kind == kind).context("no such child")?;
-        let old = (slot.child.id(), slot.exit.as_ref().map_or_else(|| "running".to_string(), describe));
-        let child =
-            self.launch.command(kind).spawn().with_context(|| format!("cannot restart {}", kind.executable()))?;
+        let slot = self
+            .list
+            .iter_mut()
+            .find(|c| c.kind == kind)
+            .context("no such child")?;
+        let old = (
+            slot.child.id(),
+            slot.exit
+                .as_ref()
+                .map_or_else(|| "running".to_string(), describe),
+        );
+        let child = self
+            .launch
+            .command(kind)
+            .spawn()
+            .with_context(|| format!("cannot restart {}", kind.executable()))?;
         let pid = child.id();
-        *slot = ChildProcess { kind, child, exit: None, stopped_by_us: false };
+        *slot = ChildProcess {
+            kind,
+            child,
+            exit: None,
+            stopped_by_us: false,
+        };
         self.restarts.push((kind, old.0, old.1));
         Ok(pid)
     }

@@ -83,7 +83,8 @@ pub struct RunArgs {
     /// iceoryx2 file prefix (isolates a stack completely; default: iceoryx2's).
     #[arg(long, value_name = "PREFIX")]
     pub iceoryx_prefix: Option<String>,
-    /// The processes spin on their inputs instead of sleeping (lowest latency, burns CPU).
+    /// The processes poll their inputs (yielding between polls) instead of sleeping:
+    /// lower latency, 100 % CPU per process.
     #[arg(long)]
     pub busy_poll: bool,
     /// Restart policy: restart a dead sensors, estimator or controller process up to N
@@ -120,6 +121,8 @@ pub struct ProcessReport {
 pub struct RunSummary {
     #[serde(flatten)]
     pub base: Summary,
+    /// The preflight of `se3 sim` (feasibility, Remark 11), as in `se3 sim --json`.
+    pub preflight: crate::sim::Preflight,
     /// Achieved plant tick rate per wall second (lockstep: simulated ticks per wall second).
     pub loop_rate_hz: f64,
     /// Simulated seconds per wall second.
@@ -208,7 +211,13 @@ pub fn main(args: RunArgs) -> Result<i32> {
         if let Some(m) = v.as_object_mut() {
             m.remove("processes");
         }
-        cli::print_human(&format!("se3 run: {} clock, instance {}", outcome.summary.clock, outcome.summary.instance), &v)?;
+        cli::print_human(
+            &format!(
+                "se3 run: {} clock, instance {}",
+                outcome.summary.clock, outcome.summary.instance
+            ),
+            &v,
+        )?;
         println!("processes");
         for (name, report) in &outcome.summary.processes {
             println!("  {name:<16} {report}");
@@ -337,7 +346,11 @@ pub fn launch(args: &RunArgs, shutdown: &AtomicBool) -> Result<RunOutcome> {
     let lockstep = args.lockstep;
     let clock = if lockstep { "lockstep" } else { "realtime" };
     // Spinning processes must not share a CPU: no pinning with --busy-poll.
-    let cpu = if args.busy_poll { None } else { resolved.stack.cpu_for(lockstep) };
+    let cpu = if args.busy_poll {
+        None
+    } else {
+        resolved.stack.cpu_for(lockstep)
+    };
     let mut kids = Children::spawn(&Launch {
         bin_dir: bin_dir.clone(),
         config: config_path.clone(),
@@ -580,6 +593,7 @@ pub fn launch(args: &RunArgs, shutdown: &AtomicBool) -> Result<RunOutcome> {
     }
     let summary = RunSummary {
         base,
+        preflight: lp.preflight.clone(),
         loop_rate_hz,
         realtime_factor,
         late_ticks: plant.late,

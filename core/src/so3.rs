@@ -87,7 +87,12 @@ pub fn exp(theta: &Vector3<f64>) -> Matrix3<f64> {
 /// Logarithm map: the rotation vector `theta` with `exp(S(theta)) = r`, `|theta| ≤ π`.
 /// Robust at zero and at π (uses the quaternion of `r`).
 pub fn log(r: &Matrix3<f64>) -> Vector3<f64> {
-    let q = nalgebra::UnitQuaternion::from_matrix_eps(r, 1e-15, 100, nalgebra::UnitQuaternion::identity());
+    let q = nalgebra::UnitQuaternion::from_matrix_eps(
+        r,
+        1e-15,
+        100,
+        nalgebra::UnitQuaternion::identity(),
+    );
     q.scaled_axis()
 }
 
@@ -184,7 +189,9 @@ mod tests {
         for angle in [0.5e-2_f64, 0.99999e-2, 1.00001e-2, 2e-2] {
             let theta = Vector3::new(0.3, -0.5, 0.8).normalize() * angle;
             let k = skew(&theta);
-            let closed = Matrix3::identity() + k * (angle.sin() / angle) + k * k * ((1.0 - angle.cos()) / (angle * angle));
+            let closed = Matrix3::identity()
+                + k * (angle.sin() / angle)
+                + k * k * ((1.0 - angle.cos()) / (angle * angle));
             assert_relative_eq!(exp(&theta), closed, epsilon = 1e-15);
         }
     }
@@ -203,11 +210,20 @@ mod tests {
     #[test]
     fn nearest_rotation_of_the_papers_initial_attitude() {
         // The paper prints a matrix with det 0.976; the math doc gives its polar projection.
-        let printed = Matrix3::new(-0.25, -0.433, 0.866, 0.533, -0.808, -0.25, 0.808, 0.34, 0.433);
+        let printed = Matrix3::new(
+            -0.25, -0.433, 0.866, 0.533, -0.808, -0.25, 0.808, 0.34, 0.433,
+        );
         let r = nearest_rotation(&printed).expect("non-singular");
         let expected = Matrix3::new(
-            -0.260629004, -0.438002551, 0.860364044, 0.513538781, -0.817527029, -0.260629004,
-            0.817527029, 0.373902825, 0.438002551,
+            -0.260629004,
+            -0.438002551,
+            0.860364044,
+            0.513538781,
+            -0.817527029,
+            -0.260629004,
+            0.817527029,
+            0.373902825,
+            0.438002551,
         );
         assert_relative_eq!(r, expected, epsilon = 1e-8);
         assert!(nearest_rotation(&Matrix3::zeros()).is_none());

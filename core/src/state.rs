@@ -33,13 +33,22 @@ impl RigidBodyState {
 
     /// Every component is finite.
     pub fn is_finite(&self) -> bool {
-        self.rho.iter().chain(self.r.iter()).chain(self.nu.iter()).chain(self.omega.iter()).all(|x| x.is_finite())
+        self.rho
+            .iter()
+            .chain(self.r.iter())
+            .chain(self.nu.iter())
+            .chain(self.omega.iter())
+            .all(|x| x.is_finite())
     }
 
     /// The same physical state seen from an inertial frame rotated by `q`
     /// (`ρ → Qρ`, `R → QR`; body quantities unchanged).
     pub fn rotated(&self, q: &Matrix3<f64>) -> Self {
-        Self { rho: q * self.rho, r: q * self.r, ..*self }
+        Self {
+            rho: q * self.rho,
+            r: q * self.r,
+            ..*self
+        }
     }
 }
 
@@ -52,7 +61,10 @@ pub struct Wrench {
 
 impl Wrench {
     pub fn zero() -> Self {
-        Self { f: 0.0, tau: Vector3::zeros() }
+        Self {
+            f: 0.0,
+            tau: Vector3::zeros(),
+        }
     }
 
     pub fn is_finite(&self) -> bool {

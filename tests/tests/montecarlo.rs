@@ -10,23 +10,42 @@ fn fifty_random_and_upside_down_starts_all_converge_with_thrust_away_from_zero()
     assert!(s.montecarlo.model_matched && s.montecarlo.upside_down_starts);
     let report = montecarlo::run(&s, 48, 7, 2, |_, _| {}).expect("runs");
     assert_eq!(report.runs, 50);
-    assert_eq!(report.fraction_converged, 1.0, "not converged: {:?}", report.non_converged);
-    assert!(report.min_thrust_n > 1.0, "min thrust over all runs {}", report.min_thrust_n);
+    assert_eq!(
+        report.fraction_converged, 1.0,
+        "not converged: {:?}",
+        report.non_converged
+    );
+    assert!(
+        report.min_thrust_n > 1.0,
+        "min thrust over all runs {}",
+        report.min_thrust_n
+    );
     for o in &report.outcomes {
         if matches!(o.start, Start::UpsideDownAboutX | Start::UpsideDownAboutY) {
             assert!(o.initial_attitude_error_deg > 150.0, "{o:?}");
             let t90 = o.attitude_below_90deg_s.expect("attitude recovers");
-            assert!(t90 < 3.0, "{:?}: attitude error below 90° only at {t90} s", o.start);
+            assert!(
+                t90 < 3.0,
+                "{:?}: attitude error below 90° only at {t90} s",
+                o.start
+            );
         }
     }
 }
 
 #[test]
 fn a_run_replays_from_its_seed() {
-    let s = Scenario::from_toml("[montecarlo]\nduration_s = 5\nupside_down_starts = false\n", "t").expect("valid");
+    let s = Scenario::from_toml(
+        "[montecarlo]\nduration_s = 5\nupside_down_starts = false\n",
+        "t",
+    )
+    .expect("valid");
     let all = montecarlo::run(&s, 3, 100, 2, |_, _| {}).expect("runs");
     let third = montecarlo::run(&s, 1, 102, 1, |_, _| {}).expect("runs");
-    assert_eq!(all.outcomes[2].final_epsilon, third.outcomes[0].final_epsilon);
+    assert_eq!(
+        all.outcomes[2].final_epsilon,
+        third.outcomes[0].final_epsilon
+    );
     assert_ne!(all.outcomes[0].final_epsilon, all.outcomes[1].final_epsilon);
 }
 

@@ -50,7 +50,10 @@ impl ScenarioArgs {
     /// Applies the overrides to a loaded scenario.
     pub fn apply(&self, s: &mut Scenario) -> Result<()> {
         if let Some(d) = self.duration {
-            anyhow::ensure!(d.is_finite() && d > 0.0, "--duration must be a positive number of seconds, got {d}");
+            anyhow::ensure!(
+                d.is_finite() && d > 0.0,
+                "--duration must be a positive number of seconds, got {d}"
+            );
             s.sim.duration_s = d;
         }
         if self.no_integral {
@@ -68,13 +71,15 @@ impl ScenarioArgs {
 
 /// Writes the tick records as CSV (header row first).
 pub fn write_csv(path: &Path, records: &[TickRecord]) -> Result<()> {
-    let file = std::fs::File::create(path).with_context(|| format!("cannot create CSV file {}", path.display()))?;
+    let file = std::fs::File::create(path)
+        .with_context(|| format!("cannot create CSV file {}", path.display()))?;
     let mut w = std::io::BufWriter::new(file);
     writeln!(w, "{CSV_HEADER}")?;
     for r in records {
         writeln!(w, "{}", r.csv_line())?;
     }
-    w.flush().with_context(|| format!("cannot write CSV file {}", path.display()))?;
+    w.flush()
+        .with_context(|| format!("cannot write CSV file {}", path.display()))?;
     Ok(())
 }
 

@@ -86,7 +86,7 @@ fn run_sim(a: SimArgs) -> Result<()> {
     let scenario = a.scenario.load("")?;
     let long = scenario.sim.duration_s >= 600.0;
     let run = sim::simulate(&scenario, a.csv.is_some() || a.plots.is_some(), |p| {
-        if long && (p * 100.0).round() as u64 % 10 == 0 {
+        if long && ((p * 100.0).round() as u64).is_multiple_of(10) {
             eprint!("\rsimulating: {:>3.0} %", p * 100.0);
         }
     })?;
@@ -111,7 +111,11 @@ fn run_sim(a: SimArgs) -> Result<()> {
             &format!(
                 "se3 sim: {} controller, integral action {}, {:.1} s",
                 scenario.controller.kind_name(),
-                if scenario.controller.integral { "on" } else { "off" },
+                if scenario.controller.integral {
+                    "on"
+                } else {
+                    "off"
+                },
                 run.summary.duration_s
             ),
             &run.summary,
@@ -121,8 +125,13 @@ fn run_sim(a: SimArgs) -> Result<()> {
     Ok(())
 }
 
-fn write_plots(dir: &std::path::Path, scenario: &se3_tools::scenario::Scenario, run: &sim::SimRun) -> Result<()> {
-    std::fs::create_dir_all(dir).with_context(|| format!("cannot create plot directory {}", dir.display()))?;
+fn write_plots(
+    dir: &std::path::Path,
+    scenario: &se3_tools::scenario::Scenario,
+    run: &sim::SimRun,
+) -> Result<()> {
+    std::fs::create_dir_all(dir)
+        .with_context(|| format!("cannot create plot directory {}", dir.display()))?;
     let mut other = scenario.clone();
     other.controller.integral = !scenario.controller.integral;
     let other_run = sim::simulate(&other, true, |_| {})?;
@@ -134,11 +143,18 @@ fn write_plots(dir: &std::path::Path, scenario: &se3_tools::scenario::Scenario, 
     fn fail(what: &'static str) -> impl Fn(Box<dyn std::error::Error>) -> anyhow::Error {
         move |e| anyhow::anyhow!("cannot draw {what}: {e}")
     }
-    plots::position_errors(&dir.join("fig1_position_error.png"), with, without, 0.0).map_err(fail("Fig. 1"))?;
+    plots::position_errors(&dir.join("fig1_position_error.png"), with, without, 0.0)
+        .map_err(fail("Fig. 1"))?;
     let steady = (scenario.sim.duration_s / 3.0).min(10.0);
-    plots::position_errors(&dir.join("fig1b_position_error_steady.png"), with, without, steady)
-        .map_err(fail("Fig. 1 (steady state)"))?;
-    plots::attitude_errors(&dir.join("fig2_attitude_error.png"), &run.records).map_err(fail("Fig. 2"))?;
+    plots::position_errors(
+        &dir.join("fig1b_position_error_steady.png"),
+        with,
+        without,
+        steady,
+    )
+    .map_err(fail("Fig. 1 (steady state)"))?;
+    plots::attitude_errors(&dir.join("fig2_attitude_error.png"), &run.records)
+        .map_err(fail("Fig. 2"))?;
     plots::path_3d(&dir.join("path_3d.png"), &run.records).map_err(fail("the 3-D path"))?;
     eprintln!("plots written to {}", dir.display());
     Ok(())
@@ -150,7 +166,9 @@ fn run_montecarlo(a: MonteCarloArgs) -> Result<()> {
         scenario.montecarlo.duration_s = d;
     }
     anyhow::ensure!(a.runs > 0, "--runs must be at least 1");
-    let threads = a.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let threads = a
+        .threads
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
     let report = montecarlo::run(&scenario, a.runs, a.seed, threads, |done, total| {
         if done == total || done % (total / 20).max(1) == 0 {
             eprint!("\rmontecarlo: {done}/{total} runs");
@@ -166,7 +184,10 @@ fn run_montecarlo(a: MonteCarloArgs) -> Result<()> {
         if let Some(m) = v.as_object_mut() {
             m.remove("outcomes");
         }
-        cli::print_human(&format!("se3 montecarlo: {} controller", report.controller), &v)?;
+        cli::print_human(
+            &format!("se3 montecarlo: {} controller", report.controller),
+            &v,
+        )?;
     }
     Ok(())
 }

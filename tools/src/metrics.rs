@@ -77,7 +77,10 @@ impl TickRecord {
             s.omega.y,
             s.omega.z,
         ];
-        v.iter().map(|x| format!("{x:e}")).collect::<Vec<_>>().join(",")
+        v.iter()
+            .map(|x| format!("{x:e}"))
+            .collect::<Vec<_>>()
+            .join(",")
     }
 }
 
@@ -207,7 +210,11 @@ impl SummaryBuilder {
 /// Mean of `(ρ_r − ρ)` over the last `periods` whole periods of length
 /// `period_s` ending at the last record (the paper's offsets are means over
 /// whole 2π periods, which cancel the 1 rad/s ripple).
-pub fn mean_offset_over_periods(records: &[TickRecord], period_s: f64, periods: u32) -> Option<Vector3<f64>> {
+pub fn mean_offset_over_periods(
+    records: &[TickRecord],
+    period_s: f64,
+    periods: u32,
+) -> Option<Vector3<f64>> {
     let t_end = records.last()?.t;
     let t_start = t_end - period_s * f64::from(periods);
     let window: Vec<_> = records.iter().filter(|r| r.t > t_start).collect();
@@ -229,7 +236,10 @@ mod tests {
             t,
             state,
             rho_r: Vector3::zeros(),
-            command: Wrench { f: 4.0 + t, tau: Vector3::new(0.0, 0.0, t) },
+            command: Wrench {
+                f: 4.0 + t,
+                tau: Vector3::new(0.0, 0.0, t),
+            },
             achieved: Wrench::zero(),
             eps,
             att_err_rad: 0.0,
@@ -253,12 +263,20 @@ mod tests {
         for k in 0..=200 {
             let t = f64::from(k) * 0.1;
             // eps dips below 0.01 at t = 5, rises at t = 8, and settles for good at t = 12.
-            let eps = if (5.0..8.0).contains(&t) || t >= 12.0 - 1e-9 { 0.001 } else { 1.0 };
+            let eps = if (5.0..8.0).contains(&t) || t >= 12.0 - 1e-9 {
+                0.001
+            } else {
+                1.0
+            };
             let dz = if t >= 10.0 - 1e-9 { 0.2 } else { 5.0 };
             b.push(&record(t, dz, eps), false, false);
         }
         let s = b.finish(0.0);
-        assert!((s.altitude_offset_m - 0.2).abs() < 1e-12, "{}", s.altitude_offset_m);
+        assert!(
+            (s.altitude_offset_m - 0.2).abs() < 1e-12,
+            "{}",
+            s.altitude_offset_m
+        );
         assert_eq!(s.settle_time_s.map(|t| (t * 10.0).round()), Some(120.0));
         assert_eq!(s.min_thrust_n, 4.0);
         assert_eq!(s.max_thrust_n, 24.0);

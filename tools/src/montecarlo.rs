@@ -76,8 +76,14 @@ pub struct Report {
 pub fn initial_state(scenario: &Scenario, start: Start, rho_r0: Vector3<f64>) -> RigidBodyState {
     let flipped = |d: [f64; 3]| {
         // The paper's initial position and velocities; only the attitude is turned over.
-        let paper = scenario.initial.state().unwrap_or_else(|_| RigidBodyState::at_rest());
-        RigidBodyState { r: Matrix3::from_diagonal(&Vector3::from(d)), ..paper }
+        let paper = scenario
+            .initial
+            .state()
+            .unwrap_or_else(|_| RigidBodyState::at_rest());
+        RigidBodyState {
+            r: Matrix3::from_diagonal(&Vector3::from(d)),
+            ..paper
+        }
     };
     let seed = match start {
         Start::Random { seed } => seed,
@@ -88,7 +94,11 @@ pub fn initial_state(scenario: &Scenario, start: Start, rho_r0: Vector3<f64>) ->
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut ball = |radius: f64| -> Vector3<f64> {
         loop {
-            let v = Vector3::new(rng.random_range(-1.0..=1.0), rng.random_range(-1.0..=1.0), rng.random_range(-1.0..=1.0));
+            let v = Vector3::new(
+                rng.random_range(-1.0..=1.0),
+                rng.random_range(-1.0..=1.0),
+                rng.random_range(-1.0..=1.0),
+            );
             if v.norm_squared() <= 1.0 {
                 return v * radius;
             }
@@ -130,8 +140,11 @@ pub fn run_one(scenario: &Scenario, start: Start) -> Result<RunOutcome, SimError
     let r_r0 = lp.reference(0.0)?.r_r;
     let initial_attitude_error_deg = so3::angle(&(r_r0.transpose() * x0.r)).to_degrees();
     let run = lp.run(true, scenario.montecarlo.converged_epsilon, |_| {})?;
-    let attitude_below_90deg_s =
-        run.records.iter().find(|r| r.att_ref_err_rad < std::f64::consts::FRAC_PI_2).map(|r| r.t);
+    let attitude_below_90deg_s = run
+        .records
+        .iter()
+        .find(|r| r.att_ref_err_rad < std::f64::consts::FRAC_PI_2)
+        .map(|r| r.t);
     let s = &run.summary;
     Ok(RunOutcome {
         start,
@@ -158,14 +171,19 @@ pub fn run(
     let start = std::time::Instant::now();
     // Fail fast on a bad scenario before spawning threads.
     Loop::new(scenario)?;
-    let mut starts: Vec<Start> = (0..runs).map(|i| Start::Random { seed: seed.wrapping_add(i as u64) }).collect();
+    let mut starts: Vec<Start> = (0..runs)
+        .map(|i| Start::Random {
+            seed: seed.wrapping_add(i as u64),
+        })
+        .collect();
     if scenario.montecarlo.upside_down_starts {
         starts.extend([Start::UpsideDownAboutX, Start::UpsideDownAboutY]);
     }
     let total = starts.len();
     let next = AtomicUsize::new(0);
     let done = AtomicUsize::new(0);
-    let results: Mutex<Vec<Option<Result<RunOutcome, SimError>>>> = Mutex::new((0..total).map(|_| None).collect());
+    let results: Mutex<Vec<Option<Result<RunOutcome, SimError>>>> =
+        Mutex::new((0..total).map(|_| None).collect());
     std::thread::scope(|s| {
         for _ in 0..threads.clamp(1, total.max(1)) {
             s.spawn(|| {
@@ -184,7 +202,12 @@ pub fn run(
         }
     });
     let mut outcomes = Vec::with_capacity(total);
-    for r in results.into_inner().unwrap_or_default().into_iter().flatten() {
+    for r in results
+        .into_inner()
+        .unwrap_or_default()
+        .into_iter()
+        .flatten()
+    {
         outcomes.push(r?);
     }
     let converged = outcomes.iter().filter(|o| o.converged).count();
@@ -197,12 +220,29 @@ pub fn run(
         duration_s: scenario.montecarlo.duration_s,
         converged_epsilon: scenario.montecarlo.converged_epsilon,
         fraction_converged: converged as f64 / total.max(1) as f64,
-        worst_convergence_time_s: max_opt(&mut outcomes.iter().filter(|o| o.converged).map(|o| o.convergence_time_s)),
-        worst_attitude_below_90deg_s: max_opt(&mut outcomes.iter().map(|o| o.attitude_below_90deg_s)),
-        min_thrust_n: outcomes.iter().map(|o| o.min_thrust_n).fold(f64::INFINITY, f64::min),
-        max_position_excursion_m: outcomes.iter().map(|o| o.max_position_excursion_m).fold(0.0, f64::max),
+        worst_convergence_time_s: max_opt(
+            &mut outcomes
+                .iter()
+                .filter(|o| o.converged)
+                .map(|o| o.convergence_time_s),
+        ),
+        worst_attitude_below_90deg_s: max_opt(
+            &mut outcomes.iter().map(|o| o.attitude_below_90deg_s),
+        ),
+        min_thrust_n: outcomes
+            .iter()
+            .map(|o| o.min_thrust_n)
+            .fold(f64::INFINITY, f64::min),
+        max_position_excursion_m: outcomes
+            .iter()
+            .map(|o| o.max_position_excursion_m)
+            .fold(0.0, f64::max),
         runs_with_thrust_at_floor: outcomes.iter().filter(|o| o.thrust_floor_ticks > 0).count(),
-        non_converged: outcomes.iter().filter(|o| !o.converged).map(|o| o.start).collect(),
+        non_converged: outcomes
+            .iter()
+            .filter(|o| !o.converged)
+            .map(|o| o.start)
+            .collect(),
         wall_time_s: start.elapsed().as_secs_f64(),
         outcomes,
     })

@@ -38,11 +38,18 @@ pub const PAPER_PRINTED_ATTITUDE: [[f64; 3]; 3] = [
 #[derive(Debug, thiserror::Error)]
 pub enum ScenarioError {
     #[error("cannot read config file {path}: {source}")]
-    Read { path: String, source: std::io::Error },
+    Read {
+        path: String,
+        source: std::io::Error,
+    },
     #[error("invalid config {origin}: {message}")]
     Parse { origin: String, message: String },
     #[error("invalid config {origin}: {field}: {message}")]
-    Invalid { origin: String, field: String, message: String },
+    Invalid {
+        origin: String,
+        field: String,
+        message: String,
+    },
     /// A section's own validation failed; its message names the field.
     #[error("invalid config {origin}: {message}")]
     Section { origin: String, message: String },
@@ -97,7 +104,10 @@ impl InitialConfig {
             if v.iter().all(|x| x.is_finite()) {
                 Ok(())
             } else {
-                Err((format!("initial.{field}"), format!("must be finite, got {v:?}")))
+                Err((
+                    format!("initial.{field}"),
+                    format!("must be finite, got {v:?}"),
+                ))
             }
         };
         finite("position_m", &self.position_m)?;
@@ -107,14 +117,20 @@ impl InitialConfig {
         finite("attitude_rows", &rows.concat())?;
         let m = Matrix3::from_fn(|i, j| rows[i][j]);
         let field = || "initial.attitude_rows".to_string();
-        let r = so3::nearest_rotation(&m)
-            .ok_or_else(|| (field(), format!("is singular: {rows:?}")))?;
+        let r =
+            so3::nearest_rotation(&m).ok_or_else(|| (field(), format!("is singular: {rows:?}")))?;
         if m.determinant() <= 0.0 {
-            return Err((field(), format!("has det {:.3} <= 0: not a rotation", m.determinant())));
+            return Err((
+                field(),
+                format!("has det {:.3} <= 0: not a rotation", m.determinant()),
+            ));
         }
         let distance = (r - m).norm();
         if distance > 0.1 {
-            return Err((field(), format!("is {distance:.3} (Frobenius) from the nearest rotation: not a rotation")));
+            return Err((
+                field(),
+                format!("is {distance:.3} (Frobenius) from the nearest rotation: not a rotation"),
+            ));
         }
         Ok(RigidBodyState {
             rho: Vector3::from(self.position_m),
@@ -143,7 +159,12 @@ pub struct SimConfig {
 
 impl Default for SimConfig {
     fn default() -> Self {
-        Self { duration_s: 30.0, control_rate_hz: 500.0, strict_remark11: false, seed: 0 }
+        Self {
+            duration_s: 30.0,
+            control_rate_hz: 500.0,
+            strict_remark11: false,
+            seed: 0,
+        }
     }
 }
 
@@ -202,16 +223,20 @@ pub struct Scenario {
 impl Scenario {
     /// Parses a scenario from TOML text; `origin` names it in errors.
     pub fn from_toml(text: &str, origin: &str) -> Result<Self, ScenarioError> {
-        let scenario: Scenario = toml::from_str(text)
-            .map_err(|e| ScenarioError::Parse { origin: origin.to_string(), message: e.to_string() })?;
+        let scenario: Scenario = toml::from_str(text).map_err(|e| ScenarioError::Parse {
+            origin: origin.to_string(),
+            message: e.to_string(),
+        })?;
         scenario.check(origin)?;
         Ok(scenario)
     }
 
     /// Reads and parses a scenario file.
     pub fn load(path: &Path) -> Result<Self, ScenarioError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|source| ScenarioError::Read { path: path.display().to_string(), source })?;
+        let text = std::fs::read_to_string(path).map_err(|source| ScenarioError::Read {
+            path: path.display().to_string(),
+            source,
+        })?;
         Self::from_toml(&text, &path.display().to_string())
     }
 
@@ -224,21 +249,45 @@ impl Scenario {
         };
         self.initial.state().map_err(|(f, m)| invalid(&f, m))?;
         if !(self.sim.duration_s.is_finite() && self.sim.duration_s > 0.0) {
-            return Err(invalid("sim.duration_s", format!("must be positive, got {}", self.sim.duration_s)));
+            return Err(invalid(
+                "sim.duration_s",
+                format!("must be positive, got {}", self.sim.duration_s),
+            ));
         }
         if !(self.sim.control_rate_hz.is_finite() && self.sim.control_rate_hz >= 1.0) {
-            return Err(invalid("sim.control_rate_hz", format!("must be at least 1, got {}", self.sim.control_rate_hz)));
+            return Err(invalid(
+                "sim.control_rate_hz",
+                format!("must be at least 1, got {}", self.sim.control_rate_hz),
+            ));
         }
         if self.plant.substeps == 0 || self.plant.substeps > 1000 {
-            return Err(invalid("plant.substeps", format!("must be in 1..=1000, got {}", self.plant.substeps)));
+            return Err(invalid(
+                "plant.substeps",
+                format!("must be in 1..=1000, got {}", self.plant.substeps),
+            ));
         }
-        let section = |message: String| ScenarioError::Section { origin: origin.to_string(), message };
-        self.plant_config().validate().map_err(|e| section(e.to_string()))?;
-        self.controller.build().map_err(|e| section(e.to_string()))?;
+        let section = |message: String| ScenarioError::Section {
+            origin: origin.to_string(),
+            message,
+        };
+        self.plant_config()
+            .validate()
+            .map_err(|e| section(e.to_string()))?;
+        self.controller
+            .build()
+            .map_err(|e| section(e.to_string()))?;
         self.reference.build().map_err(|e| section(e.to_string()))?;
-        let sensors = self.sensors.validate().map_err(|e| section(e.to_string()))?;
-        let estimator = self.estimator.validate().map_err(|e| section(e.to_string()))?;
-        estimator.check_covers_delay(sensors.position_delay_s).map_err(|e| section(e.to_string()))?;
+        let sensors = self
+            .sensors
+            .validate()
+            .map_err(|e| section(e.to_string()))?;
+        let estimator = self
+            .estimator
+            .validate()
+            .map_err(|e| section(e.to_string()))?;
+        estimator
+            .check_covers_delay(sensors.position_delay_s)
+            .map_err(|e| section(e.to_string()))?;
         self.stack.validate().map_err(|e| section(e.to_string()))?;
         let mc = &self.montecarlo;
         for (field, v) in [
@@ -252,7 +301,10 @@ impl Scenario {
         for (field, v) in [
             ("montecarlo.position_offset_m", mc.position_offset_m),
             ("montecarlo.velocity_m_s", mc.velocity_m_s),
-            ("montecarlo.angular_velocity_rad_s", mc.angular_velocity_rad_s),
+            (
+                "montecarlo.angular_velocity_rad_s",
+                mc.angular_velocity_rad_s,
+            ),
         ] {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(invalid(field, format!("must be non-negative, got {v}")));
@@ -300,8 +352,11 @@ mod tests {
 
     #[test]
     fn a_non_rotation_initial_attitude_is_refused() {
-        let err = Scenario::from_toml("[initial]\nattitude_rows = [[1,0,0],[0,1,0],[0,0,-1]]\n", "test")
-            .expect_err("reflection");
+        let err = Scenario::from_toml(
+            "[initial]\nattitude_rows = [[1,0,0],[0,1,0],[0,0,-1]]\n",
+            "test",
+        )
+        .expect_err("reflection");
         assert!(err.to_string().contains("initial.attitude_rows"), "{err}");
     }
 

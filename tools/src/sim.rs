@@ -75,13 +75,22 @@ pub struct Loop {
 impl Loop {
     /// Builds the plant, controller and reference and runs the preflight checks.
     pub fn new(scenario: &Scenario) -> Result<Self, SimError> {
-        let plant_params = scenario.plant_config().validate().map_err(|e| SimError::Plant(e.to_string()))?;
+        let plant_params = scenario
+            .plant_config()
+            .validate()
+            .map_err(|e| SimError::Plant(e.to_string()))?;
         let initial = scenario
             .initial
             .state()
             .map_err(|(field, message)| SimError::Initial { field, message })?;
-        let controller = scenario.controller.build().map_err(|e| SimError::Controller(e.to_string()))?;
-        let trajectory = scenario.reference.build().map_err(|e| SimError::Reference(e.to_string()))?;
+        let controller = scenario
+            .controller
+            .build()
+            .map_err(|e| SimError::Controller(e.to_string()))?;
+        let trajectory = scenario
+            .reference
+            .build()
+            .map_err(|e| SimError::Reference(e.to_string()))?;
         let cc = &scenario.controller;
         let (m_hat, g) = (cc.mass_kg, cc.gravity_m_s2);
         let j_hat = nalgebra::Matrix3::from_diagonal(&nalgebra::Vector3::from(cc.inertia_kg_m2));
@@ -105,11 +114,15 @@ impl Loop {
         let warning = match controller {
             se3_controller::config::AnyController::Lee(_) => None,
             se3_controller::config::AnyController::Lefeber(_) => {
-                se3_controller::lefeber::check_remark11(u_bound, feasibility.f_r_min, m_hat).err().map(|v| v.to_string())
+                se3_controller::lefeber::check_remark11(u_bound, feasibility.f_r_min, m_hat)
+                    .err()
+                    .map(|v| v.to_string())
             }
         };
         if let (Some(w), true) = (&warning, scenario.sim.strict_remark11) {
-            return Err(SimError::Remark11(format!("{w} (sim.strict_remark11 = true)")));
+            return Err(SimError::Remark11(format!(
+                "{w} (sim.strict_remark11 = true)"
+            )));
         }
         let preflight = Preflight {
             f_r_min_n: feasibility.f_r_min,
@@ -140,9 +153,15 @@ impl Loop {
 
     /// Runs to the end. `record` keeps every tick; `progress` is called with
     /// the fraction done about every 1 % of the run.
-    pub fn run(mut self, record: bool, settle_epsilon: f64, mut progress: impl FnMut(f64)) -> Result<SimRun, SimError> {
+    pub fn run(
+        mut self,
+        record: bool,
+        settle_epsilon: f64,
+        mut progress: impl FnMut(f64),
+    ) -> Result<SimRun, SimError> {
         let start = Instant::now();
-        let mut summary = SummaryBuilder::with_settle_epsilon(self.ticks as f64 * self.dt, settle_epsilon);
+        let mut summary =
+            SummaryBuilder::with_settle_epsilon(self.ticks as f64 * self.dt, settle_epsilon);
         let mut records = Vec::with_capacity(if record { self.ticks as usize + 1 } else { 0 });
         let every = (self.ticks / 100).max(1);
         for k in 0..=self.ticks {
@@ -159,7 +178,13 @@ impl Loop {
                 rho_r: reference.rho_r[0],
                 command: out.wrench,
                 achieved,
-                eps: metrics::epsilon(&x, &reference.rho_r[0], &reference.r_r, &reference.nu_r, &reference.omega_r),
+                eps: metrics::epsilon(
+                    &x,
+                    &reference.rho_r[0],
+                    &reference.r_r,
+                    &reference.nu_r,
+                    &reference.omega_r,
+                ),
                 att_err_rad: so3::angle(&out.diag.r_e),
                 att_ref_err_rad: so3::angle(&(reference.r_r.transpose() * x.r)),
             };
@@ -171,11 +196,19 @@ impl Loop {
                 progress(k as f64 / self.ticks.max(1) as f64);
             }
         }
-        Ok(SimRun { preflight: self.preflight, summary: summary.finish(start.elapsed().as_secs_f64()), records })
+        Ok(SimRun {
+            preflight: self.preflight,
+            summary: summary.finish(start.elapsed().as_secs_f64()),
+            records,
+        })
     }
 }
 
 /// Builds and runs a scenario.
-pub fn simulate(scenario: &Scenario, record: bool, progress: impl FnMut(f64)) -> Result<SimRun, SimError> {
+pub fn simulate(
+    scenario: &Scenario,
+    record: bool,
+    progress: impl FnMut(f64),
+) -> Result<SimRun, SimError> {
     Loop::new(scenario)?.run(record, metrics::SETTLE_EPSILON, progress)
 }

@@ -330,7 +330,9 @@ pub struct VehicleTruth {
     pub achieved_thrust_n: f64,
     /// Body torque the rotors produced, FRD, N m.
     pub achieved_torque_nm: Vec3,
-    /// Rotor thrusts, N (PX4 quad-X order).
+    /// Rotor thrusts, N (PX4 quad-X order). With the ideal actuator (limits
+    /// off) they are the mixer's exact inverse of the wrench and may be
+    /// negative; with limits on they lie in `[min, max]`.
     pub rotor_thrusts_n: [f64; 4],
     /// `header.seq` of the command applied over the last step (`u64::MAX`: none yet).
     pub applied_command_seq: u64,
@@ -396,7 +398,8 @@ impl VehicleTruth {
         self.achieved_torque_nm
             .check("truth.achieved_torque_nm", limits::TORQUE_NM)?;
         for f in self.rotor_thrusts_n {
-            check_range("truth.rotor_thrusts_n", f, 0.0, limits::ROTOR_THRUST_N)?;
+            // Signed: the ideal (unlimited) actuator's inverse mix can ask a rotor to push.
+            check_range("truth.rotor_thrusts_n", f, -limits::ROTOR_THRUST_N, limits::ROTOR_THRUST_N)?;
         }
         if self.flags & !truth_flags::ALL != 0 {
             return Err(Invalid::UnknownValue {

@@ -66,6 +66,9 @@ pub struct Overrides {
     pub iceoryx_prefix: Option<String>,
 }
 
+/// The scenario `se3 run` flies without `--config`.
+pub const DEFAULT_STACK_CONFIG: &str = include_str!("../../../config/stack.toml");
+
 /// Reads, overrides and validates; nothing is started.
 pub fn resolve(scenario_args: &ScenarioArgs, overrides: &Overrides) -> Result<Resolved> {
     let (text, origin) = match &scenario_args.config {
@@ -74,7 +77,9 @@ pub fn resolve(scenario_args: &ScenarioArgs, overrides: &Overrides) -> Result<Re
                 .with_context(|| format!("cannot read config file {}", path.display()))?,
             path.display().to_string(),
         ),
-        None => (String::new(), "(built-in default)".to_string()),
+        // The paper's simulation with every disturbance it lists (mass error, delayed
+        // and noisy sampled measurements, actuator limits): config/stack.toml.
+        None => (DEFAULT_STACK_CONFIG.to_string(), "(built-in default: config/stack.toml)".to_string()),
     };
     resolve_text(&text, &origin, scenario_args, overrides)
 }

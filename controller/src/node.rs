@@ -19,7 +19,7 @@ use std::time::Duration;
 
 use iceoryx2::prelude::*;
 use nalgebra::{Matrix3, Vector3};
-use se3_core::clock::{TimeBase, monotonic_ns};
+use se3_core::clock::{self, TimeBase, TimingLog, WaitStrategy, WaitWindow, monotonic_ns};
 use se3_core::msg::{
     ActuatorCommand, Mode, ProcessKind, StateEstimate, Status, command_flags, estimate_flags,
 };
@@ -133,7 +133,10 @@ impl ControllerCore {
 }
 
 /// Runs the controller node until `shutdown` is set.
-pub fn run<S: Service>(ctx: &NodeContext, shutdown: &AtomicBool) -> Result<(), NodeError> {
+pub fn run<S: Service>(ctx: &NodeContext, shutdown: &AtomicBool) -> Result<(), NodeError>
+where
+    iceoryx2::port::listener::Listener<S>: FileDescriptorBased,
+{
     let mut core = ControllerCore::from_config(&ctx.config, ctx.time)?;
     let instance = ctx.instance();
     let node = services::create_node::<S>(&ctx.iceoryx, instance, ProcessKind::Controller)?;
@@ -151,9 +154,21 @@ pub fn run<S: Service>(ctx: &NodeContext, shutdown: &AtomicBool) -> Result<(), N
     );
     let mut peers = PeerWatch::new(instance, Duration::from_millis(500));
     let deadline = ctx.input_deadline();
+    let lat = clock::latency_params(&ctx.config)?;
+    let mut log = TimingLog::new(&lat, "controller", clock::PIPELINE_COLUMNS);
+    let sched = clock::apply_latency_scheduling(&lat, "controller");
+    log.set_info(format!("controller: {sched}, wait {}", lat.wait.as_str()));
+    let strategy = if ctx.busy_poll {
+        WaitStrategy::Spin
+    } else {
+        lat.wait
+    };
+    let window = WaitWindow::new(&lat, ctx.time.dt_ns);
     tracing::info!(
         instance,
         law = core.law_name(),
+        wait = strategy.as_str(),
+        delay_us = lat.controller_delay_ns as f64 * 1e-3,
         clock = %ctx.clock,
         busy_poll = ctx.busy_poll,
         "se3-controller ready: estimate -> command"
@@ -161,13 +176,9 @@ pub fn run<S: Service>(ctx: &NodeContext, shutdown: &AtomicBool) -> Result<(), N
     status.publish_now()?;
     let mut silent_log = RateLimit::new(1_000_000_000);
     while !shutdown.load(Ordering::Relaxed) {
-        if ctx.busy_poll {
-            std::thread::yield_now();
-        } else {
-            // A plain listener wait: one blocking receive on the event socket
-            // (about 25 µs less per wake-up than a WaitSet with a deadline here).
-            estimate_in.wait(Duration::from_millis(50))?;
-        }
+        // Event: a plain listener wait, one blocking receive on the event socket
+        // (about 25 µs less per wake-up than a WaitSet with a deadline here).
+        estimate_in.wait_with(strategy, &window, Duration::from_millis(50))?;
         if estimate_in.clear_events()? {
             tracing::warn!("the estimate publisher (se3-estimator) died");
         }
@@ -175,8 +186,19 @@ pub fn run<S: Service>(ctx: &NodeContext, shutdown: &AtomicBool) -> Result<(), N
             if status.mode() != Mode::Running {
                 status.set_mode(Mode::Running)?;
             }
+            let received_ns = estimate_in.last_receive_ns();
             if let Some(cmd) = core.on_estimate(&est) {
-                command_out.publish(cmd, est.header.tick, est.header.sample_time_ns)?;
+                // The injected delay of `se3 latency`'s attribution test (0: none).
+                clock::busy_wait_ns(lat.controller_delay_ns);
+                let sent = command_out.publish(cmd, est.header.tick, est.header.sample_time_ns)?;
+                log.record([
+                    est.header.tick,
+                    est.header.seq,
+                    est.header.publish_time_ns,
+                    received_ns,
+                    sent.publish_time_ns,
+                    sent.seq,
+                ]);
                 status.tick = est.header.tick;
                 status.sample_time_ns = est.header.sample_time_ns;
             }
@@ -207,6 +229,9 @@ pub fn run<S: Service>(ctx: &NodeContext, shutdown: &AtomicBool) -> Result<(), N
     }
     status.set_mode(Mode::Stopped)?;
     status.publish_now()?;
+    if let Err(e) = log.write() {
+        tracing::warn!("cannot write the timing log: {e}");
+    }
     tracing::info!(
         received = status.status.received,
         rejected = status.status.rejected,

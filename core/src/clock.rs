@@ -9,6 +9,10 @@
 //!   (`clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME)`), so it never drifts;
 //!   [`set_timer_slack_ns`] removes the ~50 µs default timer slack.
 //! - [`try_realtime`] optionally raises a thread to `SCHED_FIFO` and locks memory.
+//! - Latency measurement (`se3 latency`): the `[latency]` table of the resolved
+//!   file ([`LatencyConfig`]) selects the [`WaitStrategy`] of every node, the
+//!   `--rt` scheduling and the controller's injected delay; [`TimingLog`] keeps
+//!   one preallocated row of stamps per message and writes it as CSV at exit.
 
 #![allow(unsafe_code)] // libc calls; each one is a thin wrapper with a SAFETY note.
 
@@ -121,6 +125,321 @@ pub fn die_with_parent(signal: i32) -> bool {
     unsafe { libc::prctl(libc::PR_SET_PDEATHSIG, signal as libc::c_ulong, 0, 0, 0) == 0 }
 }
 
+/// How a node waits for its next input (`se3 latency --wait`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum WaitStrategy {
+    /// Sleep in the iceoryx2 listener (event service) until the publisher notifies.
+    #[default]
+    Event,
+    /// Poll the subscriber, yielding the CPU between polls (one core's worth per process).
+    Spin,
+    /// Sleep until shortly before the next message is due (one period after the
+    /// last), poll within a short window around that moment, then sleep in the listener.
+    Hybrid,
+}
+
+impl WaitStrategy {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            WaitStrategy::Event => "event",
+            WaitStrategy::Spin => "spin",
+            WaitStrategy::Hybrid => "hybrid",
+        }
+    }
+}
+
+/// `[latency]` of the resolved file: written by `se3 latency`, absent (all
+/// defaults: event waits, no log, normal scheduling) in `se3 run`.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LatencyConfig {
+    /// Wait strategy of every node (default `event`).
+    pub wait: WaitStrategy,
+    /// Directory of the per-process timing logs; empty = no log (default).
+    pub log_dir: String,
+    /// `SCHED_FIFO` (priorities by process) and `mlockall` in every node (default false).
+    pub realtime: bool,
+    /// Controller: busy-wait this long per estimate before publishing, µs (default 0).
+    pub controller_delay_us: f64,
+    /// Hybrid: start polling this long before the next message is due, µs (default 150).
+    pub hybrid_before_us: f64,
+    /// Hybrid: stop polling this long after it was due, µs (default 250).
+    pub hybrid_after_us: f64,
+    /// Rows each log can hold (default 1 800 000 = 1 h at 500 Hz; preallocated only when logging).
+    pub log_capacity: u64,
+}
+
+impl Default for LatencyConfig {
+    fn default() -> Self {
+        Self {
+            wait: WaitStrategy::Event,
+            log_dir: String::new(),
+            realtime: false,
+            controller_delay_us: 0.0,
+            hybrid_before_us: 150.0,
+            hybrid_after_us: 250.0,
+            log_capacity: 1_800_000,
+        }
+    }
+}
+
+/// Why a [`LatencyConfig`] was refused.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum LatencyConfigError {
+    #[error("latency.{field} must be in [0, {max}] µs, got {value}")]
+    OutOfRange {
+        field: &'static str,
+        max: f64,
+        value: f64,
+    },
+}
+
+/// Validated [`LatencyConfig`], durations in ns.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LatencyParams {
+    pub wait: WaitStrategy,
+    pub log_dir: Option<std::path::PathBuf>,
+    pub realtime: bool,
+    pub controller_delay_ns: u64,
+    pub hybrid_before_ns: u64,
+    pub hybrid_after_ns: u64,
+    pub log_capacity: usize,
+}
+
+impl Default for LatencyParams {
+    fn default() -> Self {
+        LatencyConfig::default()
+            .validate()
+            .unwrap_or_else(|_| unreachable!("the defaults are valid"))
+    }
+}
+
+impl LatencyConfig {
+    pub fn validate(&self) -> Result<LatencyParams, LatencyConfigError> {
+        let us = |field: &'static str, value: f64, max: f64| {
+            if value.is_finite() && (0.0..=max).contains(&value) {
+                Ok((value * 1e3).round() as u64)
+            } else {
+                Err(LatencyConfigError::OutOfRange { field, max, value })
+            }
+        };
+        Ok(LatencyParams {
+            wait: self.wait,
+            log_dir: (!self.log_dir.is_empty()).then(|| self.log_dir.clone().into()),
+            realtime: self.realtime,
+            controller_delay_ns: us("controller_delay_us", self.controller_delay_us, 1e5)?,
+            hybrid_before_ns: us("hybrid_before_us", self.hybrid_before_us, 1e4)?,
+            hybrid_after_ns: us("hybrid_after_us", self.hybrid_after_us, 1e4)?,
+            log_capacity: self.log_capacity.min(10_000_000) as usize,
+        })
+    }
+}
+
+/// `SCHED_FIFO` priority of each process under `--rt`: the plant's tick first,
+/// then the pipeline back to front (a later stage finishes what an earlier began).
+pub fn realtime_priority(process: &str) -> u32 {
+    match process {
+        "plant" => 80,
+        "controller" => 70,
+        "estimator" => 65,
+        "sensors" => 60,
+        _ => 50,
+    }
+}
+
+/// The calling thread's scheduling policy, as text (`SCHED_OTHER`, `SCHED_FIFO 80`, ...).
+pub fn scheduling_policy() -> String {
+    // SAFETY: sched_getscheduler takes a pid by value (0: the calling thread).
+    let policy = unsafe { libc::sched_getscheduler(0) };
+    let mut param = libc::sched_param { sched_priority: 0 };
+    // SAFETY: `param` is a valid, writable sched_param.
+    let _ = unsafe { libc::sched_getparam(0, &mut param) };
+    match policy {
+        libc::SCHED_FIFO => format!("SCHED_FIFO {}", param.sched_priority),
+        libc::SCHED_RR => format!("SCHED_RR {}", param.sched_priority),
+        libc::SCHED_OTHER => "SCHED_OTHER".to_string(),
+        libc::SCHED_BATCH => "SCHED_BATCH".to_string(),
+        libc::SCHED_IDLE => "SCHED_IDLE".to_string(),
+        p => format!("policy {p}"),
+    }
+}
+
+/// Applies `--rt` for a process (FIFO at [`realtime_priority`], `mlockall`) and
+/// returns a line saying what was obtained (logged by the node; refusals are not fatal).
+pub fn apply_latency_scheduling(params: &LatencyParams, process: &str) -> String {
+    set_timer_slack_ns(1);
+    if params.realtime {
+        let rt = try_realtime(realtime_priority(process), true);
+        if !rt.fifo || !rt.memory_locked {
+            tracing::warn!(
+                fifo = rt.fifo,
+                mlockall = rt.memory_locked,
+                "--rt refused by the system (needs CAP_SYS_NICE / CAP_IPC_LOCK or rlimits): continuing unprivileged"
+            );
+        }
+        format!("{}, mlockall {}", scheduling_policy(), rt.memory_locked)
+    } else {
+        format!("{}, mlockall false", scheduling_policy())
+    }
+}
+
+/// Busy-waits `ns` (the controller's injected delay; never sleeps, so it costs exactly that CPU).
+pub fn busy_wait_ns(ns: u64) {
+    if ns == 0 {
+        return;
+    }
+    let until = monotonic_ns() + ns;
+    while monotonic_ns() < until {
+        std::hint::spin_loop();
+    }
+}
+
+/// Blocks until `fd` is readable or `timeout_ns` passed (`ppoll`, an hrtimer:
+/// precise to the µs with 1 ns timer slack, unlike a socket's `SO_RCVTIMEO`,
+/// which the kernel rounds up to whole jiffies, 4 ms at HZ=250). Returns true
+/// if readable.
+pub fn wait_readable(fd: &iceoryx2::prelude::FileDescriptor, timeout_ns: u64) -> bool {
+    // SAFETY: the descriptor stays owned by its listener; we only poll it.
+    let raw = unsafe { fd.native_handle() };
+    let mut pfd = libc::pollfd {
+        fd: raw,
+        events: libc::POLLIN,
+        revents: 0,
+    };
+    let ts = libc::timespec {
+        tv_sec: (timeout_ns / 1_000_000_000) as libc::time_t,
+        tv_nsec: (timeout_ns % 1_000_000_000) as libc::c_long,
+    };
+    // SAFETY: one valid pollfd, a valid timespec, no signal mask.
+    let rc = unsafe { libc::ppoll(&mut pfd, 1, &ts, std::ptr::null()) };
+    rc > 0 && pfd.revents & libc::POLLIN != 0
+}
+
+/// Spins (yielding) until `deadline_ns`.
+pub fn spin_until_ns(deadline_ns: u64, stop: impl Fn() -> bool) {
+    while monotonic_ns() < deadline_ns && !stop() {
+        std::thread::yield_now();
+    }
+}
+
+/// The polling window of the hybrid wait (`Inlet::wait_with` of the services), ns.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct WaitWindow {
+    /// Expected interval between messages (the plant's tick period).
+    pub period_ns: u64,
+    /// Start polling this long before the next message is due.
+    pub before_ns: u64,
+    /// Stop polling this long after it was due.
+    pub after_ns: u64,
+}
+
+impl WaitWindow {
+    /// From the validated `[latency]` settings and the tick period.
+    pub fn new(params: &LatencyParams, period_ns: u64) -> Self {
+        Self {
+            period_ns,
+            before_ns: params.hybrid_before_ns,
+            after_ns: params.hybrid_after_ns,
+        }
+    }
+}
+
+/// Columns of a pipeline node's timing log: the input's tick, sequence number
+/// and publish stamp, the receive stamp, the output's publish stamp and sequence number.
+pub const PIPELINE_COLUMNS: &str = "tick,in_seq,in_publish_ns,receive_ns,out_publish_ns,out_seq";
+/// Columns of the plant's timing log: per tick `k`, the deadline it woke for,
+/// the wake-up, the publish stamp of truth `k`, the receive stamp of command
+/// `k` (0: never received) and that command's sequence number (`u64::MAX`: none).
+pub const PLANT_COLUMNS: &str =
+    "tick,deadline_ns,wake_ns,truth_publish_ns,command_receive_ns,command_seq";
+
+/// The `[latency]` table of a node's resolved file, validated.
+pub fn latency_params(
+    cfg: &crate::services::ResolvedConfig,
+) -> Result<LatencyParams, crate::services::NodeError> {
+    let c: LatencyConfig = cfg.section("latency")?;
+    c.validate()
+        .map_err(|e| crate::services::NodeError::Config(e.to_string()))
+}
+
+/// Number of stamps per [`TimingLog`] row.
+pub const TIMING_COLUMNS: usize = 6;
+
+/// One process's stamps, one row per message, preallocated (recording never
+/// allocates); written as CSV at exit. Disabled (capacity 0) without a log dir.
+#[derive(Debug)]
+pub struct TimingLog {
+    path: Option<std::path::PathBuf>,
+    columns: &'static str,
+    info: String,
+    rows: Vec<[u64; TIMING_COLUMNS]>,
+    dropped: u64,
+}
+
+impl TimingLog {
+    /// A log `<dir>/<process>.csv` with `columns` (comma-separated names of the 6 stamps).
+    pub fn new(params: &LatencyParams, process: &str, columns: &'static str) -> Self {
+        let path = params
+            .log_dir
+            .as_ref()
+            .map(|d| d.join(format!("{process}.csv")));
+        let capacity = if path.is_some() {
+            params.log_capacity
+        } else {
+            0
+        };
+        Self {
+            path,
+            columns,
+            info: String::new(),
+            rows: Vec::with_capacity(capacity),
+            dropped: 0,
+        }
+    }
+
+    pub fn enabled(&self) -> bool {
+        self.path.is_some()
+    }
+
+    /// Free text for the header line (the scheduling obtained, ...).
+    pub fn set_info(&mut self, info: String) {
+        self.info = info;
+    }
+
+    /// Appends a row (dropped and counted when the preallocated capacity is full).
+    pub fn record(&mut self, row: [u64; TIMING_COLUMNS]) {
+        if !self.enabled() {
+            return;
+        }
+        if self.rows.len() < self.rows.capacity() {
+            self.rows.push(row);
+        } else {
+            self.dropped += 1;
+        }
+    }
+
+    pub fn rows(&self) -> &[[u64; TIMING_COLUMNS]] {
+        &self.rows
+    }
+
+    /// Writes the CSV (`# info`, `# dropped N`, the header, the rows); a no-op when disabled.
+    pub fn write(&self) -> std::io::Result<()> {
+        use std::io::Write;
+        let Some(path) = &self.path else {
+            return Ok(());
+        };
+        let mut w = std::io::BufWriter::new(std::fs::File::create(path)?);
+        writeln!(w, "# {}", self.info)?;
+        writeln!(w, "# dropped {}", self.dropped)?;
+        writeln!(w, "{}", self.columns)?;
+        for r in &self.rows {
+            writeln!(w, "{},{},{},{},{},{}", r[0], r[1], r[2], r[3], r[4], r[5])?;
+        }
+        w.flush()
+    }
+}
+
 /// The run's simulated time base: tick `k` is at `t_k = k · dt`.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct TimeBase {
@@ -214,6 +533,11 @@ impl PeriodicTimer {
         }
     }
 
+    /// The period, ns.
+    pub fn period_ns(&self) -> u64 {
+        self.period_ns
+    }
+
     /// The next deadline, ns.
     pub fn next_deadline_ns(&self) -> u64 {
         self.next_ns
@@ -245,6 +569,31 @@ impl PeriodicTimer {
 
     pub fn stats(&self) -> TickStats {
         self.stats
+    }
+
+    /// As [`Self::wait`], with a wait strategy: `Event` sleeps to the deadline,
+    /// `Spin` polls the clock (yielding) up to it, `Hybrid` sleeps until
+    /// `spin_ns` before it and then polls. Returns (wake-up time, latency), ns.
+    pub fn wait_with(
+        &mut self,
+        strategy: WaitStrategy,
+        spin_ns: u64,
+        max_behind: u64,
+        stop: impl Fn() -> bool,
+    ) -> (u64, u64) {
+        let deadline = self.next_ns;
+        match strategy {
+            WaitStrategy::Event => sleep_until_ns(deadline, &stop),
+            WaitStrategy::Spin => spin_until_ns(deadline, &stop),
+            WaitStrategy::Hybrid => {
+                sleep_until_ns(deadline.saturating_sub(spin_ns), &stop);
+                while monotonic_ns() < deadline && !stop() {
+                    std::hint::spin_loop();
+                }
+            }
+        }
+        let latency = self.wait(max_behind, stop);
+        (deadline + latency, latency)
     }
 }
 
@@ -283,6 +632,62 @@ mod tests {
             std::thread::spawn(move || pin_to_cpu(last) && allowed_cpus() == vec![last]).join();
         assert_eq!(pinned.ok(), Some(true));
         assert!(!pin_to_cpu(1 << 20));
+    }
+
+    #[test]
+    fn latency_config_defaults_are_event_waits_without_a_log() {
+        let p = LatencyConfig::default().validate().expect("defaults");
+        assert_eq!(p.wait, WaitStrategy::Event);
+        assert_eq!(p.log_dir, None);
+        assert_eq!(p.controller_delay_ns, 0);
+        let err = LatencyConfig {
+            controller_delay_us: -1.0,
+            ..Default::default()
+        }
+        .validate()
+        .expect_err("negative");
+        assert!(
+            err.to_string().starts_with("latency.controller_delay_us"),
+            "{err}"
+        );
+        let text = "wait = \"hybrid\"\ncontroller_delay_us = 500.0\n";
+        let c: LatencyConfig = toml::from_str(text).expect("toml");
+        assert_eq!(c.wait, WaitStrategy::Hybrid);
+        assert_eq!(c.validate().expect("valid").controller_delay_ns, 500_000);
+        assert!(toml::from_str::<LatencyConfig>("wiat = \"spin\"").is_err());
+    }
+
+    #[test]
+    fn a_timing_log_keeps_rows_up_to_its_capacity_and_writes_them() {
+        let dir = std::env::temp_dir().join(format!("se3-timing-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        let params = LatencyConfig {
+            log_dir: dir.display().to_string(),
+            log_capacity: 2,
+            ..Default::default()
+        }
+        .validate()
+        .expect("valid");
+        let mut log = TimingLog::new(&params, "unit", "a,b,c,d,e,f");
+        for i in 0..3 {
+            log.record([i, 1, 2, 3, 4, 5]);
+        }
+        assert_eq!(log.rows().len(), 2);
+        log.write().expect("write");
+        let text = std::fs::read_to_string(dir.join("unit.csv")).expect("read");
+        assert!(text.contains("# dropped 1"), "{text}");
+        assert!(text.contains("1,1,2,3,4,5"), "{text}");
+        let _ = std::fs::remove_dir_all(&dir);
+        let mut off = TimingLog::new(&LatencyParams::default(), "x", "a");
+        off.record([0; 6]);
+        assert!(!off.enabled() && off.rows().is_empty());
+    }
+
+    #[test]
+    fn busy_wait_takes_at_least_the_delay() {
+        let t0 = monotonic_ns();
+        busy_wait_ns(300_000);
+        assert!(monotonic_ns() - t0 >= 300_000);
     }
 
     #[test]

@@ -399,7 +399,12 @@ impl VehicleTruth {
             .check("truth.achieved_torque_nm", limits::TORQUE_NM)?;
         for f in self.rotor_thrusts_n {
             // Signed: the ideal (unlimited) actuator's inverse mix can ask a rotor to push.
-            check_range("truth.rotor_thrusts_n", f, -limits::ROTOR_THRUST_N, limits::ROTOR_THRUST_N)?;
+            check_range(
+                "truth.rotor_thrusts_n",
+                f,
+                -limits::ROTOR_THRUST_N,
+                limits::ROTOR_THRUST_N,
+            )?;
         }
         if self.flags & !truth_flags::ALL != 0 {
             return Err(Invalid::UnknownValue {

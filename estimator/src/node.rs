@@ -21,7 +21,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use iceoryx2::prelude::*;
-use se3_core::clock::{TimeBase, monotonic_ns};
+use se3_core::clock::{self, TimeBase, TimingLog, WaitStrategy, WaitWindow, monotonic_ns};
 use se3_core::msg::{
     ImuSample, Mode, PoseFix, ProcessKind, Quaternion, StateEstimate, Status, Vec3, VehicleTruth,
     estimate_flags, imu_flags,
@@ -279,7 +279,10 @@ impl Silence {
 }
 
 /// Runs the sensor node until `shutdown` is set.
-pub fn run_sensors<S: Service>(ctx: &NodeContext, shutdown: &AtomicBool) -> Result<(), NodeError> {
+pub fn run_sensors<S: Service>(ctx: &NodeContext, shutdown: &AtomicBool) -> Result<(), NodeError>
+where
+    iceoryx2::port::listener::Listener<S>: FileDescriptorBased,
+{
     let cfg: SensorConfig = ctx.config.section("sensors")?;
     let mut core = SensorsCore::new(&cfg, ctx.run.seed, ctx.time)?;
     let instance = ctx.instance();
@@ -301,18 +304,25 @@ pub fn run_sensors<S: Service>(ctx: &NodeContext, shutdown: &AtomicBool) -> Resu
         log: RateLimit::new(1_000_000_000),
         deadline_ns: deadline.as_nanos() as u64,
     };
-    tracing::info!(instance, ideal = cfg.ideal, seed = ctx.run.seed, clock = %ctx.clock, "se3-sensors ready: truth -> imu, pose");
+    let lat = clock::latency_params(&ctx.config)?;
+    let mut log = TimingLog::new(&lat, "sensors", clock::PIPELINE_COLUMNS);
+    let sched = clock::apply_latency_scheduling(&lat, "sensors");
+    log.set_info(format!("sensors: {sched}, wait {}", lat.wait.as_str()));
+    let strategy = if ctx.busy_poll {
+        WaitStrategy::Spin
+    } else {
+        lat.wait
+    };
+    let window = WaitWindow::new(&lat, ctx.time.dt_ns);
+    tracing::info!(instance, ideal = cfg.ideal, seed = ctx.run.seed, clock = %ctx.clock, wait = strategy.as_str(), "se3-sensors ready: truth -> imu, pose");
     status.publish_now()?;
     while !shutdown.load(Ordering::Relaxed) {
-        if ctx.busy_poll {
-            std::thread::yield_now();
-        } else {
-            truth_in.wait(Duration::from_millis(50))?;
-        }
+        truth_in.wait_with(strategy, &window, Duration::from_millis(50))?;
         if truth_in.clear_events()? {
             tracing::warn!("the truth publisher (se3-plant) died");
         }
         while let Some(truth) = truth_in.take()? {
+            let received_ns = truth_in.last_receive_ns();
             if status.mode() != Mode::Running {
                 status.set_mode(Mode::Running)?;
             }
@@ -321,7 +331,15 @@ pub fn run_sensors<S: Service>(ctx: &NodeContext, shutdown: &AtomicBool) -> Resu
                 if let Some(p) = pose {
                     pose_out.publish(p, k, t_ns)?;
                 }
-                imu_out.publish(imu, k, t_ns)?;
+                let sent = imu_out.publish(imu, k, t_ns)?;
+                log.record([
+                    k,
+                    truth.header.seq,
+                    truth.header.publish_time_ns,
+                    received_ns,
+                    sent.publish_time_ns,
+                    sent.seq,
+                ]);
                 (status.tick, status.sample_time_ns) = (k, t_ns);
             }
         }
@@ -336,6 +354,9 @@ pub fn run_sensors<S: Service>(ctx: &NodeContext, shutdown: &AtomicBool) -> Resu
     }
     status.set_mode(Mode::Stopped)?;
     status.publish_now()?;
+    if let Err(e) = log.write() {
+        tracing::warn!("cannot write the timing log: {e}");
+    }
     tracing::info!(
         received = status.status.received,
         rejected = status.status.rejected,
@@ -345,10 +366,10 @@ pub fn run_sensors<S: Service>(ctx: &NodeContext, shutdown: &AtomicBool) -> Resu
 }
 
 /// Runs the estimator node until `shutdown` is set.
-pub fn run_estimator<S: Service>(
-    ctx: &NodeContext,
-    shutdown: &AtomicBool,
-) -> Result<(), NodeError> {
+pub fn run_estimator<S: Service>(ctx: &NodeContext, shutdown: &AtomicBool) -> Result<(), NodeError>
+where
+    iceoryx2::port::listener::Listener<S>: FileDescriptorBased,
+{
     let cfg: EstimatorConfig = ctx.config.section("estimator")?;
     let mut core = EstimatorCore::new(&cfg, ctx.time)?;
     let instance = ctx.instance();
@@ -367,8 +388,19 @@ pub fn run_estimator<S: Service>(
         log: RateLimit::new(1_000_000_000),
         deadline_ns: deadline.as_nanos() as u64,
     };
+    let lat = clock::latency_params(&ctx.config)?;
+    let mut log = TimingLog::new(&lat, "estimator", clock::PIPELINE_COLUMNS);
+    let sched = clock::apply_latency_scheduling(&lat, "estimator");
+    log.set_info(format!("estimator: {sched}, wait {}", lat.wait.as_str()));
+    let strategy = if ctx.busy_poll {
+        WaitStrategy::Spin
+    } else {
+        lat.wait
+    };
+    let window = WaitWindow::new(&lat, ctx.time.dt_ns);
     tracing::info!(
         instance,
+        wait = strategy.as_str(),
         kind = if core.is_passthrough() { "passthrough" } else { "filter" },
         clock = %ctx.clock,
         "se3-estimator ready: {}",
@@ -379,20 +411,26 @@ pub fn run_estimator<S: Service>(
         let truth_in =
             services::open_channel::<S, VehicleTruth>(&node, instance)?.inlet(PIPELINE_BUFFER)?;
         while !shutdown.load(Ordering::Relaxed) {
-            if ctx.busy_poll {
-                std::thread::yield_now();
-            } else {
-                truth_in.wait(Duration::from_millis(50))?;
-            }
+            truth_in.wait_with(strategy, &window, Duration::from_millis(50))?;
             if truth_in.clear_events()? {
                 tracing::warn!("the truth publisher (se3-plant) died");
             }
             while let Some(truth) = truth_in.take()? {
+                let received_ns = truth_in.last_receive_ns();
                 if status.mode() != Mode::Running {
                     status.set_mode(Mode::Running)?;
                 }
                 if let Some(e) = core.on_truth(&truth) {
-                    estimate_out.publish(e, truth.header.tick, truth.header.sample_time_ns)?;
+                    let sent =
+                        estimate_out.publish(e, truth.header.tick, truth.header.sample_time_ns)?;
+                    log.record([
+                        truth.header.tick,
+                        truth.header.seq,
+                        truth.header.publish_time_ns,
+                        received_ns,
+                        sent.publish_time_ns,
+                        sent.seq,
+                    ]);
                     (status.tick, status.sample_time_ns) =
                         (truth.header.tick, truth.header.sample_time_ns);
                 }
@@ -412,11 +450,7 @@ pub fn run_estimator<S: Service>(
         let pose_in =
             services::open_channel::<S, PoseFix>(&node, instance)?.inlet(PIPELINE_BUFFER)?;
         while !shutdown.load(Ordering::Relaxed) {
-            if ctx.busy_poll {
-                std::thread::yield_now();
-            } else {
-                imu_in.wait(Duration::from_millis(50))?;
-            }
+            imu_in.wait_with(strategy, &window, Duration::from_millis(50))?;
             if imu_in.clear_events()? | pose_in.clear_events()? {
                 tracing::warn!("a sensor publisher (se3-sensors) died");
             }
@@ -425,6 +459,7 @@ pub fn run_estimator<S: Service>(
                 core.on_pose(fix);
             }
             while let Some(imu) = imu_in.take()? {
+                let received_ns = imu_in.last_receive_ns();
                 if status.mode() != Mode::Running {
                     status.set_mode(Mode::Running)?;
                 }
@@ -432,7 +467,16 @@ pub fn run_estimator<S: Service>(
                     core.on_pose(fix);
                 }
                 if let Some(e) = core.on_imu(&imu) {
-                    estimate_out.publish(e, imu.header.tick, imu.header.sample_time_ns)?;
+                    let sent =
+                        estimate_out.publish(e, imu.header.tick, imu.header.sample_time_ns)?;
+                    log.record([
+                        imu.header.tick,
+                        imu.header.seq,
+                        imu.header.publish_time_ns,
+                        received_ns,
+                        sent.publish_time_ns,
+                        sent.seq,
+                    ]);
                     (status.tick, status.sample_time_ns) =
                         (imu.header.tick, imu.header.sample_time_ns);
                 }
@@ -452,6 +496,9 @@ pub fn run_estimator<S: Service>(
     }
     status.set_mode(Mode::Stopped)?;
     status.publish_now()?;
+    if let Err(e) = log.write() {
+        tracing::warn!("cannot write the timing log: {e}");
+    }
     tracing::info!(
         received = status.status.received,
         rejected = status.status.rejected,

@@ -32,7 +32,9 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use iceoryx2::prelude::*;
-use se3_core::clock::{self, PeriodicTimer, TimeBase, monotonic_ns};
+use se3_core::clock::{
+    self, PeriodicTimer, TimeBase, TimingLog, WaitStrategy, WaitWindow, monotonic_ns,
+};
 use se3_core::msg::{
     ActuatorCommand, ClockMode, ControlCommand, Mode, ProcessKind, RECORDER_WINDOW_TICKS,
     RunControl, Status, VehicleTruth, truth_flags,
@@ -196,13 +198,17 @@ struct Io<S: Service> {
     command_in: services::Inlet<S, ActuatorCommand>,
     status: StatusReporter<S>,
     peers: PeerWatch,
+    /// Publish stamp of the last truth, ns.
+    last_truth_ns: u64,
 }
 
 impl<S: Service> Io<S> {
     fn publish_truth(&mut self, core: &PlantCore) -> Result<(), NodeError> {
         let k = core.tick();
-        self.truth_out
+        let sent = self
+            .truth_out
             .publish(core.truth(), k, core.time.time_ns(k))?;
+        self.last_truth_ns = sent.publish_time_ns;
         self.status.tick = k;
         self.status.sample_time_ns = core.time.time_ns(k);
         Ok(())
@@ -259,7 +265,10 @@ impl<S: Service> Io<S> {
 }
 
 /// Runs the plant node until `shutdown` is set.
-pub fn run<S: Service>(ctx: &NodeContext, shutdown: &AtomicBool) -> Result<(), NodeError> {
+pub fn run<S: Service>(ctx: &NodeContext, shutdown: &AtomicBool) -> Result<(), NodeError>
+where
+    iceoryx2::port::listener::Listener<S>: FileDescriptorBased,
+{
     let params = plant_params(&ctx.config)?;
     let initial = ctx.run.initial_state()?;
     let mut core = PlantCore::new(params, initial, ctx.time, ctx.stack.failsafe)?;
@@ -279,6 +288,7 @@ pub fn run<S: Service>(ctx: &NodeContext, shutdown: &AtomicBool) -> Result<(), N
             ctx.stack.status_period,
         ),
         peers: PeerWatch::new(instance, Duration::from_millis(500)),
+        last_truth_ns: 0,
     };
     let control_in = controls.inlet(8)?;
     let last_tick = ctx.last_tick();
@@ -365,15 +375,39 @@ fn run_realtime<S: Service>(
     io: &mut Io<S>,
     last_tick: u64,
     shutdown: &AtomicBool,
-) -> Result<(), NodeError> {
+) -> Result<(), NodeError>
+where
+    iceoryx2::port::listener::Listener<S>: FileDescriptorBased,
+{
     clock::set_timer_slack_ns(1);
-    let rt = clock::try_realtime(ctx.stack.plant_realtime_priority, ctx.stack.lock_memory);
-    if ctx.stack.plant_realtime_priority > 0 && !rt.fifo {
-        tracing::warn!(
-            "SCHED_FIFO {} refused; ticking at normal priority",
-            ctx.stack.plant_realtime_priority
-        );
-    }
+    let lat = clock::latency_params(&ctx.config)?;
+    let mut log = TimingLog::new(&lat, "plant", clock::PLANT_COLUMNS);
+    let sched = if lat.realtime {
+        clock::apply_latency_scheduling(&lat, "plant")
+    } else {
+        let rt = clock::try_realtime(ctx.stack.plant_realtime_priority, ctx.stack.lock_memory);
+        if ctx.stack.plant_realtime_priority > 0 && !rt.fifo {
+            tracing::warn!(
+                "SCHED_FIFO {} refused; ticking at normal priority",
+                ctx.stack.plant_realtime_priority
+            );
+        }
+        format!(
+            "{}, mlockall {}",
+            clock::scheduling_policy(),
+            rt.memory_locked
+        )
+    };
+    let strategy = if ctx.busy_poll {
+        WaitStrategy::Spin
+    } else {
+        lat.wait
+    };
+    log.set_info(format!("plant: {sched}, wait {}", strategy.as_str()));
+    let window = WaitWindow::new(&lat, ctx.time.dt_ns);
+    // Stop waiting for the command this long before the deadline, so that the
+    // tick itself is never delayed by a command wake-up.
+    let guard_ns = 30_000u64.min(ctx.time.dt_ns / 4);
     let timeout_ns = ctx.stack.command_timeout.as_nanos() as u64;
     let start = monotonic_ns();
     let mut timer = PeriodicTimer::new(
@@ -382,19 +416,39 @@ fn run_realtime<S: Service>(
         ctx.stack.late_threshold.as_nanos() as u64,
     );
     io.publish_truth(core)?;
+    let mut row = [0, start, start, io.last_truth_ns, 0, u64::MAX];
     let mut command: Option<ActuatorCommand> = None;
     // The grace period for the first command starts now.
     let mut last_command_ns = start;
-    while core.tick() < last_tick && !shutdown.load(Ordering::Relaxed) {
-        timer.wait(50, || shutdown.load(Ordering::Relaxed));
-        while let Some(c) = io.command_in.take()? {
-            if c.header.tick <= core.tick()
-                && command.is_none_or(|old| c.header.tick > old.header.tick)
-            {
-                command = Some(c);
-                last_command_ns = io.command_in.last_receive_ns();
+    let stop = || shutdown.load(Ordering::Relaxed);
+    while core.tick() < last_tick && !stop() {
+        // Between ticks: sleep in the command listener until command k arrives
+        // (its receive stamp closes the loop), or until just before the deadline.
+        loop {
+            take_commands(
+                io,
+                core.tick(),
+                &mut command,
+                &mut last_command_ns,
+                &mut row,
+            )?;
+            let now = monotonic_ns();
+            let wait_until = timer.next_deadline_ns().saturating_sub(guard_ns);
+            if row[4] != 0 || now >= wait_until || stop() {
+                break;
             }
+            io.command_in
+                .wait_with(strategy, &window, Duration::from_nanos(wait_until - now))?;
         }
+        let (wake_ns, lateness_ns) = timer.wait_with(strategy, window.before_ns, 50, stop);
+        take_commands(
+            io,
+            core.tick(),
+            &mut command,
+            &mut last_command_ns,
+            &mut row,
+        )?;
+        log.record(row);
         let age_ns = monotonic_ns().saturating_sub(last_command_ns);
         let fresh = command.is_some() && age_ns <= timeout_ns;
         if fresh {
@@ -408,9 +462,42 @@ fn run_realtime<S: Service>(
         let applied = if fresh { command.as_ref() } else { None };
         core.step(applied);
         io.publish_truth(core)?;
+        row = [
+            core.tick(),
+            wake_ns - lateness_ns,
+            wake_ns,
+            io.last_truth_ns,
+            0,
+            u64::MAX,
+        ];
         io.housekeeping(node, core, Some(timer.stats()))?;
     }
     io.housekeeping(node, core, Some(timer.stats()))?;
+    if let Err(e) = log.write() {
+        tracing::warn!("cannot write the timing log: {e}");
+    }
+    Ok(())
+}
+
+/// Drains the command queue: keeps the newest command not newer than tick `k`,
+/// and stamps the arrival of command `k` into the timing row.
+fn take_commands<S: Service>(
+    io: &mut Io<S>,
+    k: u64,
+    command: &mut Option<ActuatorCommand>,
+    last_command_ns: &mut u64,
+    row: &mut [u64; clock::TIMING_COLUMNS],
+) -> Result<(), NodeError> {
+    while let Some(c) = io.command_in.take()? {
+        if c.header.tick == k && row[4] == 0 {
+            row[4] = io.command_in.last_receive_ns();
+            row[5] = c.header.seq;
+        }
+        if c.header.tick <= k && command.is_none_or(|old| c.header.tick > old.header.tick) {
+            *command = Some(c);
+            *last_command_ns = io.command_in.last_receive_ns();
+        }
+    }
     Ok(())
 }
 

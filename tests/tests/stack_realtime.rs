@@ -43,7 +43,11 @@ fn realtime_run_sustains_500_hz_with_idle_waiting_processes() {
     // for ten periods: on this shared VM that happens only under heavy load
     // from other jobs (seen once while another build ran). Count it, allow a
     // couple, and fail on anything systematic.
-    assert!(s.failsafe_entries <= 2, "failsafe entered {} times", s.failsafe_entries);
+    assert!(
+        s.failsafe_entries <= 2,
+        "failsafe entered {} times",
+        s.failsafe_entries
+    );
     // From the paper's far-off start (3.4 m error) to tracking within 10 s, in realtime too.
     assert!(
         s.base.final_position_error_m < 0.1,

@@ -9,6 +9,7 @@
 //! - [`run`]: the multi-process launcher (`se3 run`).
 
 pub mod cli;
+pub mod latency;
 pub mod metrics;
 pub mod montecarlo;
 pub mod plots;

@@ -24,6 +24,8 @@ enum Command {
     Montecarlo(MonteCarloArgs),
     /// The multi-process stack over iceoryx2 (plant, sensors, estimator, controller).
     Run(se3_tools::run::RunArgs),
+    /// Closed-loop latency and jitter of the stack, with its baselines (issue 4).
+    Latency(se3_tools::latency::LatencyArgs),
 }
 
 #[derive(clap::Args)]
@@ -72,6 +74,7 @@ fn main() -> ExitCode {
         Command::Sim(a) => run_sim(a).map(|()| 0),
         Command::Montecarlo(a) => run_montecarlo(a).map(|()| 0),
         Command::Run(a) => se3_tools::run::main(a),
+        Command::Latency(a) => se3_tools::latency::main(a),
     };
     match result {
         Ok(code) => ExitCode::from(code.clamp(0, 255) as u8),

@@ -240,6 +240,86 @@ impl<S: Service, M: Message> Inlet<S, M> {
         Ok(dead)
     }
 
+    /// Whether a sample is waiting (does not consume it).
+    pub fn has_data(&self) -> Result<bool, ContractError> {
+        self.subscriber
+            .has_samples()
+            .map_err(|e| ContractError::Port {
+                service: self.service.clone(),
+                what: "polling",
+                detail: format!("{e:?}"),
+            })
+    }
+
+    /// Sleeps until a wake-up arrives or `timeout` passes, with a precise
+    /// timeout (`ppoll` on the listener's descriptor; the listener's own
+    /// `timed_wait` uses `SO_RCVTIMEO`, rounded up to whole jiffies, 4 ms at
+    /// HZ=250), then consumes the wake-ups. Returns true if a dead publisher was reported.
+    pub fn wait_precise(&self, timeout: std::time::Duration) -> Result<bool, ContractError>
+    where
+        Listener<S>: FileDescriptorBased,
+    {
+        crate::clock::wait_readable(self.listener.file_descriptor(), timeout.as_nanos() as u64);
+        self.clear_events()
+    }
+
+    /// Waits for the next message with a strategy (`se3 latency --wait`); at most
+    /// `timeout`. `Event` sleeps in the listener ([`Self::wait_precise`]).
+    /// `Spin` polls the queue, yielding between polls. `Hybrid` expects the
+    /// next message one `period_ns` after the last one received: it sleeps in
+    /// the listener until `before_ns` earlier (an earlier message wakes it),
+    /// polls until `after_ns` after that moment, then sleeps in the listener.
+    /// Consumes the wake-ups; returns true if a dead publisher was reported.
+    pub fn wait_with(
+        &self,
+        strategy: crate::clock::WaitStrategy,
+        window: &crate::clock::WaitWindow,
+        timeout: std::time::Duration,
+    ) -> Result<bool, ContractError>
+    where
+        Listener<S>: FileDescriptorBased,
+    {
+        use crate::clock::WaitStrategy;
+        use std::time::Duration;
+        match strategy {
+            WaitStrategy::Event => self.wait_precise(timeout),
+            WaitStrategy::Spin => {
+                let end = monotonic_ns() + timeout.as_nanos() as u64;
+                while !self.has_data()? && monotonic_ns() < end {
+                    std::thread::yield_now();
+                }
+                self.clear_events()
+            }
+            WaitStrategy::Hybrid => {
+                let last = self.last_receive_ns.get();
+                let now = monotonic_ns();
+                let end = now + timeout.as_nanos() as u64;
+                if self.has_data()? {
+                    return self.clear_events();
+                }
+                let due = if last > 0 {
+                    last + window.period_ns
+                } else {
+                    now
+                };
+                let spin_from = due.saturating_sub(window.before_ns).min(end);
+                let spin_until = (due.max(now) + window.after_ns).min(end);
+                let mut dead = false;
+                if now < spin_from {
+                    dead |= self.wait_precise(Duration::from_nanos(spin_from - now))?;
+                }
+                while !self.has_data()? && monotonic_ns() < spin_until {
+                    std::thread::yield_now();
+                }
+                if !self.has_data()? {
+                    let rest = end.saturating_sub(monotonic_ns());
+                    return Ok(dead | self.wait_precise(Duration::from_nanos(rest))?);
+                }
+                Ok(dead | self.clear_events()?)
+            }
+        }
+    }
+
     /// The next valid message, or `None` when the queue is empty. Invalid
     /// messages are counted, logged (at most once a second) and skipped.
     pub fn take(&self) -> Result<Option<M>, ContractError> {

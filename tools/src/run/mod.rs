@@ -294,13 +294,29 @@ impl LiveLine {
 
 /// Runs the stack once (the library entry point: tests call it directly).
 pub fn launch(args: &RunArgs, shutdown: &AtomicBool) -> Result<RunOutcome> {
+    launch_with(args, None, shutdown)
+}
+
+/// As [`launch`], with a `[latency]` table for the children (`se3 latency`:
+/// wait strategy, scheduling, timing logs, injected delay).
+pub fn launch_with(
+    args: &RunArgs,
+    latency: Option<&se3_core::clock::LatencyConfig>,
+    shutdown: &AtomicBool,
+) -> Result<RunOutcome> {
     services::quiet_iceoryx_logs();
     let overrides = Overrides {
         seed: args.seed,
         instance: args.instance.clone(),
         iceoryx_prefix: args.iceoryx_prefix.clone(),
     };
-    let resolved: Resolved = resolve::resolve(&args.scenario, &overrides)?;
+    let mut resolved: Resolved = resolve::resolve(&args.scenario, &overrides)?;
+    if let Some(l) = latency {
+        resolved.table.insert(
+            "latency".to_string(),
+            toml::Value::try_from(l).context("cannot serialise [latency]")?,
+        );
+    }
     let lp = Loop::new(&resolved.scenario)?;
     if let Some(w) = &lp.preflight.warning {
         tracing::warn!("{w}");

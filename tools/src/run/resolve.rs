@@ -79,7 +79,10 @@ pub fn resolve(scenario_args: &ScenarioArgs, overrides: &Overrides) -> Result<Re
         ),
         // The paper's simulation with every disturbance it lists (mass error, delayed
         // and noisy sampled measurements, actuator limits): config/stack.toml.
-        None => (DEFAULT_STACK_CONFIG.to_string(), "(built-in default: config/stack.toml)".to_string()),
+        None => (
+            DEFAULT_STACK_CONFIG.to_string(),
+            "(built-in default: config/stack.toml)".to_string(),
+        ),
     };
     resolve_text(&text, &origin, scenario_args, overrides)
 }

@@ -81,6 +81,14 @@ pub fn ensure_binaries() -> PathBuf {
 }
 
 /// A name unique to this test process and tag, usable as instance and iceoryx2 prefix.
+/// Serialises the real-time process tests of one test binary: several
+/// realtime stacks at once on a 2-core machine starve each other into command
+/// timeouts, which is a property of the test harness, not of the stack.
+pub fn exclusive() -> std::sync::MutexGuard<'static, ()> {
+    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    LOCK.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
 pub fn unique(tag: &str) -> String {
     format!("t{}{}", std::process::id() % 1_000_000, tag)
 }

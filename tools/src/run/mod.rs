@@ -139,7 +139,8 @@ pub struct RunSummary {
     pub stale_commands: u64,
     /// Times the plant entered its command-timeout failsafe.
     pub failsafe_entries: u64,
-    /// Wall time from the last command before the first failsafe tick to that tick, ms.
+    /// Wall time from the last command before the latest failsafe entry to that
+    /// entry's tick, ms (after a dead controller: how long the plant took to react).
     pub failsafe_latency_ms: Option<f64>,
     /// Input deadlines missed (silent peers) over all processes.
     pub deadline_misses: u64,
@@ -456,7 +457,13 @@ pub fn launch_with(
         let mut stop_at: Option<Instant> = None;
         let mut progress_sent: Option<u64> = None;
         let mut finished_at: Option<Instant> = None;
-        let grace = (resolved.stack.command_timeout * 5).max(Duration::from_millis(250));
+        // After a child died: keep recording until the plant's failsafe is on record
+        // (plus a little), or at most `grace` on a loaded machine.
+        let grace = (resolved.stack.command_timeout * 50).max(Duration::from_secs(1));
+        let after_failsafe = Duration::from_millis(100);
+        let mut failsafe_seen_at: Option<Instant> = None;
+        // The newest tick when a child was found dead: the failsafe it causes comes later.
+        let mut died_at_tick = u64::MAX;
         loop {
             rec.drain()?;
             if let Some(c) = rec.contiguous()
@@ -506,10 +513,21 @@ pub fn launch_with(
                     exit_code = EXIT_CHILD_DIED;
                     // Keep recording briefly so the plant's reaction (failsafe) is on record.
                     stop_at.get_or_insert(Instant::now() + grace);
+                    died_at_tick =
+                        died_at_tick.min(rec.newest_truth().map_or(0, |t| t.header.tick));
                 }
             }
             peers.poll(&node, monotonic_ns(), |e| tracing::warn!("peer lost: {e}"));
-            if stop_at.is_some_and(|t| Instant::now() >= t) {
+            if stop_at.is_some()
+                && rec
+                    .last_failsafe_entry
+                    .is_some_and(|t| t.header.tick > died_at_tick)
+            {
+                failsafe_seen_at.get_or_insert(Instant::now());
+            }
+            if stop_at.is_some_and(|t| Instant::now() >= t)
+                || failsafe_seen_at.is_some_and(|t| t.elapsed() >= after_failsafe)
+            {
                 break;
             }
             if rec
@@ -595,7 +613,7 @@ pub fn launch_with(
     };
     let mut lat = rec.loop_latencies_us();
     lat.sort_by(f64::total_cmp);
-    let failsafe_latency_ms = rec.first_failsafe.and_then(|t| {
+    let failsafe_latency_ms = rec.last_failsafe_entry.and_then(|t| {
         let c = rec.last_command_before(t.header.publish_time_ns)?;
         Some(
             t.header

@@ -78,8 +78,10 @@ pub struct Recorder<S: Service> {
     newest_truth: Option<VehicleTruth>,
     /// Every truth up to this tick is recorded (`None`: not even tick 0).
     contiguous: Option<u64>,
-    /// Ticks whose truth carries the failsafe flag, first one.
-    pub first_failsafe: Option<VehicleTruth>,
+    /// The truth of the latest failsafe entry (flag set, previous truth without it).
+    pub last_failsafe_entry: Option<VehicleTruth>,
+    /// Whether the newest truth taken carried the failsafe flag.
+    in_failsafe: bool,
 }
 
 fn slot(kind: ProcessKind) -> usize {
@@ -110,7 +112,8 @@ impl<S: Service> Recorder<S> {
             statuses: [None; 8],
             newest_truth: None,
             contiguous: None,
-            first_failsafe: None,
+            last_failsafe_entry: None,
+            in_failsafe: false,
         })
     }
 
@@ -125,9 +128,11 @@ impl<S: Service> Recorder<S> {
             inlet_events?;
         }
         while let Some(t) = self.truth_in.take()? {
-            if t.has_flag(truth_flags::FAILSAFE) && self.first_failsafe.is_none() {
-                self.first_failsafe = Some(t);
+            let failsafe = t.has_flag(truth_flags::FAILSAFE);
+            if failsafe && !self.in_failsafe {
+                self.last_failsafe_entry = Some(t);
             }
+            self.in_failsafe = failsafe;
             if let Some(s) = self.truths.get_mut(t.header.tick as usize) {
                 *s = Some(t);
             }

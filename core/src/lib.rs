@@ -3,12 +3,14 @@
 //! - [`so3`]: SO(3) helpers (skew, vee, exp/log, the minimal rotation `Rmin`),
 //!   generic over the scalar so the controller can run them on dual numbers.
 //! - [`state`]: the rigid-body state and the wrench, in SI units, NED/FRD.
-//!
-//! The iceoryx2 message contract lives here too (iceoryx2 needs payload types
-//! to be defined in exactly one crate shared by publishers and subscribers).
+//! - [`msg`], [`services`]: the iceoryx2 message contract (payload types must be
+//!   defined in exactly one crate shared by publishers and subscribers), service
+//!   names, QoS and the node plumbing; [`clock`]: the time base and timers.
+//! - [`process`]: the entry point every process binary shares.
 
 pub mod clock;
 pub mod msg;
+pub mod process;
 pub mod services;
 pub mod so3;
 pub mod state;

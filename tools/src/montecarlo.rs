@@ -68,6 +68,8 @@ pub struct Report {
     pub runs_with_thrust_at_floor: usize,
     /// The starts that did not converge (random ones with their seed).
     pub non_converged: Vec<Start>,
+    /// Seeds of the random runs that did not converge (replay: `--seed <seed> --runs 1`).
+    pub non_converged_seeds: Vec<u64>,
     pub wall_time_s: f64,
     pub outcomes: Vec<RunOutcome>,
 }
@@ -242,6 +244,14 @@ pub fn run(
             .iter()
             .filter(|o| !o.converged)
             .map(|o| o.start)
+            .collect(),
+        non_converged_seeds: outcomes
+            .iter()
+            .filter(|o| !o.converged)
+            .filter_map(|o| match o.start {
+                Start::Random { seed } => Some(seed),
+                _ => None,
+            })
             .collect(),
         wall_time_s: start.elapsed().as_secs_f64(),
         outcomes,

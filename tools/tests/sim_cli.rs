@@ -191,6 +191,7 @@ fn montecarlo_reports_json_with_replayable_starts() {
         "min_thrust_n",
         "max_position_excursion_m",
         "non_converged",
+        "non_converged_seeds",
     ] {
         assert!(v.get(key).is_some(), "missing {key}");
     }

@@ -19,7 +19,7 @@ use std::time::Duration;
 
 use iceoryx2::prelude::*;
 use nalgebra::{Matrix3, Vector3};
-use se3_core::clock::{self, TimeBase, TimingLog, WaitStrategy, WaitWindow, monotonic_ns};
+use se3_core::clock::{self, TimeBase, monotonic_ns};
 use se3_core::msg::{
     ActuatorCommand, Mode, ProcessKind, StateEstimate, Status, command_flags, estimate_flags,
 };
@@ -154,16 +154,12 @@ where
     );
     let mut peers = PeerWatch::new(instance, Duration::from_millis(500));
     let deadline = ctx.input_deadline();
-    let lat = clock::latency_params(&ctx.config)?;
-    let mut log = TimingLog::new(&lat, "controller", clock::PIPELINE_COLUMNS);
-    let sched = clock::apply_latency_scheduling(&lat, "controller");
-    log.set_info(format!("controller: {sched}, wait {}", lat.wait.as_str()));
-    let strategy = if ctx.busy_poll {
-        WaitStrategy::Spin
-    } else {
-        lat.wait
-    };
-    let window = WaitWindow::new(&lat, ctx.time.dt_ns);
+    let clock::PipelineTiming {
+        params: lat,
+        mut log,
+        strategy,
+        window,
+    } = clock::PipelineTiming::new(ctx, "controller")?;
     tracing::info!(
         instance,
         law = core.law_name(),

@@ -363,6 +363,43 @@ pub fn latency_params(
         .map_err(|e| crate::services::NodeError::Config(e.to_string()))
 }
 
+/// How a pipeline node (sensors, estimator, controller) waits for its input
+/// and logs its timing for `se3 latency`: the shared set-up of every node loop.
+#[derive(Debug)]
+pub struct PipelineTiming {
+    pub params: LatencyParams,
+    pub log: TimingLog,
+    /// `--busy-poll` forces [`WaitStrategy::Spin`]; otherwise `latency.wait`.
+    pub strategy: WaitStrategy,
+    pub window: WaitWindow,
+}
+
+impl PipelineTiming {
+    /// Reads `[latency]`, applies its scheduling to this process (`process`
+    /// names it in logs) and prepares the timing log.
+    pub fn new(
+        ctx: &crate::services::NodeContext,
+        process: &str,
+    ) -> Result<Self, crate::services::NodeError> {
+        let params = latency_params(&ctx.config)?;
+        let mut log = TimingLog::new(&params, process, PIPELINE_COLUMNS);
+        let sched = apply_latency_scheduling(&params, process);
+        log.set_info(format!("{process}: {sched}, wait {}", params.wait.as_str()));
+        let strategy = if ctx.busy_poll {
+            WaitStrategy::Spin
+        } else {
+            params.wait
+        };
+        let window = WaitWindow::new(&params, ctx.time.dt_ns);
+        Ok(Self {
+            params,
+            log,
+            strategy,
+            window,
+        })
+    }
+}
+
 /// Number of stamps per [`TimingLog`] row.
 pub const TIMING_COLUMNS: usize = 6;
 

@@ -21,7 +21,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use iceoryx2::prelude::*;
-use se3_core::clock::{self, TimeBase, TimingLog, WaitStrategy, WaitWindow, monotonic_ns};
+use se3_core::clock::{self, TimeBase, monotonic_ns};
 use se3_core::msg::{
     ImuSample, Mode, PoseFix, ProcessKind, Quaternion, StateEstimate, Status, Vec3, VehicleTruth,
     estimate_flags, imu_flags,
@@ -304,16 +304,12 @@ where
         log: RateLimit::new(1_000_000_000),
         deadline_ns: deadline.as_nanos() as u64,
     };
-    let lat = clock::latency_params(&ctx.config)?;
-    let mut log = TimingLog::new(&lat, "sensors", clock::PIPELINE_COLUMNS);
-    let sched = clock::apply_latency_scheduling(&lat, "sensors");
-    log.set_info(format!("sensors: {sched}, wait {}", lat.wait.as_str()));
-    let strategy = if ctx.busy_poll {
-        WaitStrategy::Spin
-    } else {
-        lat.wait
-    };
-    let window = WaitWindow::new(&lat, ctx.time.dt_ns);
+    let clock::PipelineTiming {
+        mut log,
+        strategy,
+        window,
+        ..
+    } = clock::PipelineTiming::new(ctx, "sensors")?;
     tracing::info!(instance, ideal = cfg.ideal, seed = ctx.run.seed, clock = %ctx.clock, wait = strategy.as_str(), "se3-sensors ready: truth -> imu, pose");
     status.publish_now()?;
     while !shutdown.load(Ordering::Relaxed) {
@@ -388,16 +384,12 @@ where
         log: RateLimit::new(1_000_000_000),
         deadline_ns: deadline.as_nanos() as u64,
     };
-    let lat = clock::latency_params(&ctx.config)?;
-    let mut log = TimingLog::new(&lat, "estimator", clock::PIPELINE_COLUMNS);
-    let sched = clock::apply_latency_scheduling(&lat, "estimator");
-    log.set_info(format!("estimator: {sched}, wait {}", lat.wait.as_str()));
-    let strategy = if ctx.busy_poll {
-        WaitStrategy::Spin
-    } else {
-        lat.wait
-    };
-    let window = WaitWindow::new(&lat, ctx.time.dt_ns);
+    let clock::PipelineTiming {
+        mut log,
+        strategy,
+        window,
+        ..
+    } = clock::PipelineTiming::new(ctx, "estimator")?;
     tracing::info!(
         instance,
         wait = strategy.as_str(),

@@ -28,6 +28,7 @@ use se3_core::services::{
     StatusReporter,
 };
 use se3_core::so3;
+use se3_core::tick::{MAX_TICK_JUMP, TickGate, TickVerdict};
 
 use crate::config::{AnyController, ControllerConfig};
 use crate::flatness;
@@ -43,6 +44,7 @@ pub struct ControllerCore {
     g: f64,
     time: TimeBase,
     last_tick: Option<u64>,
+    ticks: TickGate,
     /// Estimates for a tick not newer than one already handled.
     pub late: u64,
     /// Commands published as `HOLD`.
@@ -69,6 +71,7 @@ impl ControllerCore {
             g,
             time,
             last_tick: None,
+            ticks: TickGate::new(),
             late: 0,
             holds: 0,
             reference_failures: 0,
@@ -94,11 +97,25 @@ impl ControllerCore {
     /// `dt = (k − k_prev) · dt`, exactly `dt` in a lossless run, as `se3 sim`.
     pub fn on_estimate(&mut self, est: &StateEstimate) -> Option<ActuatorCommand> {
         let k = est.header.tick;
-        if self.last_tick.is_some_and(|last| k <= last) {
-            self.late += 1;
-            return None;
+        match self.ticks.admit(k) {
+            TickVerdict::Accept => {}
+            TickVerdict::Late => {
+                self.late += 1;
+                return None;
+            }
+            TickVerdict::Held => {
+                tracing::warn!(
+                    tick = k,
+                    "an estimate jumped far ahead of the stream: held until the next one confirms it"
+                );
+                return None;
+            }
         }
-        let steps = self.last_tick.map_or(1, |last| k - last);
+        // Accepted ticks increase; after a (confirmed) jump, step the integrators
+        // by at most MAX_TICK_JUMP periods rather than by the whole gap.
+        let steps = self
+            .last_tick
+            .map_or(1, |last| k.saturating_sub(last).clamp(1, MAX_TICK_JUMP));
         self.last_tick = Some(k);
         let ready = est.flags & (estimate_flags::INITIALIZED | estimate_flags::PASSTHROUGH) != 0;
         let t = self.time.time_s(k);
@@ -218,7 +235,12 @@ where
         }
         let c = estimate_in.counters();
         let s = &mut status.status;
-        (s.received, s.rejected, s.lost, s.late) = (c.received, c.rejected, c.lost, core.late);
+        (s.received, s.rejected, s.lost, s.late) = (
+            c.received,
+            c.rejected + core.ticks.rejected_jumps,
+            c.lost,
+            core.late,
+        );
         s.published = command_out.published();
         status.maybe_publish(now)?;
         peers.poll(&node, now, |e| tracing::warn!("peer lost: {e}"));
@@ -305,5 +327,28 @@ mod tests {
             c.on_estimate(&estimate(6, estimate_flags::PASSTHROUGH))
                 .is_some()
         );
+    }
+
+    #[test]
+    fn one_estimate_from_the_far_future_is_rejected_and_the_stream_goes_on() {
+        let mut c = core();
+        for k in 1..5 {
+            assert!(
+                c.on_estimate(&estimate(k, estimate_flags::PASSTHROUGH))
+                    .is_some()
+            );
+        }
+        assert!(
+            c.on_estimate(&estimate(u64::MAX / 2, estimate_flags::PASSTHROUGH))
+                .is_none()
+        );
+        for k in 5..10 {
+            let cmd = c
+                .on_estimate(&estimate(k, estimate_flags::PASSTHROUGH))
+                .expect("handled");
+            assert!(cmd.thrust_n.is_finite() && cmd.thrust_n > 0.0);
+        }
+        assert_eq!(c.ticks.rejected_jumps, 1);
+        assert_eq!(c.late, 0);
     }
 }

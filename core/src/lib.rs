@@ -6,7 +6,7 @@
 //! - [`msg`], [`services`]: the iceoryx2 message contract (payload types must be
 //!   defined in exactly one crate shared by publishers and subscribers), service
 //!   names, QoS and the node plumbing; [`clock`]: the time base and timers.
-//! - [`process`]: the entry point every process binary shares.
+//! - [`process`]: the entry point every process binary shares; [`tick`]: tick order at a node's input.
 
 pub mod clock;
 pub mod msg;
@@ -14,5 +14,6 @@ pub mod process;
 pub mod services;
 pub mod so3;
 pub mod state;
+pub mod tick;
 
 pub use state::{RigidBodyState, STANDARD_GRAVITY, Wrench};

@@ -29,6 +29,7 @@ use se3_core::msg::{
 use se3_core::services::{
     self, NodeContext, NodeError, PIPELINE_BUFFER, PeerWatch, RateLimit, StatusReporter,
 };
+use se3_core::tick::{TickGate, TickVerdict};
 
 use crate::config::{EstimatorConfig, EstimatorKind, SensorConfig};
 use crate::filter::Estimator;
@@ -39,12 +40,36 @@ pub struct SensorsCore {
     model: SensorModel,
     time: TimeBase,
     noise_std_m: f64,
-    last_tick: Option<u64>,
+    ticks: TickGate,
     /// Truth ticks not newer than one already handled (ignored).
     pub late: u64,
 }
 
 impl SensorsCore {
+    /// Whether tick `k` is new; late ticks are counted, a tick far ahead of the
+    /// stream waits for confirmation (see [`TickGate`]).
+    fn admit_tick(&mut self, k: u64) -> bool {
+        match self.ticks.admit(k) {
+            TickVerdict::Accept => true,
+            TickVerdict::Late => {
+                self.late += 1;
+                false
+            }
+            TickVerdict::Held => {
+                tracing::warn!(
+                    tick = k,
+                    "an input jumped far ahead of the stream: held until the next sample confirms it"
+                );
+                false
+            }
+        }
+    }
+
+    /// Samples whose far-ahead tick the next sample did not confirm (rejected).
+    pub fn rejected_jumps(&self) -> u64 {
+        self.ticks.rejected_jumps
+    }
+
     pub fn new(cfg: &SensorConfig, seed: u64, time: TimeBase) -> Result<Self, NodeError> {
         let params = cfg
             .validate()
@@ -58,7 +83,7 @@ impl SensorsCore {
             model: SensorModel::new(&params, seed),
             time,
             noise_std_m,
-            last_tick: None,
+            ticks: TickGate::new(),
             late: 0,
         })
     }
@@ -66,11 +91,9 @@ impl SensorsCore {
     /// The fix released at this tick (if any) and the IMU sample, for a validated truth.
     pub fn on_truth(&mut self, truth: &VehicleTruth) -> Option<(Option<PoseFix>, ImuSample)> {
         let k = truth.header.tick;
-        if self.last_tick.is_some_and(|last| k <= last) {
-            self.late += 1;
+        if !self.admit_tick(k) {
             return None;
         }
-        self.last_tick = Some(k);
         let t = self.time.time_s(k);
         let out = self
             .model
@@ -102,7 +125,7 @@ pub struct EstimatorCore {
     filter: Option<Estimator>,
     time: TimeBase,
     pending: [Option<PoseFix>; PENDING],
-    last_tick: Option<u64>,
+    ticks: TickGate,
     /// Inputs for a tick not newer than one already handled (ignored).
     pub late: u64,
     /// Fixes dropped because too many were pending (no IMU for a long time).
@@ -110,6 +133,30 @@ pub struct EstimatorCore {
 }
 
 impl EstimatorCore {
+    /// Whether tick `k` is new; late ticks are counted, a tick far ahead of the
+    /// stream waits for confirmation (see [`TickGate`]).
+    fn admit_tick(&mut self, k: u64) -> bool {
+        match self.ticks.admit(k) {
+            TickVerdict::Accept => true,
+            TickVerdict::Late => {
+                self.late += 1;
+                false
+            }
+            TickVerdict::Held => {
+                tracing::warn!(
+                    tick = k,
+                    "an input jumped far ahead of the stream: held until the next sample confirms it"
+                );
+                false
+            }
+        }
+    }
+
+    /// Samples whose far-ahead tick the next sample did not confirm (rejected).
+    pub fn rejected_jumps(&self) -> u64 {
+        self.ticks.rejected_jumps
+    }
+
     pub fn new(cfg: &EstimatorConfig, time: TimeBase) -> Result<Self, NodeError> {
         let params = cfg
             .validate()
@@ -119,7 +166,7 @@ impl EstimatorCore {
             filter,
             time,
             pending: [None; PENDING],
-            last_tick: None,
+            ticks: TickGate::new(),
             late: 0,
             pending_overflow: 0,
         })
@@ -163,11 +210,13 @@ impl EstimatorCore {
     /// The estimate after a validated IMU sample (filter kind); `None` in passthrough or for a late sample.
     pub fn on_imu(&mut self, imu: &ImuSample) -> Option<StateEstimate> {
         let k = imu.header.tick;
-        if self.filter.is_none() || self.last_tick.is_some_and(|last| k <= last) {
+        if self.filter.is_none() {
             self.late += 1;
             return None;
         }
-        self.last_tick = Some(k);
+        if !self.admit_tick(k) {
+            return None;
+        }
         let time = self.time;
         let reading = ImuReading {
             t: time.time_s(k),
@@ -228,11 +277,9 @@ impl EstimatorCore {
     /// Passthrough: the truth as the estimate.
     pub fn on_truth(&mut self, truth: &VehicleTruth) -> Option<StateEstimate> {
         let k = truth.header.tick;
-        if self.last_tick.is_some_and(|last| k <= last) {
-            self.late += 1;
+        if !self.admit_tick(k) {
             return None;
         }
-        self.last_tick = Some(k);
         Some(StateEstimate {
             position_m: truth.position_m,
             attitude: truth.attitude,
@@ -342,7 +389,12 @@ where
         silence.check(truth_in.last_receive_ns(), "se3-plant (truth)", &mut status)?;
         let c = truth_in.counters();
         let s = &mut status.status;
-        (s.received, s.rejected, s.lost, s.late) = (c.received, c.rejected, c.lost, core.late);
+        (s.received, s.rejected, s.lost, s.late) = (
+            c.received,
+            c.rejected + core.rejected_jumps(),
+            c.lost,
+            core.late,
+        );
         s.published = imu_out.published() + pose_out.published();
         let now = monotonic_ns();
         status.maybe_publish(now)?;
@@ -430,7 +482,12 @@ where
             silence.check(truth_in.last_receive_ns(), "se3-plant (truth)", &mut status)?;
             let c = truth_in.counters();
             let s = &mut status.status;
-            (s.received, s.rejected, s.lost, s.late) = (c.received, c.rejected, c.lost, core.late);
+            (s.received, s.rejected, s.lost, s.late) = (
+                c.received,
+                c.rejected + core.rejected_jumps(),
+                c.lost,
+                core.late,
+            );
             s.published = estimate_out.published();
             let now = monotonic_ns();
             status.maybe_publish(now)?;
@@ -477,7 +534,8 @@ where
             let (ci, cp) = (imu_in.counters(), pose_in.counters());
             let s = &mut status.status;
             s.received = ci.received + cp.received;
-            s.rejected = ci.rejected + cp.rejected + core.filter_rejections();
+            s.rejected =
+                ci.rejected + cp.rejected + core.filter_rejections() + core.rejected_jumps();
             s.lost = ci.lost + cp.lost + core.pending_overflow;
             s.late = core.late;
             s.published = estimate_out.published();
@@ -540,6 +598,27 @@ mod tests {
         assert_eq!(first_fix, Some((50, 0)));
         assert!(s.on_truth(&truth(99)).is_none());
         assert_eq!(s.late, 1);
+    }
+
+    #[test]
+    fn one_truth_from_the_far_future_does_not_stall_the_sensors() {
+        let tb = TimeBase::from_rate_hz(500.0);
+        let mut s = SensorsCore::new(&SensorConfig::default(), 1, tb).expect("defaults");
+        for k in 0..10 {
+            assert!(s.on_truth(&truth(k)).is_some());
+        }
+        assert!(
+            s.on_truth(&truth(1_000_000_000)).is_none(),
+            "held, not used"
+        );
+        for k in 10..20 {
+            assert!(
+                s.on_truth(&truth(k)).is_some(),
+                "tick {k} must still be handled"
+            );
+        }
+        assert_eq!(s.rejected_jumps(), 1);
+        assert_eq!(s.late, 0);
     }
 
     #[test]

@@ -28,7 +28,7 @@ use se3_core::services::{
     StatusReporter,
 };
 use se3_core::so3;
-use se3_core::tick::{MAX_TICK_JUMP, TickGate, TickVerdict};
+use se3_core::tick::{MAX_TICK_JUMP, TickGate};
 
 use crate::config::{AnyController, ControllerConfig};
 use crate::flatness;
@@ -97,19 +97,8 @@ impl ControllerCore {
     /// `dt = (k − k_prev) · dt`, exactly `dt` in a lossless run, as `se3 sim`.
     pub fn on_estimate(&mut self, est: &StateEstimate) -> Option<ActuatorCommand> {
         let k = est.header.tick;
-        match self.ticks.admit(k) {
-            TickVerdict::Accept => {}
-            TickVerdict::Late => {
-                self.late += 1;
-                return None;
-            }
-            TickVerdict::Held => {
-                tracing::warn!(
-                    tick = k,
-                    "an estimate jumped far ahead of the stream: held until the next one confirms it"
-                );
-                return None;
-            }
+        if !self.ticks.accept(k, &mut self.late) {
+            return None;
         }
         // Accepted ticks increase; after a (confirmed) jump, step the integrators
         // by at most MAX_TICK_JUMP periods rather than by the whole gap.

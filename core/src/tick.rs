@@ -60,6 +60,27 @@ impl TickGate {
     }
 }
 
+impl TickGate {
+    /// [`TickGate::admit`] for a node loop: a late tick is counted in `late`,
+    /// a held jump is logged; `true` means use the sample.
+    pub fn accept(&mut self, k: u64, late: &mut u64) -> bool {
+        match self.admit(k) {
+            TickVerdict::Accept => true,
+            TickVerdict::Late => {
+                *late += 1;
+                false
+            }
+            TickVerdict::Held => {
+                tracing::warn!(
+                    tick = k,
+                    "an input jumped far ahead of the stream: held until the next sample confirms it"
+                );
+                false
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

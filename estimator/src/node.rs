@@ -29,7 +29,7 @@ use se3_core::msg::{
 use se3_core::services::{
     self, NodeContext, NodeError, PIPELINE_BUFFER, PeerWatch, RateLimit, StatusReporter,
 };
-use se3_core::tick::{TickGate, TickVerdict};
+use se3_core::tick::TickGate;
 
 use crate::config::{EstimatorConfig, EstimatorKind, SensorConfig};
 use crate::filter::Estimator;
@@ -46,25 +46,6 @@ pub struct SensorsCore {
 }
 
 impl SensorsCore {
-    /// Whether tick `k` is new; late ticks are counted, a tick far ahead of the
-    /// stream waits for confirmation (see [`TickGate`]).
-    fn admit_tick(&mut self, k: u64) -> bool {
-        match self.ticks.admit(k) {
-            TickVerdict::Accept => true,
-            TickVerdict::Late => {
-                self.late += 1;
-                false
-            }
-            TickVerdict::Held => {
-                tracing::warn!(
-                    tick = k,
-                    "an input jumped far ahead of the stream: held until the next sample confirms it"
-                );
-                false
-            }
-        }
-    }
-
     /// Samples whose far-ahead tick the next sample did not confirm (rejected).
     pub fn rejected_jumps(&self) -> u64 {
         self.ticks.rejected_jumps
@@ -91,7 +72,7 @@ impl SensorsCore {
     /// The fix released at this tick (if any) and the IMU sample, for a validated truth.
     pub fn on_truth(&mut self, truth: &VehicleTruth) -> Option<(Option<PoseFix>, ImuSample)> {
         let k = truth.header.tick;
-        if !self.admit_tick(k) {
+        if !self.ticks.accept(k, &mut self.late) {
             return None;
         }
         let t = self.time.time_s(k);
@@ -133,25 +114,6 @@ pub struct EstimatorCore {
 }
 
 impl EstimatorCore {
-    /// Whether tick `k` is new; late ticks are counted, a tick far ahead of the
-    /// stream waits for confirmation (see [`TickGate`]).
-    fn admit_tick(&mut self, k: u64) -> bool {
-        match self.ticks.admit(k) {
-            TickVerdict::Accept => true,
-            TickVerdict::Late => {
-                self.late += 1;
-                false
-            }
-            TickVerdict::Held => {
-                tracing::warn!(
-                    tick = k,
-                    "an input jumped far ahead of the stream: held until the next sample confirms it"
-                );
-                false
-            }
-        }
-    }
-
     /// Samples whose far-ahead tick the next sample did not confirm (rejected).
     pub fn rejected_jumps(&self) -> u64 {
         self.ticks.rejected_jumps
@@ -214,7 +176,7 @@ impl EstimatorCore {
             self.late += 1;
             return None;
         }
-        if !self.admit_tick(k) {
+        if !self.ticks.accept(k, &mut self.late) {
             return None;
         }
         let time = self.time;
@@ -277,7 +239,7 @@ impl EstimatorCore {
     /// Passthrough: the truth as the estimate.
     pub fn on_truth(&mut self, truth: &VehicleTruth) -> Option<StateEstimate> {
         let k = truth.header.tick;
-        if !self.admit_tick(k) {
+        if !self.ticks.accept(k, &mut self.late) {
             return None;
         }
         Some(StateEstimate {

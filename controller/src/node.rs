@@ -24,7 +24,7 @@ use se3_core::msg::{
     ActuatorCommand, Mode, ProcessKind, StateEstimate, Status, command_flags, estimate_flags,
 };
 use se3_core::services::{
-    self, NodeContext, NodeError, PIPELINE_BUFFER, PeerWatch, RateLimit, ResolvedConfig,
+    self, NodeContext, NodeError, PIPELINE_BUFFER, PeerWatch, ResolvedConfig, SilenceWatch,
     StatusReporter,
 };
 use se3_core::so3;
@@ -159,7 +159,7 @@ where
         ctx.stack.status_period,
     );
     let mut peers = PeerWatch::new(instance, Duration::from_millis(500));
-    let deadline = ctx.input_deadline();
+    let mut silence = SilenceWatch::new(ctx.input_deadline());
     let clock::PipelineTiming {
         params: lat,
         mut log,
@@ -176,7 +176,6 @@ where
         "se3-controller ready: estimate -> command"
     );
     status.publish_now()?;
-    let mut silent_log = RateLimit::new(1_000_000_000);
     while !shutdown.load(Ordering::Relaxed) {
         // Event: a plain listener wait, one blocking receive on the event socket
         // (about 25 µs less per wake-up than a WaitSet with a deadline here).
@@ -206,22 +205,11 @@ where
             }
         }
         let now = monotonic_ns();
-        // Deadline: an input silent for longer than `deadline` is a silent peer.
-        let last = estimate_in.last_receive_ns();
-        if last > 0 && now.saturating_sub(last) > deadline.as_nanos() as u64 {
-            if status.mode() == Mode::Running {
-                // One miss per silence episode; data coming back ends it.
-                status.status.deadline_misses += 1;
-                status.set_mode(Mode::PeerLost)?;
-            }
-            if let Some(suppressed) = silent_log.allow(now) {
-                tracing::warn!(
-                    suppressed,
-                    "no estimate from se3-estimator for {:.0} ms (silent peer)",
-                    now.saturating_sub(estimate_in.last_receive_ns()) as f64 * 1e-6
-                );
-            }
-        }
+        silence.check(
+            estimate_in.last_receive_ns(),
+            "se3-estimator (estimate)",
+            &mut status,
+        )?;
         let c = estimate_in.counters();
         let s = &mut status.status;
         (s.received, s.rejected, s.lost, s.late) = (

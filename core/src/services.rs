@@ -56,7 +56,9 @@ use serde::{Deserialize, Serialize};
 use crate::msg::{self, Message, ProcessKind};
 
 mod ports;
-pub use ports::{Inlet, InletCounters, Outlet, PeerEvent, PeerWatch, RateLimit, StatusReporter};
+pub use ports::{
+    Inlet, InletCounters, Outlet, PeerEvent, PeerWatch, RateLimit, SilenceWatch, StatusReporter,
+};
 
 /// Root of every service name.
 pub const SERVICE_ROOT: &str = "se3";

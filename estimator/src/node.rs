@@ -27,7 +27,7 @@ use se3_core::msg::{
     estimate_flags, imu_flags,
 };
 use se3_core::services::{
-    self, NodeContext, NodeError, PIPELINE_BUFFER, PeerWatch, RateLimit, StatusReporter,
+    self, NodeContext, NodeError, PIPELINE_BUFFER, PeerWatch, SilenceWatch, StatusReporter,
 };
 use se3_core::tick::TickGate;
 
@@ -253,40 +253,6 @@ impl EstimatorCore {
     }
 }
 
-/// Silent-input bookkeeping shared by the two nodes.
-struct Silence {
-    log: RateLimit,
-    deadline_ns: u64,
-}
-
-impl Silence {
-    /// After every wake-up: an input silent for longer than the deadline is a
-    /// silent peer (one miss per silence episode; data coming back ends it).
-    fn check<S: Service>(
-        &mut self,
-        last_rx_ns: u64,
-        peer: &str,
-        status: &mut StatusReporter<S>,
-    ) -> Result<(), NodeError> {
-        let now = monotonic_ns();
-        let silent_for = now.saturating_sub(last_rx_ns);
-        if last_rx_ns > 0 && silent_for > self.deadline_ns {
-            if status.mode() == Mode::Running {
-                status.status.deadline_misses += 1;
-                status.set_mode(Mode::PeerLost)?;
-            }
-            if let Some(suppressed) = self.log.allow(now) {
-                tracing::warn!(
-                    suppressed,
-                    "no input from {peer} for {:.0} ms (silent peer)",
-                    silent_for as f64 * 1e-6
-                );
-            }
-        }
-        Ok(())
-    }
-}
-
 /// Runs the sensor node until `shutdown` is set.
 pub fn run_sensors<S: Service>(ctx: &NodeContext, shutdown: &AtomicBool) -> Result<(), NodeError>
 where
@@ -308,11 +274,7 @@ where
         ctx.stack.status_period,
     );
     let mut peers = PeerWatch::new(instance, Duration::from_millis(500));
-    let deadline = ctx.input_deadline();
-    let mut silence = Silence {
-        log: RateLimit::new(1_000_000_000),
-        deadline_ns: deadline.as_nanos() as u64,
-    };
+    let mut silence = SilenceWatch::new(ctx.input_deadline());
     let clock::PipelineTiming {
         mut log,
         strategy,
@@ -393,11 +355,7 @@ where
         ctx.stack.status_period,
     );
     let mut peers = PeerWatch::new(instance, Duration::from_millis(500));
-    let deadline = ctx.input_deadline();
-    let mut silence = Silence {
-        log: RateLimit::new(1_000_000_000),
-        deadline_ns: deadline.as_nanos() as u64,
-    };
+    let mut silence = SilenceWatch::new(ctx.input_deadline());
     let clock::PipelineTiming {
         mut log,
         strategy,

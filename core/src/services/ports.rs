@@ -412,6 +412,49 @@ impl<S: Service, M: Message> Inlet<S, M> {
     }
 }
 
+/// Silent-peer detection for one input: an input that has delivered before and
+/// has been silent for longer than the deadline is a silent peer.
+#[derive(Debug)]
+pub struct SilenceWatch {
+    log: RateLimit,
+    deadline_ns: u64,
+}
+
+impl SilenceWatch {
+    pub fn new(deadline: std::time::Duration) -> Self {
+        Self {
+            log: RateLimit::new(1_000_000_000),
+            deadline_ns: u64::try_from(deadline.as_nanos()).unwrap_or(u64::MAX),
+        }
+    }
+
+    /// After every wake-up: counts one deadline miss and enters `PeerLost` per
+    /// silence episode (data coming back ends it), and warns at most once a second.
+    pub fn check<S: Service>(
+        &mut self,
+        last_rx_ns: u64,
+        peer: &str,
+        status: &mut StatusReporter<S>,
+    ) -> Result<(), ContractError> {
+        let now = monotonic_ns();
+        let silent_for = now.saturating_sub(last_rx_ns);
+        if last_rx_ns > 0 && silent_for > self.deadline_ns {
+            if status.mode() == Mode::Running {
+                status.status.deadline_misses += 1;
+                status.set_mode(Mode::PeerLost)?;
+            }
+            if let Some(suppressed) = self.log.allow(now) {
+                tracing::warn!(
+                    suppressed,
+                    "no input from {peer} for {:.0} ms (silent peer)",
+                    silent_for as f64 * 1e-6
+                );
+            }
+        }
+        Ok(())
+    }
+}
+
 /// The heartbeat of a process: publishes its [`Status`] every `period` and at
 /// once when the mode changes.
 pub struct StatusReporter<S: Service> {

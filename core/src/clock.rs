@@ -745,4 +745,22 @@ mod tests {
         }
         assert_eq!(timer.stats().ticks, 50);
     }
+
+    #[test]
+    fn a_stalled_timer_re_anchors_and_counts_the_deadlines_it_skipped() {
+        let start = monotonic_ns();
+        let mut timer = PeriodicTimer::new(start, 2_000_000, 1_000_000);
+        timer.wait(10, || false);
+        // A 60 ms stall is 30 periods: more than the 10 allowed behind.
+        std::thread::sleep(Duration::from_millis(60));
+        let latency = timer.wait(10, || false);
+        let after = monotonic_ns();
+        let st = timer.stats();
+        assert_eq!(st.ticks, 2);
+        assert!(st.overruns >= 29, "{st:?}");
+        assert_eq!(st.overruns, latency / 2_000_000, "{st:?}");
+        // Re-anchored: the next deadline is a period from now, not 30 periods ago.
+        assert!(timer.next_deadline_ns() > after, "{st:?}");
+        assert!(timer.next_deadline_ns() <= after + 2_000_000);
+    }
 }

@@ -775,7 +775,7 @@ u32_enum!(
 /// since start.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::Status/1")]
+#[type_name("se3::Status/2")]
 pub struct Status {
     /// `tick` = the last tick the process handled.
     pub header: Header,
@@ -808,6 +808,10 @@ pub struct Status {
     pub sum_latency_ns: u64,
     /// Plant: ticks at which the command applied was older than the previous tick.
     pub stale_commands: u64,
+    /// Plant, realtime: tick deadlines skipped because the loop fell more than
+    /// 50 periods (100 ms at 500 Hz) behind, e.g. while the host stalled the VM;
+    /// the schedule is then re-anchored instead of running the missed ticks back to back.
+    pub skipped_deadlines: u64,
 }
 
 impl Status {

@@ -229,8 +229,8 @@ impl<S: Service> Io<S> {
         s.published = self.truth_out.published();
         s.stale_commands = core.stale_commands;
         if let Some(t) = stats {
-            (s.late, s.max_latency_ns, s.sum_latency_ns) =
-                (t.late + t.overruns, t.max_latency_ns, t.sum_latency_ns);
+            (s.late, s.skipped_deadlines) = (t.late, t.overruns);
+            (s.max_latency_ns, s.sum_latency_ns) = (t.max_latency_ns, t.sum_latency_ns);
         }
         let now = monotonic_ns();
         self.status.maybe_publish(now)?;

@@ -129,6 +129,9 @@ pub struct RunSummary {
     pub realtime_factor: f64,
     /// Plant ticks that woke later than `stack.late_threshold_us` (realtime).
     pub late_ticks: u64,
+    /// Plant tick deadlines skipped after a stall of over 100 ms (realtime): the
+    /// schedule is re-anchored, so `loop_rate_hz` drops by these ticks.
+    pub skipped_deadlines: u64,
     /// Messages lost (sequence gaps) over all processes and the recorder.
     pub lost_messages: u64,
     /// Messages rejected (non-finite, out of range) over all processes and the recorder.
@@ -631,6 +634,7 @@ pub fn launch_with(
         loop_rate_hz,
         realtime_factor,
         late_ticks: plant.late,
+        skipped_deadlines: plant.skipped_deadlines,
         lost_messages: totals.0 + own.lost,
         rejected_messages: totals.1 + own.rejected,
         estimator_position_rms_m: built.estimator_position_rms_m,

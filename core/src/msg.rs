@@ -724,8 +724,11 @@ u32_enum!(
         Estimator = 3 => "estimator",
         Controller = 4 => "controller",
         Launcher = 5 => "launcher",
-        /// Anything else (a test probe, a hardware driver).
+        /// Anything else (a test probe, a baseline peer).
         Other = 6 => "other",
+        /// A hardware or external-simulator driver in place of `se3-plant` +
+        /// `se3-sensors` (publishes `imu` and `pose`, subscribes `command`).
+        Driver = 7 => "driver",
     }
 );
 
@@ -739,6 +742,7 @@ impl ProcessKind {
             ProcessKind::Controller => "se3-controller",
             ProcessKind::Launcher => "se3",
             ProcessKind::Other => "other",
+            ProcessKind::Driver => "driver",
         }
     }
 }
@@ -757,6 +761,13 @@ u32_enum!(
         Stopped = 5 => "stopped",
         /// An input peer is silent beyond its deadline.
         PeerLost = 6 => "peer_lost",
+        /// Controller failsafe ladder, step 1: the estimate is stale; holding the
+        /// last attitude with hover thrust.
+        Hold = 7 => "hold",
+        /// Controller failsafe ladder, step 2: descending (thrust below hover, level).
+        Descend = 8 => "descend",
+        /// Controller failsafe ladder, step 3 (and a driver's own failsafe end): motors off.
+        MotorsOff = 9 => "motors_off",
     }
 );
 

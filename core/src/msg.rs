@@ -40,7 +40,7 @@ use crate::services::Topic;
 use crate::state::{RigidBodyState, Wrench};
 
 /// Version of this contract; part of every type name and a service attribute.
-pub const CONTRACT_VERSION: u32 = 1;
+pub const CONTRACT_VERSION: u32 = 2;
 
 /// Physical ranges outside of which a message is rejected.
 pub mod limits {
@@ -128,7 +128,7 @@ fn check_range(field: &'static str, value: f64, min: f64, max: f64) -> Result<()
 /// A 3-vector of `f64` (units and frame given by the field that holds it).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::Vec3/1")]
+#[type_name("se3::Vec3/2")]
 pub struct Vec3 {
     pub x: f64,
     pub y: f64,
@@ -174,7 +174,7 @@ impl From<Vec3> for Vector3<f64> {
 /// A unit quaternion `w + x i + y j + z k` (Hamilton), rotating body (FRD) to world (NED).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
-#[type_name("se3::Quaternion/1")]
+#[type_name("se3::Quaternion/2")]
 pub struct Quaternion {
     pub w: f64,
     pub x: f64,
@@ -246,7 +246,7 @@ impl From<UnitQuaternion<f64>> for Quaternion {
 /// The first field of every message.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, ZeroCopySend)]
-#[type_name("se3::Header/1")]
+#[type_name("se3::Header/2")]
 pub struct Header {
     /// Per-publisher sequence number, +1 per message; a gap is a lost message.
     pub seq: u64,
@@ -313,7 +313,7 @@ pub mod truth_flags {
 /// describe the rotors' initial state (hover thrust `m g / 4` each).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::VehicleTruth/1")]
+#[type_name("se3::VehicleTruth/2")]
 pub struct VehicleTruth {
     pub header: Header,
     /// Position ρ, NED, m.
@@ -428,7 +428,7 @@ pub mod imu_flags {
 /// onboard AHRS attitude when one is due (its own, lower rate).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::ImuSample/1")]
+#[type_name("se3::ImuSample/2")]
 pub struct ImuSample {
     pub header: Header,
     /// Measured body angular rate, FRD, rad/s.
@@ -478,7 +478,7 @@ impl_message!(ImuSample, Topic::Imu);
 /// at `measured_time_ns` (0.1 s before in the paper's scenario), 100 Hz.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::PoseFix/1")]
+#[type_name("se3::PoseFix/2")]
 pub struct PoseFix {
     pub header: Header,
     /// When the position was measured (run time base), ns; `≤ header.sample_time_ns`.
@@ -526,7 +526,7 @@ pub mod estimate_flags {
 /// `estimate`: the full state the controller needs, at tick `header.tick`, 500 Hz.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::StateEstimate/1")]
+#[type_name("se3::StateEstimate/2")]
 pub struct StateEstimate {
     pub header: Header,
     /// Position ρ̂, NED, m.
@@ -618,7 +618,7 @@ pub mod command_flags {
 /// per estimate (500 Hz). Exactly one publisher (the controller).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::ActuatorCommand/1")]
+#[type_name("se3::ActuatorCommand/2")]
 pub struct ActuatorCommand {
     pub header: Header,
     /// Collective thrust f ≥ 0, N, along body −z.
@@ -861,7 +861,7 @@ pub const RECORDER_WINDOW_TICKS: u64 = 4096;
 /// `control`: launcher to plant: `Start`, then `Progress`; shutdown is by signal.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::RunControl/1")]
+#[type_name("se3::RunControl/2")]
 pub struct RunControl {
     pub header: Header,
     /// [`ControlCommand`].

@@ -6,9 +6,11 @@
 //! - [`msg`], [`services`]: the iceoryx2 message contract (payload types must be
 //!   defined in exactly one crate shared by publishers and subscribers), service
 //!   names, QoS and the node plumbing; [`clock`]: the time base and timers.
+//! - [`driver`]: the kit a hardware or external-simulator driver is written with.
 //! - [`process`]: the entry point every process binary shares; [`tick`]: tick order at a node's input.
 
 pub mod clock;
+pub mod driver;
 pub mod msg;
 pub mod process;
 pub mod services;

@@ -38,13 +38,15 @@ pub struct NodeArgs {
     pub die_with_parent: bool,
 }
 
-/// A node's loop: runs until `shutdown` is set or the run ends.
-pub type NodeLoop = fn(&NodeContext, &AtomicBool) -> Result<(), NodeError>;
-
 /// Sets up logging and Ctrl-C/SIGTERM handling, builds the node context
 /// (`wait_for_start`: the plant waits for the launcher's start message) and
-/// runs `node`, mapping every outcome to the stack's exit codes.
-pub fn main(kind: ProcessKind, args: NodeArgs, wait_for_start: bool, node: NodeLoop) -> ExitCode {
+/// runs `node` (the node's loop: until `shutdown` is set or the run ends), mapping every outcome to the stack's exit codes.
+pub fn main(
+    kind: ProcessKind,
+    args: NodeArgs,
+    wait_for_start: bool,
+    node: impl FnOnce(&NodeContext, &AtomicBool) -> Result<(), NodeError>,
+) -> ExitCode {
     crate::services::init_process_logging();
     if args.die_with_parent && !crate::clock::die_with_parent(libc::SIGTERM) {
         tracing::warn!("cannot arrange to die with the parent");

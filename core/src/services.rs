@@ -565,6 +565,35 @@ pub struct StackConfig {
     pub cpu_pinning: CpuPinning,
     /// That CPU; -1 = the highest-numbered CPU the launcher may use (default -1).
     pub pinned_cpu: i32,
+    /// What `se3 run` flies: `sim` (se3-plant + se3-sensors, default), `mavlink`
+    /// (the se3-mavlink driver next to `se3`), or the path of a driver executable
+    /// written with the driver kit (`se3 run --plant` overrides).
+    pub plant: String,
+}
+
+/// What `se3 run` starts in place of the vehicle (`stack.plant`).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum PlantChoice {
+    /// `se3-plant` + `se3-sensors`.
+    Sim,
+    /// `se3-mavlink`, found next to the launcher.
+    Mavlink,
+    /// A driver executable (path as given).
+    Driver(std::path::PathBuf),
+}
+
+impl PlantChoice {
+    pub fn parse(s: &str) -> Result<Self, ConfigError> {
+        match s.trim() {
+            "sim" => Ok(Self::Sim),
+            "mavlink" => Ok(Self::Mavlink),
+            "" => Err(invalid(
+                "stack.plant",
+                "must be \"sim\", \"mavlink\" or the path of a driver executable, got \"\"".into(),
+            )),
+            path => Ok(Self::Driver(path.into())),
+        }
+    }
 }
 
 impl Default for StackConfig {
@@ -582,6 +611,7 @@ impl Default for StackConfig {
             lock_memory: false,
             cpu_pinning: CpuPinning::Lockstep,
             pinned_cpu: -1,
+            plant: "sim".to_string(),
         }
     }
 }
@@ -602,6 +632,7 @@ pub struct StackParams {
     pub cpu_pinning: CpuPinning,
     /// `None`: the highest-numbered allowed CPU.
     pub pinned_cpu: Option<usize>,
+    pub plant: PlantChoice,
 }
 
 impl StackParams {
@@ -688,6 +719,7 @@ impl StackConfig {
             lock_memory: self.lock_memory,
             cpu_pinning: self.cpu_pinning,
             pinned_cpu: usize::try_from(self.pinned_cpu).ok(),
+            plant: PlantChoice::parse(&self.plant)?,
         })
     }
 }

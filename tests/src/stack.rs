@@ -117,6 +117,7 @@ pub fn run_args(config: &Path, tag: &str) -> RunArgs {
         iceoryx_prefix: Some(prefix_of(&name)),
         busy_poll: false,
         restart: 0,
+        plant: None,
         bin_dir: Some(ensure_binaries()),
     }
 }

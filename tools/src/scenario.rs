@@ -218,6 +218,9 @@ pub struct Scenario {
     pub sensors: se3_estimator::config::SensorConfig,
     pub estimator: se3_estimator::config::EstimatorConfig,
     pub stack: se3_core::services::StackConfig,
+    /// `[mavlink]`: the se3-mavlink driver's table, checked by the driver itself
+    /// when it starts (`stack.plant = "mavlink"`).
+    pub mavlink: toml::Table,
 }
 
 impl Scenario {

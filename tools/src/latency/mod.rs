@@ -327,6 +327,7 @@ pub fn measure(args: &LatencyArgs, shutdown: &AtomicBool) -> Result<Measurement>
         iceoryx_prefix: args.iceoryx_prefix.clone(),
         busy_poll: false,
         restart: 0,
+        plant: None,
         bin_dir: Some(bin_dir.clone()),
     };
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());

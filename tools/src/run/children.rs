@@ -1,5 +1,6 @@
-//! The four child processes of `se3 run`: found next to the launcher's own
-//! executable, started with the resolved config, watched, and stopped.
+//! The child processes of `se3 run`: found next to the launcher's own
+//! executable (a driver: at its path), started with the resolved config,
+//! watched, and stopped.
 
 #![allow(unsafe_code)] // `kill(2)` to send SIGINT; one call with a SAFETY note.
 
@@ -10,14 +11,25 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use se3_core::msg::ProcessKind;
+use se3_core::services::PlantChoice;
 
-/// The processes of the stack, in start order (the plant last: it waits for the start anyway).
+/// The processes of the simulated stack, in start order (the plant last: it waits for the start anyway).
 pub const STACK: [ProcessKind; 4] = [
     ProcessKind::Sensors,
     ProcessKind::Estimator,
     ProcessKind::Controller,
     ProcessKind::Plant,
 ];
+
+/// The processes of a stack flying a driver (`stack.plant` not `sim`).
+pub const DRIVER_STACK: [ProcessKind; 3] = [
+    ProcessKind::Estimator,
+    ProcessKind::Controller,
+    ProcessKind::Driver,
+];
+
+/// The MAVLink driver's executable (`stack.plant = "mavlink"`).
+pub const MAVLINK_DRIVER: &str = "se3-mavlink";
 
 /// The directory of the running executable (where cargo puts every binary of the workspace).
 pub fn own_bin_dir() -> Result<PathBuf> {
@@ -29,10 +41,26 @@ pub fn own_bin_dir() -> Result<PathBuf> {
 
 /// Checks that every binary of the stack is in `dir`.
 pub fn check_binaries(dir: &Path) -> Result<()> {
-    let missing: Vec<_> = STACK
+    check_binaries_for(dir, &PlantChoice::Sim)
+}
+
+/// Checks that every binary of the stack flying `plant` exists.
+pub fn check_binaries_for(dir: &Path, plant: &PlantChoice) -> Result<()> {
+    if let PlantChoice::Driver(path) = plant
+        && !path.is_file()
+    {
+        bail!(
+            "stack.plant = {:?}: no such driver executable (give the path of a binary written with the driver kit, \
+             or \"sim\" / \"mavlink\")",
+            path.display()
+        );
+    }
+    let missing: Vec<_> = processes(plant)
         .iter()
-        .map(|k| k.executable())
+        .filter(|k| **k != ProcessKind::Driver || *plant == PlantChoice::Mavlink)
+        .map(|k| executable(plant, *k))
         .filter(|exe| !dir.join(exe).is_file())
+        .map(|p| p.display().to_string())
         .collect();
     if !missing.is_empty() {
         bail!(
@@ -102,6 +130,31 @@ pub fn send_signal(pid: u32, signal: i32) -> bool {
     unsafe { libc::kill(pid as libc::pid_t, signal) == 0 }
 }
 
+/// The processes `se3 run` starts for `plant`, in start order.
+pub fn processes(plant: &PlantChoice) -> &'static [ProcessKind] {
+    match plant {
+        PlantChoice::Sim => &STACK,
+        PlantChoice::Mavlink | PlantChoice::Driver(_) => &DRIVER_STACK,
+    }
+}
+
+/// The process that stands for the vehicle: `se3-plant`, or the driver.
+pub fn vehicle(plant: &PlantChoice) -> ProcessKind {
+    match plant {
+        PlantChoice::Sim => ProcessKind::Plant,
+        PlantChoice::Mavlink | PlantChoice::Driver(_) => ProcessKind::Driver,
+    }
+}
+
+/// The executable of `kind` (relative to the launcher's directory unless a driver path).
+fn executable(plant: &PlantChoice, kind: ProcessKind) -> PathBuf {
+    match (kind, plant) {
+        (ProcessKind::Driver, PlantChoice::Driver(path)) => path.clone(),
+        (ProcessKind::Driver, _) => PathBuf::from(MAVLINK_DRIVER),
+        _ => PathBuf::from(kind.executable()),
+    }
+}
+
 /// One child.
 pub struct ChildProcess {
     pub kind: ProcessKind,
@@ -120,11 +173,14 @@ pub struct Launch {
     pub busy_poll: bool,
     /// Pin every child to this CPU.
     pub cpu: Option<usize>,
+    /// What flies (`stack.plant`).
+    pub plant: PlantChoice,
 }
 
 impl Launch {
     fn command(&self, kind: ProcessKind) -> Command {
-        let mut cmd = Command::new(self.bin_dir.join(kind.executable()));
+        // `join` keeps an absolute driver path as it is.
+        let mut cmd = Command::new(self.bin_dir.join(executable(&self.plant, kind)));
         cmd.arg("--config")
             .arg(&self.config)
             .arg("--die-with-parent");
@@ -139,7 +195,7 @@ impl Launch {
         if let Some(cpu) = self.cpu {
             cmd.arg("--cpu").arg(cpu.to_string());
         }
-        if kind == ProcessKind::Plant {
+        if kind == vehicle(&self.plant) {
             cmd.arg("--wait-for-start");
         }
         cmd.stdin(Stdio::null())
@@ -158,15 +214,15 @@ pub struct Children {
 }
 
 impl Children {
-    /// Starts the four processes. Each dies with the launcher (`PR_SET_PDEATHSIG`).
+    /// Starts the processes. Each dies with the launcher (`PR_SET_PDEATHSIG`).
     pub fn spawn(launch: &Launch) -> Result<Self> {
-        check_binaries(&launch.bin_dir)?;
+        check_binaries_for(&launch.bin_dir, &launch.plant)?;
         let mut out = Self {
             list: Vec::new(),
             launch: launch.clone(),
             restarts: Vec::new(),
         };
-        for kind in STACK {
+        for &kind in processes(&launch.plant) {
             let child = match launch.command(kind).spawn() {
                 Ok(c) => c,
                 Err(e) => {

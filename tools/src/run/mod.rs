@@ -36,13 +36,13 @@ use anyhow::{Context, Result};
 use iceoryx2::prelude::ipc;
 use se3_core::clock::monotonic_ns;
 use se3_core::msg::{ControlCommand, Mode, ProcessKind, RunControl};
-use se3_core::services::{self, PeerWatch};
+use se3_core::services::{self, PeerWatch, PlantChoice};
 use serde::Serialize;
 
 use crate::cli::{self, ScenarioArgs};
 use crate::metrics::{CSV_HEADER, Summary};
 use crate::sim::Loop;
-use children::{Children, Launch, STACK};
+use children::{Children, Launch};
 use recorder::{EXTRA_CSV_HEADER, Recorder};
 use resolve::{Overrides, Resolved};
 
@@ -91,6 +91,10 @@ pub struct RunArgs {
     /// times (default 0: a dead child stops the run). The plant is never restarted.
     #[arg(long, value_name = "N", default_value_t = 0)]
     pub restart: u32,
+    /// What flies: `sim` (se3-plant + se3-sensors), `mavlink` (the se3-mavlink driver),
+    /// or the path of a driver executable (default: stack.plant, `sim`).
+    #[arg(long, value_name = "sim|mavlink|PATH")]
+    pub plant: Option<String>,
     /// Directory of the stack's binaries (default: next to this executable).
     #[arg(long, value_name = "DIR", hide = true)]
     pub bin_dir: Option<PathBuf>,
@@ -257,7 +261,13 @@ struct LiveLine {
 }
 
 impl LiveLine {
-    fn show(&mut self, rec: &Recorder<ipc::Service>, lp: &Loop, failsafe: bool) {
+    fn show(
+        &mut self,
+        rec: &Recorder<ipc::Service>,
+        lp: &Loop,
+        stack: &[ProcessKind],
+        failsafe: bool,
+    ) {
         let now = Instant::now();
         if now < self.next {
             return;
@@ -272,9 +282,11 @@ impl LiveLine {
         let err = lp
             .reference(time)
             .map_or(f64::NAN, |r| (r.rho_r[0] - t.state().rho).norm());
-        let plant = rec.status(ProcessKind::Plant);
-        let late = plant.map_or(0, |s| s.late);
-        let (lost, rejected) = STACK
+        let late = rec
+            .status(ProcessKind::Plant)
+            .or(rec.status(ProcessKind::Driver))
+            .map_or(0, |s| s.late);
+        let (lost, rejected) = stack
             .iter()
             .filter_map(|k| rec.status(*k))
             .fold((0, 0), |(l, r), s| (l + s.lost, r + s.rejected));
@@ -313,6 +325,7 @@ pub fn launch_with(
         seed: args.seed,
         instance: args.instance.clone(),
         iceoryx_prefix: args.iceoryx_prefix.clone(),
+        plant: args.plant.clone(),
     };
     let mut resolved: Resolved = resolve::resolve(&args.scenario, &overrides)?;
     if let Some(l) = latency {
@@ -332,7 +345,16 @@ pub fn launch_with(
         None => children::own_bin_dir()?,
     };
     children::build_if_run_by_cargo(&bin_dir);
-    children::check_binaries(&bin_dir)?;
+    let plant = resolved.stack.plant.clone();
+    children::check_binaries_for(&bin_dir, &plant)?;
+    let stack = children::processes(&plant);
+    let vehicle = children::vehicle(&plant);
+    if plant != PlantChoice::Sim && resolved.passthrough() {
+        anyhow::bail!(
+            "estimator.kind = \"passthrough\" forwards the simulator's truth; with stack.plant = {:?} set estimator.kind = \"filter\"",
+            resolved.stack.plant
+        );
+    }
 
     let iox = services::iceoryx_config(resolved.stack.iceoryx_prefix.as_deref())?;
     let node = services::create_node::<ipc::Service>(&iox, &instance, ProcessKind::Launcher)?;
@@ -341,7 +363,7 @@ pub fn launch_with(
     peers.poll_now(&node, |e| {
         tracing::info!("cleaned up after an earlier run: {e}")
     });
-    if let Some(kind) = STACK.iter().find(|k| peers.is_alive(**k)) {
+    if let Some(kind) = stack.iter().find(|k| peers.is_alive(**k)) {
         anyhow::bail!(
             "instance {instance:?} is already running ({} is alive); stop it or use --instance",
             kind.executable()
@@ -377,6 +399,7 @@ pub fn launch_with(
         lockstep,
         busy_poll: args.busy_poll,
         cpu,
+        plant: plant.clone(),
     })?;
     for (kind, pid) in kids.pids() {
         tracing::info!(process = kind.executable(), pid, "started");
@@ -407,18 +430,24 @@ pub fn launch_with(
             exit_code = EXIT_INTERRUPTED;
             break false;
         }
-        if STACK.iter().all(|k| rec.status(*k).is_some()) && channels.ready(resolved.passthrough())
+        if stack.iter().all(|k| rec.status(*k).is_some())
+            && channels.ready(resolved.passthrough(), plant == PlantChoice::Sim)
         {
             break true;
         }
         if start_wait.elapsed() > Duration::from_secs(20) {
-            let missing: Vec<_> = STACK
+            let missing: Vec<_> = stack
                 .iter()
                 .filter(|k| rec.status(**k).is_none())
                 .map(|k| k.executable())
                 .collect();
             failures.push(format!(
-                "the stack did not connect within 20 s (no status from: {missing:?})"
+                "the stack did not connect within 20 s (no status from: {missing:?}{})",
+                if plant != PlantChoice::Sim && channels.truth.publishers() == 0 {
+                    "; the driver publishes no truth, which se3 run records and scores"
+                } else {
+                    ""
+                }
             ));
             exit_code = EXIT_NOT_CONNECTED;
             break false;
@@ -481,9 +510,9 @@ pub fn launch_with(
                 progress_sent = Some(c);
             }
             let failsafe = rec
-                .status(ProcessKind::Plant)
+                .status(vehicle)
                 .is_some_and(|s| s.mode == u32::from(Mode::Failsafe));
-            live.show(&rec, &lp, failsafe);
+            live.show(&rec, &lp, stack, failsafe);
             if rec.complete() {
                 break;
             }
@@ -493,7 +522,7 @@ pub fn launch_with(
                 break;
             }
             for (kind, status, by_us) in kids.poll_exits() {
-                if !by_us && kind != ProcessKind::Plant && kids.restart_count(kind) < args.restart {
+                if !by_us && kind != vehicle && kids.restart_count(kind) < args.restart {
                     let what = children::describe(&status);
                     let n = kids.restart_count(kind) + 1;
                     match kids.respawn(kind) {
@@ -534,7 +563,7 @@ pub fn launch_with(
                 break;
             }
             if rec
-                .status(ProcessKind::Plant)
+                .status(vehicle)
                 .is_some_and(|s| s.mode == u32::from(Mode::Finished))
             {
                 // The plant is done; the last command may still be on its way.
@@ -606,7 +635,7 @@ pub fn launch_with(
         );
     }
     let own = rec.own_counters();
-    let plant = rec.status(ProcessKind::Plant).copied().unwrap_or_default();
+    let plant = rec.status(vehicle).copied().unwrap_or_default();
     let (loop_rate_hz, realtime_factor) = match rec.tick_span() {
         Some((t0, t1, n)) if t1 > t0 && n > 0 => {
             let rate = n as f64 / ((t1 - t0) as f64 * 1e-9);
@@ -713,9 +742,16 @@ impl Connections {
         })
     }
 
-    /// Every stream has its publisher and its subscribers (the recorder's included).
-    fn ready(&self, passthrough: bool) -> bool {
-        let truth_subs = if passthrough { 3 } else { 2 };
+    /// Every stream has its publisher and its subscribers (the recorder's included;
+    /// `sim`: se3-sensors subscribes to the truth too).
+    fn ready(&self, passthrough: bool, sim: bool) -> bool {
+        let truth_subs = if passthrough {
+            3
+        } else if sim {
+            2
+        } else {
+            1
+        };
         let (imu_subs, pose_subs) = if passthrough { (0, 0) } else { (1, 1) };
         self.truth.publishers() == 1
             && self.truth.subscribers() >= truth_subs

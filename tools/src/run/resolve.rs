@@ -64,6 +64,8 @@ pub struct Overrides {
     pub seed: Option<u64>,
     pub instance: Option<String>,
     pub iceoryx_prefix: Option<String>,
+    /// `--plant`: `stack.plant`.
+    pub plant: Option<String>,
 }
 
 /// The scenario `se3 run` flies without `--config`.
@@ -143,6 +145,9 @@ pub fn resolve_text(
             "iceoryx_prefix",
             toml::Value::String(p.clone()),
         )?;
+    }
+    if let Some(p) = &overrides.plant {
+        set(&mut table, "stack", "plant", toml::Value::String(p.clone()))?;
     }
     // The whole file, the stack's tables included, is validated by `Scenario`.
     let resolved_text = toml::to_string(&table).context("cannot re-serialise the config")?;

@@ -178,8 +178,18 @@ impl CommandWatchdog {
 
     /// The wrench to apply: the command's if it was received at most the
     /// timeout ago (`age_ns`), the failsafe's otherwise.
+    /// Before any command, `age_ns` is the time since the start: the stack
+    /// gets the timeout's grace for its first command.
     pub fn check(&mut self, command: Option<&ActuatorCommand>, age_ns: u64) -> Applied {
-        let fresh = command.filter(|_| age_ns <= self.timeout_ns);
+        let within = age_ns <= self.timeout_ns;
+        if command.is_none() && within && !self.engaged {
+            return Applied {
+                wrench: self.failsafe,
+                failsafe: false,
+                transition: None,
+            };
+        }
+        let fresh = command.filter(|_| within);
         let was = self.engaged;
         self.engaged = fresh.is_none();
         if self.engaged && !was {
@@ -214,6 +224,8 @@ pub struct DriverPorts<S: Service> {
     recorded: u64,
     outgoing_rejected: u64,
     log: RateLimit,
+    /// Before the first command, its grace period runs from here.
+    started_ns: u64,
 }
 
 impl<S: Service> DriverPorts<S> {
@@ -268,6 +280,7 @@ impl<S: Service> DriverPorts<S> {
             recorded: 0,
             outgoing_rejected: 0,
             log: RateLimit::new(1_000_000_000),
+            started_ns: monotonic_ns(),
         };
         ports.status.publish_now()?;
         Ok(ports)
@@ -309,6 +322,7 @@ impl<S: Service> DriverPorts<S> {
                 self.housekeeping()?;
             }
         }
+        self.started_ns = monotonic_ns();
         self.set_mode(Mode::Running)?;
         Ok(true)
     }
@@ -427,7 +441,8 @@ impl<S: Service> DriverPorts<S> {
         let now = monotonic_ns();
         let (cmd, age) = match &self.command {
             Some((c, rx)) => (Some(c), now.saturating_sub(*rx)),
-            None => (None, u64::MAX),
+            // The first command has the timeout's grace from the start.
+            None => (None, now.saturating_sub(self.started_ns)),
         };
         let applied = self.watchdog.check(cmd, age);
         match applied.transition {
@@ -580,8 +595,11 @@ mod tests {
     #[test]
     fn the_watchdog_applies_fresh_commands_and_the_failsafe_after_the_timeout() {
         let mut w = CommandWatchdog::new(Duration::from_millis(20), FailsafeMode::Hover, 4.5);
-        // No command yet: failsafe from the start (entered once).
-        let a = w.check(None, u64::MAX);
+        // No command yet: the failsafe wrench, not yet counted as a failsafe
+        // within the grace period; counted after it.
+        let a = w.check(None, 5_000_000);
+        assert!(!a.failsafe && a.wrench.f == 4.5 && a.transition.is_none());
+        let a = w.check(None, 25_000_000);
         assert!(a.failsafe && a.wrench.f == 4.5 && a.transition == Some(true));
         let c = command(3.0);
         let a = w.check(Some(&c), 1_000_000);

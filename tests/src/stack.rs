@@ -12,12 +12,13 @@ use se3_tools::cli::ScenarioArgs;
 use se3_tools::run::{RunArgs, RunOutcome};
 
 /// The binaries a process test spawns.
-pub const BINARIES: [&str; 5] = [
+pub const BINARIES: [&str; 6] = [
     "se3",
     "se3-plant",
     "se3-sensors",
     "se3-estimator",
     "se3-controller",
+    "se3-sim-driver",
 ];
 
 /// `target/release` (the test executable lives in `target/release/deps`).

@@ -7,8 +7,10 @@
 //! - [`metrics`]: the error measure (8), CSV rows and the run summary.
 //! - [`plots`]: the paper's figures as PNGs.
 //! - [`run`]: the multi-process launcher (`se3 run`).
+//! - [`driver_check`]: the driver-contract conformance check (`se3 driver-check`).
 
 pub mod cli;
+pub mod driver_check;
 pub mod latency;
 pub mod metrics;
 pub mod montecarlo;

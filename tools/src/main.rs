@@ -26,6 +26,9 @@ enum Command {
     Run(se3_tools::run::RunArgs),
     /// Closed-loop latency and jitter of the stack, with its baselines (issue 4).
     Latency(se3_tools::latency::LatencyArgs),
+    /// Runs a driver process against a stand-in stack and reports which rule of the
+    /// driver contract it breaks (bench use: the vehicle gets thrust commands).
+    DriverCheck(se3_tools::driver_check::DriverCheckArgs),
 }
 
 #[derive(clap::Args)]
@@ -75,6 +78,7 @@ fn main() -> ExitCode {
         Command::Montecarlo(a) => run_montecarlo(a).map(|()| 0),
         Command::Run(a) => se3_tools::run::main(a),
         Command::Latency(a) => se3_tools::latency::main(a),
+        Command::DriverCheck(a) => run_driver_check(a),
     };
     match result {
         Ok(code) => ExitCode::from(code.clamp(0, 255) as u8),
@@ -83,6 +87,22 @@ fn main() -> ExitCode {
             ExitCode::from(2)
         }
     }
+}
+
+fn run_driver_check(a: se3_tools::driver_check::DriverCheckArgs) -> Result<i32> {
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    let shutdown = Arc::new(AtomicBool::new(false));
+    let flag = shutdown.clone();
+    ctrlc::set_handler(move || flag.store(true, Ordering::Relaxed))
+        .context("cannot install the Ctrl-C handler")?;
+    let report = se3_tools::driver_check::run(&a, &shutdown)?;
+    if a.json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        se3_tools::driver_check::print(&report);
+    }
+    Ok(if report.passed() { 0 } else { 1 })
 }
 
 fn run_sim(a: SimArgs) -> Result<()> {

@@ -24,6 +24,7 @@
 pub mod children;
 pub mod recorder;
 pub mod resolve;
+pub mod supervisor;
 
 use std::collections::{BTreeMap, HashMap};
 use std::io::{IsTerminal, Write};
@@ -87,8 +88,10 @@ pub struct RunArgs {
     /// lower latency, 100 % CPU per process.
     #[arg(long)]
     pub busy_poll: bool,
-    /// Restart policy: restart a dead sensors, estimator or controller process up to N
-    /// times (default 0: a dead child stops the run). The plant is never restarted.
+    /// Restart a dead sensors, estimator or controller process up to N times, with
+    /// back-off (short for `[supervisor] policy = "on_failure"`, `max_restarts = N`;
+    /// default 0: the `[supervisor]` table decides, by default a dead child stops the run).
+    /// The vehicle (plant or driver) is never restarted.
     #[arg(long, value_name = "N", default_value_t = 0)]
     pub restart: u32,
     /// What flies: `sim` (se3-plant + se3-sensors), `mavlink` (the se3-mavlink driver),
@@ -349,6 +352,11 @@ pub fn launch_with(
     children::check_binaries_for(&bin_dir, &plant)?;
     let stack = children::processes(&plant);
     let vehicle = children::vehicle(&plant);
+    let supervisor = resolved
+        .scenario
+        .supervisor
+        .validate(args.restart)
+        .context("invalid [supervisor]")?;
     if plant != PlantChoice::Sim && resolved.passthrough() {
         anyhow::bail!(
             "estimator.kind = \"passthrough\" forwards the simulator's truth; with stack.plant = {:?} set estimator.kind = \"filter\"",
@@ -487,6 +495,7 @@ pub fn launch_with(
             last_at: Instant::now(),
         };
         let mut stop_at: Option<Instant> = None;
+        let mut pending_restarts: Vec<(ProcessKind, Instant)> = Vec::new();
         let mut progress_sent: Option<u64> = None;
         let mut finished_at: Option<Instant> = None;
         // After a child died: keep recording until the plant's failsafe is on record
@@ -522,25 +531,31 @@ pub fn launch_with(
                 break;
             }
             for (kind, status, by_us) in kids.poll_exits() {
-                if !by_us && kind != vehicle && kids.restart_count(kind) < args.restart {
-                    let what = children::describe(&status);
-                    let n = kids.restart_count(kind) + 1;
-                    match kids.respawn(kind) {
-                        Ok(pid) => {
-                            tracing::warn!(
-                                "{} died: {what}; restarted it as pid {pid} ({n}/{})",
-                                kind.executable(),
-                                args.restart
-                            );
-                            continue;
-                        }
-                        Err(e) => tracing::error!("{e:#}"),
-                    }
+                if by_us {
+                    continue;
                 }
-                if !by_us {
-                    let what = children::describe(&status);
-                    tracing::error!("{} died: {what}", kind.executable());
-                    failures.push(format!("{} died: {what}", kind.executable()));
+                let what = children::describe(&status);
+                let n = kids.restart_count(kind);
+                let why = match supervisor.decide(kind, n, Instant::now()) {
+                    supervisor::Decision::RestartAt(at) => {
+                        tracing::warn!(
+                            "{} died: {what}; restarting it in {:.0} ms ({}/{})",
+                            kind.executable(),
+                            at.saturating_duration_since(Instant::now()).as_secs_f64() * 1e3,
+                            n + 1,
+                            supervisor.max_restarts
+                        );
+                        pending_restarts.push((kind, at));
+                        continue;
+                    }
+                    supervisor::Decision::GiveUp => String::new(),
+                    supervisor::Decision::Exhausted => {
+                        format!(" (after {n} restarts, the limit)")
+                    }
+                };
+                {
+                    tracing::error!("{} died: {what}{why}", kind.executable());
+                    failures.push(format!("{} died: {what}{why}", kind.executable()));
                     unexpected.insert(kind, what);
                     exit_code = EXIT_CHILD_DIED;
                     // Keep recording briefly so the plant's reaction (failsafe) is on record.
@@ -549,6 +564,19 @@ pub fn launch_with(
                         died_at_tick.min(rec.newest_truth().map_or(0, |t| t.header.tick));
                 }
             }
+            let now = Instant::now();
+            for (kind, _) in pending_restarts.iter().filter(|(_, at)| *at <= now) {
+                match kids.respawn(*kind) {
+                    Ok(pid) => tracing::warn!("restarted {} as pid {pid}", kind.executable()),
+                    Err(e) => {
+                        tracing::error!("{e:#}");
+                        failures.push(format!("{e:#}"));
+                        exit_code = EXIT_CHILD_DIED;
+                        stop_at.get_or_insert(now);
+                    }
+                }
+            }
+            pending_restarts.retain(|(_, at)| *at > now);
             peers.poll(&node, monotonic_ns(), |e| tracing::warn!("peer lost: {e}"));
             if stop_at.is_some()
                 && rec

@@ -227,12 +227,14 @@ mod tests {
             seed: Some(9),
             instance: Some("x1".into()),
             iceoryx_prefix: None,
+            plant: Some("mavlink".into()),
         };
         let r = resolve_text("[sensors]\nideal = true\n", "t", &a, &o).expect("valid");
         let text = toml::to_string(&r.table).expect("toml");
         let back = se3_core::services::ResolvedConfig::parse(&text, "back").expect("parse");
         let run: RunSection = back.section("run").expect("run");
         assert_eq!((run.duration_s, run.seed), (2.5, 9));
+        assert_eq!(r.stack.plant, se3_core::services::PlantChoice::Mavlink);
         let stack: StackConfig = back.section("stack").expect("stack");
         assert_eq!(stack.instance, "x1");
         let c: se3_controller::config::ControllerConfig =

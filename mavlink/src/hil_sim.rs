@@ -1,0 +1,295 @@
+//! `se3-hil-sim`: the project's plant behind the PX4 simulator interface, the
+//! CI peer of `se3-mavlink`. It plays the simulator's side exactly as
+//! jMAVSim / Gazebo classic do towards PX4 SITL: listens on TCP, waits for
+//! the autopilot's HEARTBEAT, then in lockstep per step `k`:
+//! `HIL_STATE_QUATERNION` (+ `HIL_GPS` at 10 Hz) and `HIL_SENSOR` of state
+//! `k`, waits for the `HIL_ACTUATOR_CONTROLS` answer, turns its commands into
+//! rotor thrusts with its own motor model ([`crate::sim::SimMotors`], same
+//! `[mavlink]` table) and steps the plant ([`PlantCore`]) under the wrench of
+//! those thrusts. After `run.duration_s` it closes the link and reports.
+//!
+//! The scenario is read as the plant reads it: `[vehicle]`, `[actuator]`,
+//! `[disturbance]`, `[plant]` through `se3_plant::node::plant_params`, the
+//! time base and initial state from `[run]` (a resolved file), or, in a plain
+//! scenario file, from `[sim]` and `[initial]` with the launcher's rule (the
+//! attitude projected onto SO(3)).
+
+use std::net::TcpListener;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use mavlink::dialects::common::MavMessage;
+use se3_core::msg::{ActuatorCommand, Header};
+use se3_core::services::{FailsafeMode, ResolvedConfig, RunSection};
+use se3_plant::node::PlantCore;
+use serde::Deserialize;
+
+use crate::config::MavlinkConfig;
+use crate::sim::{self, SimMotors};
+use crate::transport::{Link, Received};
+
+/// Command line of `se3-hil-sim`.
+#[derive(Clone, Debug)]
+pub struct SimArgs {
+    pub config: Option<PathBuf>,
+    /// `HOST:PORT` to listen on.
+    pub listen: String,
+    /// How long to wait for the autopilot to connect and send its HEARTBEAT.
+    pub connect_timeout: Duration,
+    /// How long to wait for each answer before giving up.
+    pub step_timeout: Duration,
+}
+
+/// What a finished run did.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SimSummary {
+    pub steps: u64,
+    pub simulated_s: f64,
+    pub wall_s: f64,
+    pub final_position_m: [f64; 3],
+    pub answers: u64,
+    /// Answers for another step than the one waited for (ignored).
+    pub stray_answers: u64,
+    pub lost_frames: u64,
+}
+
+impl std::fmt::Display for SimSummary {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let p = self.final_position_m;
+        write!(
+            f,
+            "se3-hil-sim: {} steps ({:.3} s simulated) in {:.2} s wall, {} answers ({} stray), \
+             {} frames lost, final position [{:.4}, {:.4}, {:.4}] m",
+            self.steps,
+            self.simulated_s,
+            self.wall_s,
+            self.answers,
+            self.stray_answers,
+            self.lost_frames,
+            p[0],
+            p[1],
+            p[2]
+        )
+    }
+}
+
+/// `[initial]` of a plain scenario file (as `se3 run` reads it).
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Initial {
+    position_m: Option<[f64; 3]>,
+    velocity_body_m_s: Option<[f64; 3]>,
+    angular_velocity_rad_s: Option<[f64; 3]>,
+    attitude_rows: Option<[[f64; 3]; 3]>,
+}
+
+/// The durations of `[sim]` (its other keys are the launcher's).
+#[derive(Debug, Deserialize)]
+struct SimTable {
+    duration_s: Option<f64>,
+    control_rate_hz: Option<f64>,
+}
+
+/// `[run]` of a resolved file, or the launcher's resolution of `[sim]` + `[initial]`.
+pub fn run_section(cfg: &ResolvedConfig) -> Result<RunSection, String> {
+    if cfg.table.contains_key("run") {
+        return cfg.section("run").map_err(|e| e.to_string());
+    }
+    let mut run = RunSection::default();
+    if let Some(v) = cfg.table.get("sim") {
+        let s: SimTable = v.clone().try_into().map_err(|e| format!("[sim]: {e}"))?;
+        run.duration_s = s.duration_s.unwrap_or(run.duration_s);
+        run.control_rate_hz = s.control_rate_hz.unwrap_or(run.control_rate_hz);
+    }
+    if let Some(v) = cfg.table.get("initial") {
+        let i: Initial = v
+            .clone()
+            .try_into()
+            .map_err(|e| format!("[initial]: {e}"))?;
+        run.initial_position_m = i.position_m.unwrap_or(run.initial_position_m);
+        run.initial_velocity_body_m_s =
+            i.velocity_body_m_s.unwrap_or(run.initial_velocity_body_m_s);
+        run.initial_angular_velocity_rad_s = i
+            .angular_velocity_rad_s
+            .unwrap_or(run.initial_angular_velocity_rad_s);
+        if let Some(rows) = i.attitude_rows {
+            let m = nalgebra::Matrix3::from_fn(|r, c| rows[r][c]);
+            let r = se3_core::so3::nearest_rotation(&m)
+                .filter(|_| m.determinant() > 0.0)
+                .ok_or_else(|| format!("initial.attitude_rows is not near a rotation: {rows:?}"))?;
+            run.initial_attitude_rows = [0, 1, 2].map(|i| [r[(i, 0)], r[(i, 1)], r[(i, 2)]]);
+        }
+    }
+    Ok(run)
+}
+
+/// Runs one simulation against one autopilot connection.
+pub fn run(args: &SimArgs, shutdown: &AtomicBool) -> Result<SimSummary, String> {
+    let cfg = match &args.config {
+        Some(p) => ResolvedConfig::load(p).map_err(|e| e.to_string())?,
+        None => ResolvedConfig::default(),
+    };
+    let mav: MavlinkConfig = cfg.section("mavlink").map_err(|e| e.to_string())?;
+    let params = mav.validate().map_err(|e| e.to_string())?;
+    let plant = se3_plant::node::plant_params(&cfg).map_err(|e| e.to_string())?;
+    let run = run_section(&cfg)?;
+    let time = run.validate().map_err(|e| e.to_string())?;
+    if !time.dt_ns.is_multiple_of(1000) {
+        return Err(format!(
+            "run.control_rate_hz = {} gives a period of {} ns, not a whole number of µs (HIL time_usec)",
+            run.control_rate_hz, time.dt_ns
+        ));
+    }
+    let dt_us = time.dt_ns / 1000;
+    let initial = run.initial_state().map_err(|e| e.to_string())?;
+    let motors = SimMotors::new(&params, plant.actuator());
+    let home = params.origin;
+    let mut core =
+        PlantCore::new(plant, initial, time, FailsafeMode::Hover).map_err(|e| e.to_string())?;
+    let last = time.ticks_in(run.duration_s);
+    let gps_every = (1.0 / (10.0 * time.dt_s)).round().max(1.0) as u64;
+
+    let listener = TcpListener::bind(&args.listen)
+        .map_err(|e| format!("cannot listen on {}: {e}", args.listen))?;
+    listener.set_nonblocking(true).map_err(|e| e.to_string())?;
+    tracing::info!(listen = %args.listen, steps = last + 1, "se3-hil-sim: waiting for the autopilot");
+    let deadline = Instant::now() + args.connect_timeout;
+    let stream = loop {
+        if shutdown.load(Ordering::Relaxed) {
+            return Err("stopped before the autopilot connected".into());
+        }
+        match listener.accept() {
+            Ok((s, peer)) => {
+                tracing::info!(%peer, "autopilot connected");
+                break s;
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
+                if Instant::now() > deadline {
+                    return Err(format!(
+                        "no autopilot connected to {} within {:?}",
+                        args.listen, args.connect_timeout
+                    ));
+                }
+                std::thread::sleep(Duration::from_millis(10));
+            }
+            Err(e) => return Err(format!("accept: {e}")),
+        }
+    };
+    stream.set_nonblocking(false).map_err(|e| e.to_string())?;
+    let mut link = Link::from_tcp(stream, 1, 51).map_err(|e| e.to_string())?;
+    // PX4's simulators start sending once the autopilot's HEARTBEAT arrived.
+    loop {
+        if shutdown.load(Ordering::Relaxed) || Instant::now() > deadline {
+            return Err("no HEARTBEAT from the autopilot".into());
+        }
+        let got = link
+            .recv()
+            .map_err(|e| format!("link lost before the start: {e}"))?;
+        if let Received::Message(_, MavMessage::HEARTBEAT(_)) = got {
+            break;
+        }
+    }
+
+    let start = Instant::now();
+    let t0_us = 1_000_000u64;
+    let (mut answers, mut stray) = (0u64, 0u64);
+    let send = |link: &Link, m: MavMessage| link.send(&m).map_err(|e| format!("send: {e}"));
+    for k in 0..=last {
+        if shutdown.load(Ordering::Relaxed) {
+            return Err(format!("stopped at step {k}"));
+        }
+        let truth = core.truth();
+        let time_usec = t0_us + k * dt_us;
+        send(
+            &link,
+            MavMessage::HIL_STATE_QUATERNION(sim::hil_state(&truth, &home, time_usec)),
+        )?;
+        if k.is_multiple_of(gps_every) {
+            send(
+                &link,
+                MavMessage::HIL_GPS(sim::hil_gps(&truth, &home, time_usec)),
+            )?;
+        }
+        send(
+            &link,
+            MavMessage::HIL_SENSOR(sim::hil_sensor(&truth, time_usec)),
+        )?;
+        // Lockstep: the answer to this step's sensor message.
+        let step_deadline = Instant::now() + args.step_timeout;
+        let answer = loop {
+            if shutdown.load(Ordering::Relaxed) {
+                return Err(format!("stopped at step {k}"));
+            }
+            if Instant::now() > step_deadline {
+                return Err(format!(
+                    "no HIL_ACTUATOR_CONTROLS for step {k} within {:?}",
+                    args.step_timeout
+                ));
+            }
+            match link
+                .recv()
+                .map_err(|e| format!("link lost at step {k}: {e}"))?
+            {
+                Received::Message(_, m) => {
+                    if let MavMessage::HIL_ACTUATOR_CONTROLS(c) = m {
+                        if c.time_usec == time_usec {
+                            break c;
+                        }
+                        stray += 1;
+                    }
+                }
+                Received::Nothing => {}
+            }
+        };
+        answers += 1;
+        if k == last {
+            break;
+        }
+        let thrusts = motors.thrusts(&answer);
+        let w = motors.wrench(&thrusts);
+        let mut command = ActuatorCommand {
+            header: Header {
+                tick: k,
+                ..Default::default()
+            },
+            ..Default::default()
+        };
+        command.set_wrench(&w);
+        core.step(Some(&command));
+    }
+    let p = core.state().rho;
+    Ok(SimSummary {
+        steps: last + 1,
+        simulated_s: time.time_s(last),
+        wall_s: start.elapsed().as_secs_f64(),
+        final_position_m: [p.x, p.y, p.z],
+        answers,
+        stray_answers: stray,
+        lost_frames: link.lost_frames(),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_plain_scenario_file_resolves_like_the_launcher() {
+        let cfg = ResolvedConfig::parse(
+            "[sim]\nduration_s = 2.5\nstrict_remark11 = true\n[initial]\nposition_m = [1.0, 2.0, 3.0]\n\
+             attitude_rows = [[1.01, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 0.99]]\n",
+            "test",
+        )
+        .expect("parse");
+        let run = run_section(&cfg).expect("run");
+        assert_eq!(run.duration_s, 2.5);
+        assert_eq!(run.initial_position_m, [1.0, 2.0, 3.0]);
+        assert!(
+            run.validate().is_ok(),
+            "the attitude is projected onto SO(3)"
+        );
+        let cfg = ResolvedConfig::parse("[initial]\nspeed = 3\n", "test").expect("parse");
+        assert!(run_section(&cfg).is_err());
+    }
+}

@@ -1,0 +1,555 @@
+//! The lockstep protocol of the driver as pure logic: what to publish for
+//! each `HIL_SENSOR`, and the messages it sends back. No I/O.
+//!
+//! Per `HIL_SENSOR` (the simulator's step): map `time_usec` to a tick with
+//! [`DeviceClock`] (first sample = tick 0), build the IMU sample (with the
+//! attitude of the newest `HIL_STATE_QUATERNION` as the AHRS output, at most
+//! at `ahrs_rate_hz`), a position fix when one is due (at most at
+//! `pose_rate_hz`, from the state message or from `HIL_GPS`), and the truth
+//! of this tick (from a state message stamped with this tick). The node then
+//! publishes them, waits for command `k` and answers with exactly one
+//! `HIL_ACTUATOR_CONTROLS` ([`actuator_controls`]), also when the sensor
+//! message was unusable, so a simulator that blocks on the answer never
+//! stalls.
+
+use mavlink::dialects::common::{
+    HEARTBEAT_DATA, HIL_ACTUATOR_CONTROLS_DATA, HIL_GPS_DATA, HIL_SENSOR_DATA,
+    HIL_STATE_QUATERNION_DATA, HilActuatorControlsFlags, MavAutopilot, MavModeFlag, MavState,
+    MavType,
+};
+use nalgebra::Vector3;
+use se3_core::clock::TimeBase;
+use se3_core::driver::{ClockFault, DeviceClock};
+use se3_core::msg::{ImuSample, PoseFix, VehicleTruth, imu_flags, limits};
+use se3_plant::Allocation;
+
+use crate::config::{Geodetic, LocalOrigin, MavlinkParams, PoseSource};
+use crate::convert::{self, ConvertError, GpsReading, StateReading};
+use crate::motor::CHANNELS;
+
+/// Why a `HIL_SENSOR` produced no IMU sample.
+#[derive(Clone, Copy, Debug, PartialEq, thiserror::Error)]
+pub enum SensorError {
+    #[error("HIL_SENSOR: {0}")]
+    Convert(#[from] ConvertError),
+    #[error("HIL_SENSOR: {0}")]
+    Clock(#[from] ClockFault),
+}
+
+/// What one `HIL_SENSOR` becomes on the stack side.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Step {
+    pub tick: u64,
+    pub sample_time_ns: u64,
+    /// The sensor message's own stamp (echoed in the answer).
+    pub time_usec: u64,
+    pub imu: ImuSample,
+    pub pose: Option<PoseFix>,
+    pub truth: Option<VehicleTruth>,
+    /// The gyro or accelerometer reading exceeded the contract's range and was clamped.
+    pub saturated: bool,
+}
+
+/// Counters of unusable link input.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct LinkCounters {
+    pub sensors: u64,
+    pub bad_sensors: u64,
+    pub clock_faults: u64,
+    pub bad_states: u64,
+    pub bad_gps: u64,
+    /// IMU samples clamped to the contract's range.
+    pub saturated: u64,
+}
+
+/// The driver's per-message logic.
+#[derive(Clone, Debug)]
+pub struct LinkCore {
+    time: TimeBase,
+    clock: DeviceClock,
+    pose_source: PoseSource,
+    local_origin: LocalOrigin,
+    origin: Option<Geodetic>,
+    pose_period_ns: u64,
+    ahrs_period_ns: u64,
+    pose_noise_std_m: f64,
+    publish_truth: bool,
+    /// After a reconnection: ticks continue after the last one published.
+    tick_offset: u64,
+    last_tick: Option<u64>,
+    state: Option<StateReading>,
+    gps: Option<GpsReading>,
+    /// Device stamps (µs) and run times (ns) of the last attitude and fix used.
+    attitude_used: Option<(u64, u64)>,
+    pose_used: Option<(u64, u64)>,
+    /// What the last answer applied (for the truth's `achieved_*`).
+    applied: Option<(Allocation, u64, u64)>,
+    pub counters: LinkCounters,
+}
+
+/// Each component clamped to `±limit`.
+fn clamp(v: Vector3<f64>, limit: f64) -> Vector3<f64> {
+    v.map(|x| x.clamp(-limit, limit))
+}
+
+fn ns(period_s: f64) -> u64 {
+    (period_s * 1e9).round() as u64
+}
+
+impl LinkCore {
+    pub fn new(params: &MavlinkParams, time: TimeBase) -> Self {
+        Self {
+            time,
+            clock: DeviceClock::new(time),
+            pose_source: params.pose_source,
+            local_origin: params.local_origin,
+            origin: (params.local_origin == LocalOrigin::Fixed).then_some(params.origin),
+            pose_period_ns: ns(params.pose_period_s),
+            ahrs_period_ns: ns(params.ahrs_period_s),
+            pose_noise_std_m: params.pose_noise_std_m,
+            publish_truth: params.publish_truth,
+            tick_offset: 0,
+            last_tick: None,
+            state: None,
+            gps: None,
+            attitude_used: None,
+            pose_used: None,
+            applied: None,
+            counters: LinkCounters::default(),
+        }
+    }
+
+    /// The last tick produced.
+    pub fn last_tick(&self) -> Option<u64> {
+        self.last_tick
+    }
+
+    /// The local frame's origin (`None` until the first fix with `first_fix`).
+    pub fn origin(&self) -> Option<Geodetic> {
+        self.origin
+    }
+
+    /// After the link was re-established: the device clock starts again, the
+    /// ticks continue after the last one (the stack never sees them go back).
+    pub fn restart(&mut self) {
+        self.tick_offset = self.last_tick.map_or(0, |t| t + 1);
+        self.clock.reset();
+        self.state = None;
+        self.gps = None;
+        self.attitude_used = None;
+        self.pose_used = None;
+    }
+
+    fn ensure_origin(&mut self, lat: i32, lon: i32, alt: i32) -> Geodetic {
+        *self
+            .origin
+            .get_or_insert_with(|| convert::geodetic(lat, lon, alt))
+    }
+
+    /// Stores the newest `HIL_STATE_QUATERNION`.
+    pub fn on_state(&mut self, m: &HIL_STATE_QUATERNION_DATA) -> Result<(), ConvertError> {
+        match convert::state_from_hil(m) {
+            Ok(s) => {
+                if self.local_origin == LocalOrigin::FirstFix
+                    && (self.pose_source == PoseSource::State || self.publish_truth)
+                {
+                    self.ensure_origin(s.lat_e7, s.lon_e7, s.alt_mm);
+                }
+                self.state = Some(s);
+                Ok(())
+            }
+            Err(e) => {
+                self.counters.bad_states += 1;
+                Err(e)
+            }
+        }
+    }
+
+    /// Stores the newest `HIL_GPS` with a 3D fix.
+    pub fn on_gps(&mut self, m: &HIL_GPS_DATA) -> Result<(), ConvertError> {
+        match convert::gps_from_hil(m) {
+            Ok(g) => {
+                if self.local_origin == LocalOrigin::FirstFix && self.pose_source == PoseSource::Gps
+                {
+                    self.ensure_origin(g.lat_e7, g.lon_e7, g.alt_mm);
+                }
+                self.gps = Some(g);
+                Ok(())
+            }
+            Err(e) => {
+                self.counters.bad_gps += 1;
+                Err(e)
+            }
+        }
+    }
+
+    /// Records what the answer to the last step applied.
+    pub fn set_applied(&mut self, allocation: Allocation, command_seq: u64, command_tick: u64) {
+        self.applied = Some((allocation, command_seq, command_tick));
+    }
+
+    /// Run time of a device stamp, ns (`None` before the epoch).
+    fn run_ns(&self, time_usec: u64) -> Option<u64> {
+        let ns = convert::device_ns(time_usec).ok()?;
+        let t = self.clock.run_time_ns(ns)?;
+        Some(t + self.time.time_ns(self.tick_offset))
+    }
+
+    fn due(
+        last: Option<(u64, u64)>,
+        time_usec: u64,
+        t_ns: u64,
+        period_ns: u64,
+        dt_ns: u64,
+    ) -> bool {
+        match last {
+            None => true,
+            Some((used_usec, used_ns)) => {
+                time_usec > used_usec && t_ns + dt_ns / 2 >= used_ns + period_ns
+            }
+        }
+    }
+
+    /// One `HIL_SENSOR`: the tick and what to publish for it.
+    pub fn on_sensor(&mut self, m: &HIL_SENSOR_DATA) -> Result<Step, SensorError> {
+        self.counters.sensors += 1;
+        let reading =
+            convert::imu_from_hil_sensor(m).inspect_err(|_| self.counters.bad_sensors += 1)?;
+        let device = convert::device_ns(reading.time_usec)?;
+        let (k0, _) = self
+            .clock
+            .map(device)
+            .inspect_err(|_| self.counters.clock_faults += 1)?;
+        let tick = k0 + self.tick_offset;
+        let t_ns = self.time.time_ns(tick);
+        self.last_tick = Some(tick);
+        let dt_ns = self.time.dt_ns;
+        // A real IMU saturates at its range: clamp to the contract's limits
+        // rather than drop the sample (the stack would lose its only clock).
+        let gyro = clamp(reading.gyro_rad_s, limits::ANGULAR_VELOCITY_RAD_S);
+        let accel = clamp(reading.accel_m_s2, limits::SPECIFIC_FORCE_M_S2);
+        let saturated = gyro != reading.gyro_rad_s || accel != reading.accel_m_s2;
+        if saturated {
+            self.counters.saturated += 1;
+        }
+        let mut imu = ImuSample {
+            gyro_rad_s: gyro.into(),
+            accel_m_s2: accel.into(),
+            ..Default::default()
+        };
+        let mut truth = None;
+        let mut pose = None;
+        if let Some(s) = self.state
+            && let Some(s_ns) = self.run_ns(s.time_usec)
+            && s_ns <= t_ns
+        {
+            if Self::due(
+                self.attitude_used,
+                s.time_usec,
+                s_ns,
+                self.ahrs_period_ns,
+                dt_ns,
+            ) {
+                imu.attitude = s.attitude.into();
+                imu.attitude_time_ns = s_ns;
+                imu.flags |= imu_flags::ATTITUDE_VALID;
+                self.attitude_used = Some((s.time_usec, s_ns));
+            }
+            if let Some(origin) = self.origin {
+                let position = convert::ned_from_geodetic(&origin, s.lat_e7, s.lon_e7, s.alt_mm);
+                if self.pose_source == PoseSource::State
+                    && Self::due(
+                        self.pose_used,
+                        s.time_usec,
+                        s_ns,
+                        self.pose_period_ns,
+                        dt_ns,
+                    )
+                {
+                    pose = Some(self.fix(s_ns, position));
+                    self.pose_used = Some((s.time_usec, s_ns));
+                }
+                // The truth of this tick: a state stamped within half a tick of it.
+                if self.publish_truth && t_ns - s_ns < dt_ns.div_ceil(2) {
+                    truth = Some(self.truth(&s, position, reading.accel_m_s2));
+                }
+            }
+        }
+        if self.pose_source == PoseSource::Gps
+            && let Some(g) = self.gps
+            && let Some(origin) = self.origin
+            && let Some(g_ns) = self.run_ns(g.time_usec)
+            && g_ns <= t_ns
+            && Self::due(
+                self.pose_used,
+                g.time_usec,
+                g_ns,
+                self.pose_period_ns,
+                dt_ns,
+            )
+        {
+            let position = convert::ned_from_geodetic(&origin, g.lat_e7, g.lon_e7, g.alt_mm);
+            pose = Some(self.fix(g_ns, position));
+            self.pose_used = Some((g.time_usec, g_ns));
+        }
+        Ok(Step {
+            tick,
+            sample_time_ns: t_ns,
+            time_usec: reading.time_usec,
+            imu,
+            pose,
+            truth,
+            saturated,
+        })
+    }
+
+    fn fix(&self, measured_ns: u64, position: Vector3<f64>) -> PoseFix {
+        PoseFix {
+            measured_time_ns: measured_ns,
+            position_m: position.into(),
+            noise_std_m: self.pose_noise_std_m,
+            ..Default::default()
+        }
+    }
+
+    fn truth(&self, s: &StateReading, position: Vector3<f64>, accel: Vector3<f64>) -> VehicleTruth {
+        let mut t = VehicleTruth {
+            position_m: position.into(),
+            attitude: s.attitude.into(),
+            velocity_body_m_s: (s.attitude.inverse() * s.velocity_ned_m_s).into(),
+            angular_velocity_body_rad_s: s.omega_body_rad_s.into(),
+            specific_force_body_m_s2: accel.into(),
+            applied_command_seq: u64::MAX,
+            applied_command_tick: u64::MAX,
+            ..Default::default()
+        };
+        if let Some((a, seq, tick)) = self.applied {
+            t.achieved_thrust_n = a.achieved.f;
+            t.achieved_torque_nm = a.achieved.tau.into();
+            t.rotor_thrusts_n = a.rotor_thrusts;
+            (t.applied_command_seq, t.applied_command_tick) = (seq, tick);
+        }
+        t
+    }
+}
+
+/// `HIL_ACTUATOR_CONTROLS` as PX4's `SimulatorMavlink` sends it: `mode` =
+/// `MAV_MODE_FLAG_CUSTOM_MODE_ENABLED` plus `MAV_MODE_FLAG_SAFETY_ARMED` when
+/// armed, `flags` = `HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP` in lockstep; all
+/// controls 0 when disarmed.
+pub fn actuator_controls(
+    time_usec: u64,
+    controls: &[f32; CHANNELS],
+    armed: bool,
+    lockstep: bool,
+) -> HIL_ACTUATOR_CONTROLS_DATA {
+    let mut mode = MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED;
+    if armed {
+        mode |= MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED;
+    }
+    HIL_ACTUATOR_CONTROLS_DATA {
+        time_usec,
+        flags: if lockstep {
+            HilActuatorControlsFlags::HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP
+        } else {
+            HilActuatorControlsFlags::empty()
+        },
+        controls: if armed { *controls } else { [0.0; CHANNELS] },
+        mode,
+    }
+}
+
+/// The driver's HEARTBEAT: a PX4 quadrotor (PX4 itself sends type 0, autopilot 12).
+pub fn heartbeat(armed: bool) -> HEARTBEAT_DATA {
+    let mut base_mode = MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED;
+    if armed {
+        base_mode |= MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED;
+    }
+    HEARTBEAT_DATA {
+        custom_mode: 0,
+        mavtype: MavType::MAV_TYPE_QUADROTOR,
+        autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
+        base_mode,
+        system_status: if armed {
+            MavState::MAV_STATE_ACTIVE
+        } else {
+            MavState::MAV_STATE_STANDBY
+        },
+        mavlink_version: 3,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::MavlinkConfig;
+    use approx::assert_relative_eq;
+
+    const T0_US: u64 = 5_000_000;
+    const HOME_E7: (i32, i32, i32) = (473_977_420, 85_455_940, 488_000);
+
+    fn core(cfg: MavlinkConfig) -> LinkCore {
+        LinkCore::new(
+            &cfg.validate().expect("valid"),
+            TimeBase::from_rate_hz(500.0),
+        )
+    }
+
+    fn sensor(k: u64) -> HIL_SENSOR_DATA {
+        HIL_SENSOR_DATA {
+            time_usec: T0_US + 2000 * k,
+            zacc: -9.81,
+            fields_updated: convert::imu_flags(),
+            ..Default::default()
+        }
+    }
+
+    fn state(k: u64, alt_mm: i32) -> HIL_STATE_QUATERNION_DATA {
+        HIL_STATE_QUATERNION_DATA {
+            time_usec: T0_US + 2000 * k,
+            attitude_quaternion: [1.0, 0.0, 0.0, 0.0],
+            lat: HOME_E7.0,
+            lon: HOME_E7.1,
+            alt: alt_mm,
+            vz: -100,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn sensor_messages_become_consecutive_ticks_with_attitude_and_fixes_at_their_rates() {
+        let mut c = core(MavlinkConfig::default());
+        let (mut attitudes, mut fixes, mut truths) = (0, 0, 0);
+        for k in 0..50 {
+            c.on_state(&state(k, 489_000)).expect("state");
+            let s = c.on_sensor(&sensor(k)).expect("sensor");
+            assert_eq!((s.tick, s.sample_time_ns), (k, 2_000_000 * k));
+            let mut imu = s.imu;
+            (imu.header.tick, imu.header.sample_time_ns) = (s.tick, s.sample_time_ns);
+            assert_eq!(imu.validate(), Ok(()));
+            if s.imu.attitude_valid() {
+                attitudes += 1;
+                assert_eq!(s.imu.attitude_time_ns, s.sample_time_ns);
+            }
+            if let Some(p) = s.pose {
+                fixes += 1;
+                // 1 m above the home: NED z = −1 m.
+                assert_relative_eq!(p.position_m.z, -1.0, epsilon = 1e-9);
+                assert!(p.measured_time_ns <= s.sample_time_ns);
+            }
+            let t = s.truth.expect("a state stamped with this tick");
+            truths += 1;
+            // Climbing at 1 m/s, level: body z velocity −1 m/s.
+            assert_relative_eq!(t.velocity_body_m_s.z, -1.0, epsilon = 1e-9);
+        }
+        // 100 Hz of 500 Hz over 50 ticks: 10 of each.
+        assert_eq!((attitudes, fixes, truths), (10, 10, 50));
+    }
+
+    #[test]
+    fn bad_sensor_messages_are_counted_and_do_not_move_the_clock() {
+        let mut c = core(MavlinkConfig::default());
+        c.on_sensor(&sensor(0)).expect("first");
+        let mut nan = sensor(1);
+        nan.xgyro = f32::NAN;
+        assert!(matches!(c.on_sensor(&nan), Err(SensorError::Convert(_))));
+        // Time going backwards.
+        let mut old = sensor(0);
+        old.time_usec -= 1000;
+        assert!(matches!(c.on_sensor(&old), Err(SensorError::Clock(_))));
+        let s = c.on_sensor(&sensor(1)).expect("the next regular one");
+        assert_eq!(s.tick, 1);
+        assert_eq!((c.counters.bad_sensors, c.counters.clock_faults), (1, 1));
+    }
+
+    #[test]
+    fn readings_beyond_the_contract_range_are_clamped_like_a_saturated_sensor() {
+        let mut c = core(MavlinkConfig::default());
+        let mut m = sensor(0);
+        m.zgyro = -50.0;
+        m.xacc = 200.0;
+        let s = c.on_sensor(&m).expect("sensor");
+        assert!(s.saturated);
+        assert_eq!(s.imu.gyro_rad_s.z, -limits::ANGULAR_VELOCITY_RAD_S);
+        assert_eq!(s.imu.accel_m_s2.x, limits::SPECIFIC_FORCE_M_S2);
+        assert_eq!(s.imu.accel_m_s2.z, f64::from(-9.81f32));
+        assert_eq!(c.counters.saturated, 1);
+        assert!(!c.on_sensor(&sensor(1)).expect("sensor").saturated);
+    }
+
+    #[test]
+    fn a_state_from_the_future_is_held_until_its_tick() {
+        let mut c = core(MavlinkConfig::default());
+        c.on_sensor(&sensor(0)).expect("epoch");
+        c.on_state(&state(3, 488_000)).expect("state");
+        let s = c.on_sensor(&sensor(1)).expect("sensor");
+        assert!(s.pose.is_none() && s.truth.is_none() && !s.imu.attitude_valid());
+        c.on_sensor(&sensor(2)).expect("sensor");
+        let s = c.on_sensor(&sensor(3)).expect("sensor");
+        assert!(s.pose.is_some() && s.truth.is_some() && s.imu.attitude_valid());
+    }
+
+    #[test]
+    fn gps_fixes_are_local_ned_around_the_first_fix_when_asked() {
+        let mut c = core(MavlinkConfig {
+            pose_source: crate::config::PoseSource::Gps,
+            local_origin: LocalOrigin::FirstFix,
+            ..MavlinkConfig::default()
+        });
+        let gps = |k: u64, alt: i32| HIL_GPS_DATA {
+            time_usec: T0_US + 2000 * k,
+            fix_type: 3,
+            lat: HOME_E7.0 + 100,
+            lon: HOME_E7.1,
+            alt,
+            ..Default::default()
+        };
+        c.on_gps(&gps(0, 500_000)).expect("gps");
+        let s = c.on_sensor(&sensor(0)).expect("sensor");
+        assert_relative_eq!(s.pose.expect("fix").position_m.z, 0.0, epsilon = 1e-12);
+        c.on_gps(&gps(5, 502_500)).expect("gps");
+        for k in 1..5 {
+            assert!(c.on_sensor(&sensor(k)).expect("sensor").pose.is_none());
+        }
+        let p = c.on_sensor(&sensor(5)).expect("sensor").pose.expect("fix");
+        assert_relative_eq!(p.position_m.z, -2.5, epsilon = 1e-9);
+        assert_eq!(p.measured_time_ns, 10_000_000);
+        c.on_gps(&HIL_GPS_DATA {
+            fix_type: 1,
+            ..gps(6, 0)
+        })
+        .expect_err("no fix");
+        assert_eq!(c.counters.bad_gps, 1);
+    }
+
+    #[test]
+    fn after_a_restart_ticks_continue_after_the_last_one() {
+        let mut c = core(MavlinkConfig::default());
+        for k in 0..3 {
+            c.on_sensor(&sensor(k)).expect("sensor");
+        }
+        c.restart();
+        // The simulator restarted its clock from zero.
+        let s = c
+            .on_sensor(&HIL_SENSOR_DATA {
+                time_usec: 0,
+                ..sensor(0)
+            })
+            .expect("sensor");
+        assert_eq!((s.tick, s.sample_time_ns), (3, 6_000_000));
+    }
+
+    #[test]
+    fn the_answer_carries_px4s_mode_and_lockstep_flags() {
+        let mut controls = [0.0f32; CHANNELS];
+        controls[0] = 0.4;
+        let m = actuator_controls(42, &controls, true, true);
+        assert_eq!(m.time_usec, 42);
+        assert_eq!(m.mode.bits(), 128 | 1);
+        assert_eq!(m.flags.bits(), 1);
+        assert_eq!(m.controls[0], 0.4);
+        let m = actuator_controls(42, &controls, false, false);
+        assert_eq!((m.mode.bits(), m.flags.bits(), m.controls[0]), (1, 0, 0.0));
+        assert_eq!(heartbeat(true).autopilot, MavAutopilot::MAV_AUTOPILOT_PX4);
+    }
+}

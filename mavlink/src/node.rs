@@ -1,0 +1,325 @@
+//! The `se3-mavlink` process: the driver kit's ports on the stack side, a
+//! MAVLink link on the other, [`LinkCore`] in between. The only module of the
+//! driver that does I/O.
+//!
+//! 1. Opens [`DriverPorts`] (`imu`, `pose`, `truth` if `publish_truth`,
+//!    `command`, `status`) and waits for the launcher's start.
+//! 2. Connects the transport, retrying every 0.5 s with a log line
+//!    ("waiting for the simulator at tcpout:127.0.0.1:4560") until connected
+//!    or stopped; then sends HEARTBEAT (1 Hz from then on) and asks for
+//!    HIL_STATE_QUATERNION every control period, as PX4 does.
+//! 3. Per `HIL_SENSOR`: publishes pose, truth and imu of its tick, waits for
+//!    command `k` (`mavlink.command_timeout_ms`), applies the driver's
+//!    failsafe if it is stale, mixes it and answers with exactly one
+//!    `HIL_ACTUATOR_CONTROLS` (also for an unusable sensor message, with the
+//!    last command or the failsafe).
+//! 4. Started by the launcher, it stops publishing after `run.duration_s`
+//!    (mode `finished`) but keeps answering, then exits when stopped.
+//!
+//! Bad link input (a NaN, time going backwards, an undecodable frame, a CRC
+//! error seen as a sequence gap) is logged at most once a second, counted
+//! and skipped. A dropped link is reconnected; ticks continue after the last.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+use iceoryx2::prelude::*;
+use mavlink::dialects::common::{COMMAND_LONG_DATA, MavCmd, MavMessage};
+use se3_core::clock::monotonic_ns;
+use se3_core::driver::DriverPorts;
+use se3_core::msg::{ClockMode, Mode};
+use se3_core::services::{NodeContext, NodeError, RateLimit};
+
+use crate::config::{MavlinkConfig, MavlinkParams};
+use crate::link::{self, LinkCore};
+use crate::motor::{CHANNELS, MotorModel};
+use crate::transport::{Link, Received};
+
+/// Validated `[mavlink]` of the resolved scenario.
+pub fn mavlink_params(ctx: &NodeContext) -> Result<MavlinkParams, NodeError> {
+    let cfg: MavlinkConfig = ctx.config.section("mavlink")?;
+    cfg.validate().map_err(|e| NodeError::Config(e.to_string()))
+}
+
+/// `m g` of `[vehicle]` (what the hover failsafe applies).
+fn hover_thrust(ctx: &NodeContext) -> Result<f64, NodeError> {
+    let v: se3_plant::VehicleConfig = ctx.config.section("vehicle")?;
+    let v = v.validate().map_err(|e| NodeError::Config(e.to_string()))?;
+    Ok(v.mass() * v.gravity())
+}
+
+struct Driver<S: Service> {
+    ports: DriverPorts<S>,
+    core: LinkCore,
+    motors: MotorModel,
+    params: MavlinkParams,
+    lockstep: bool,
+    command_wait: Duration,
+    last_tick: u64,
+    stop_at_end: bool,
+    finished: bool,
+    /// The last answer sent, held for messages after the end.
+    controls: [f32; CHANNELS],
+    armed: bool,
+    heartbeat_due_ns: u64,
+    bad_input: RateLimit,
+    link_errors: u64,
+}
+
+/// Runs the driver until `shutdown` is set.
+pub fn run<S: Service>(ctx: &NodeContext, shutdown: &AtomicBool) -> Result<(), NodeError> {
+    let params = mavlink_params(ctx)?;
+    let hover = hover_thrust(ctx)?;
+    let lockstep = ctx.clock == ClockMode::Lockstep;
+    let command_wait = params.command_timeout.unwrap_or(if lockstep {
+        ctx.stack.lockstep_timeout
+    } else {
+        ctx.stack.command_timeout
+    });
+    let ports = DriverPorts::<S>::open(ctx, params.publish_truth, hover)?;
+    tracing::info!(
+        instance = ctx.instance(),
+        transport = %params.transport,
+        pose_source = ?params.pose_source,
+        clock = %ctx.clock,
+        ticks = ctx.last_tick(),
+        "se3-mavlink ready: HIL_SENSOR -> imu/pose, command -> HIL_ACTUATOR_CONTROLS"
+    );
+    let mut d = Driver {
+        ports,
+        core: LinkCore::new(&params, ctx.time),
+        motors: MotorModel::new(&params),
+        params,
+        lockstep,
+        command_wait,
+        last_tick: ctx.last_tick(),
+        stop_at_end: ctx.wait_for_start,
+        finished: false,
+        controls: [0.0; CHANNELS],
+        armed: false,
+        heartbeat_due_ns: 0,
+        bad_input: RateLimit::new(1_000_000_000),
+        link_errors: 0,
+    };
+    if !d.ports.wait_for_start(shutdown)? {
+        d.ports.stop()?;
+        return Ok(());
+    }
+    let result = d.run_link(ctx, shutdown);
+    let c = d.core.counters;
+    tracing::info!(
+        sensors = c.sensors,
+        bad_sensors = c.bad_sensors,
+        clock_faults = c.clock_faults,
+        bad_states = c.bad_states,
+        bad_gps = c.bad_gps,
+        saturated = c.saturated,
+        link_errors = d.link_errors,
+        "se3-mavlink link summary"
+    );
+    d.ports.stop()?;
+    result
+}
+
+impl<S: Service> Driver<S> {
+    /// Connects (retrying) until connected; `None` if stopped first.
+    fn connect(&mut self, shutdown: &AtomicBool) -> Result<Option<Link>, NodeError> {
+        let mut next_log = 0u64;
+        while !shutdown.load(Ordering::Relaxed) {
+            match Link::open(
+                &self.params.transport,
+                self.params.system_id,
+                self.params.component_id,
+            ) {
+                Ok(link) => {
+                    tracing::info!(transport = %self.params.transport, "connected to the simulator");
+                    return Ok(Some(link));
+                }
+                Err(e) => {
+                    let now = monotonic_ns();
+                    if now >= next_log {
+                        tracing::info!(
+                            "waiting for the simulator at {} ({e})",
+                            self.params.transport
+                        );
+                        next_log = now + 5_000_000_000;
+                    }
+                }
+            }
+            // Sleep 0.5 s in small steps, keeping the heartbeat going.
+            for _ in 0..10 {
+                if shutdown.load(Ordering::Relaxed) {
+                    break;
+                }
+                self.ports.housekeeping()?;
+                std::thread::sleep(Duration::from_millis(50));
+            }
+        }
+        Ok(None)
+    }
+
+    fn send(&mut self, link: &Link, msg: &MavMessage) {
+        if let Err(e) = link.send(msg) {
+            self.link_errors += 1;
+            if let Some(suppressed) = self.bad_input.allow(monotonic_ns()) {
+                tracing::warn!(suppressed, "cannot send to the simulator: {e}");
+            }
+        }
+    }
+
+    fn greet(&mut self, link: &Link, ctx: &NodeContext) {
+        self.send(link, &MavMessage::HEARTBEAT(link::heartbeat(self.armed)));
+        // Ask for the ground truth every control period (PX4 asks for 200 Hz).
+        let interval_us = (ctx.time.dt_s * 1e6) as f32;
+        self.send(
+            link,
+            &MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
+                param1: 115.0, // HIL_STATE_QUATERNION
+                param2: interval_us,
+                command: MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL,
+                ..Default::default()
+            }),
+        );
+        self.heartbeat_due_ns = monotonic_ns() + (self.params.heartbeat_period_s * 1e9) as u64;
+    }
+
+    fn run_link(&mut self, ctx: &NodeContext, shutdown: &AtomicBool) -> Result<(), NodeError> {
+        let Some(mut link) = self.connect(shutdown)? else {
+            return Ok(());
+        };
+        self.greet(&link, ctx);
+        let mut idle_after_loss = false;
+        while !shutdown.load(Ordering::Relaxed) {
+            let now = monotonic_ns();
+            if now >= self.heartbeat_due_ns && !idle_after_loss {
+                self.send(&link, &MavMessage::HEARTBEAT(link::heartbeat(self.armed)));
+                self.heartbeat_due_ns = now + (self.params.heartbeat_period_s * 1e9) as u64;
+            }
+            if idle_after_loss {
+                self.ports.housekeeping()?;
+                std::thread::sleep(Duration::from_millis(50));
+                continue;
+            }
+            match link.recv() {
+                Err(e) => {
+                    self.link_errors += 1;
+                    if self.finished {
+                        tracing::info!("the simulator closed the link after the run ({e})");
+                        idle_after_loss = true;
+                        continue;
+                    }
+                    tracing::warn!(tick = ?self.core.last_tick(), "link lost: {e}; reconnecting");
+                    self.ports.set_mode(Mode::PeerLost)?;
+                    let Some(l) = self.connect(shutdown)? else {
+                        break;
+                    };
+                    link = l;
+                    self.core.restart();
+                    self.ports.set_mode(Mode::Running)?;
+                    self.greet(&link, ctx);
+                }
+                Ok(Received::Nothing) => self.ports.housekeeping()?,
+                Ok(Received::Message(_, m)) => match m {
+                    MavMessage::HIL_SENSOR(s) => self.on_sensor(&link, &s, shutdown)?,
+                    MavMessage::HIL_STATE_QUATERNION(s) => {
+                        if let Err(e) = self.core.on_state(&s) {
+                            self.bad(&format!("skipping HIL_STATE_QUATERNION: {e}"));
+                        }
+                    }
+                    MavMessage::HIL_GPS(g) => {
+                        if let Err(e) = self.core.on_gps(&g) {
+                            self.bad(&format!("skipping HIL_GPS: {e}"));
+                        }
+                    }
+                    _ => {}
+                },
+            }
+        }
+        if link.lost_frames() + link.parse_errors() > 0 {
+            tracing::warn!(
+                lost_frames = link.lost_frames(),
+                parse_errors = link.parse_errors(),
+                "frames lost on the link (gaps in the simulator's sequence: bad CRC or loss)"
+            );
+        }
+        Ok(())
+    }
+
+    fn bad(&mut self, what: &str) {
+        if let Some(suppressed) = self.bad_input.allow(monotonic_ns()) {
+            tracing::warn!(suppressed, "{what}");
+        }
+    }
+
+    /// One simulator step: publish, wait for the command, answer exactly once.
+    fn on_sensor(
+        &mut self,
+        link: &Link,
+        s: &mavlink::dialects::common::HIL_SENSOR_DATA,
+        shutdown: &AtomicBool,
+    ) -> Result<(), NodeError> {
+        if self.finished {
+            let m = link::actuator_controls(s.time_usec, &self.controls, self.armed, self.lockstep);
+            self.send(link, &MavMessage::HIL_ACTUATOR_CONTROLS(m));
+            return Ok(self.ports.housekeeping()?);
+        }
+        let (tick, published) = match self.core.on_sensor(s) {
+            Ok(step) => {
+                if step.saturated {
+                    self.bad("HIL_SENSOR beyond the contract's IMU range (±35 rad/s, ±160 m/s²): clamped");
+                }
+                self.ports.pace(step.tick, shutdown)?;
+                // Ordering rule: the fix before the IMU sample of its tick.
+                if let Some(fix) = step.pose
+                    && let Err(e) = self.ports.publish_pose(step.tick, fix)
+                {
+                    self.bad(&e.to_string());
+                }
+                if let Some(t) = step.truth
+                    && let Err(e) = self.ports.publish_truth(step.tick, t)
+                {
+                    self.bad(&e.to_string());
+                }
+                let published = match self.ports.publish_imu(step.tick, step.imu) {
+                    Ok(_) => true,
+                    Err(e) => {
+                        self.bad(&e.to_string());
+                        false
+                    }
+                };
+                (Some(step.tick), published)
+            }
+            Err(e) => {
+                self.bad(&format!("skipping {e}; answering with the last command"));
+                (None, false)
+            }
+        };
+        let k = tick.or(self.core.last_tick()).unwrap_or(0);
+        let command = if published {
+            self.ports.wait_command(k, self.command_wait, shutdown)?
+        } else {
+            self.ports.poll_command(k)?
+        };
+        let applied = self.ports.wrench_to_apply()?;
+        let (controls, allocation) = self.motors.controls(&applied.wrench);
+        // Motors off (the failsafe's zero wrench) disarms, as PX4 would.
+        self.armed = !(applied.failsafe && applied.wrench.f <= 0.0);
+        self.controls = controls;
+        let (seq, cmd_tick) = match command {
+            Some(c) if !applied.failsafe => (c.header.seq, c.header.tick),
+            _ => (u64::MAX, u64::MAX),
+        };
+        self.core.set_applied(allocation, seq, cmd_tick);
+        let m = link::actuator_controls(s.time_usec, &controls, self.armed, self.lockstep);
+        self.send(link, &MavMessage::HIL_ACTUATOR_CONTROLS(m));
+        if self.stop_at_end && tick.is_some_and(|t| t >= self.last_tick) {
+            self.finished = true;
+            self.ports.set_mode(Mode::Finished)?;
+            tracing::info!(
+                ticks = k,
+                "duration reached: finished (still answering the simulator)"
+            );
+        }
+        Ok(self.ports.housekeeping()?)
+    }
+}

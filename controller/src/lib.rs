@@ -14,6 +14,8 @@
 //!   the Remark 11 bound on `|u|`.
 //! - [`lee`]: the geometric controller of Lee, Leok and McClamroch (2010).
 //! - [`config`]: the `[controller]` configuration and [`AnyController`].
+//! - [`ladder`]: the failsafe ladder for a stale estimate (`[failsafe]`):
+//!   hold → descend → motors off.
 //!
 //! ```
 //! use se3_controller::{TrackingController, config::ControllerConfig, flatness, reference::{PaperTrajectory, Trajectory}};
@@ -28,6 +30,7 @@
 
 pub mod config;
 pub mod flatness;
+pub mod ladder;
 pub mod law;
 pub mod lee;
 pub mod lefeber;

@@ -6,7 +6,20 @@
 //! - [`run`]: the node loop over iceoryx2, generic over the service type so
 //!   tests can run it in a thread with an isolated config. It sleeps in the
 //!   estimate listener (event service) and checks the input deadline after
-//!   every wake-up or 50 ms timeout.
+//!   every wake-up or timeout (50 ms; while the failsafe ladder is due or
+//!   active, the next ladder event or command tick).
+//!
+//! Failsafe ladder (realtime only, `[failsafe]`, [`crate::ladder`]): no
+//! accepted estimate for `estimate_timeout_ms` → `hold` (`m̂ g`, zero torque)
+//! for `hold_s` → `descend` (`descend_thrust_ratio · m̂ g`) for `descend_s` →
+//! `motors_off`. Meanwhile the controller publishes a command (flag
+//! `FAILSAFE`) for every tick of its own clock, the tick extrapolated from the
+//! last estimate's (`k_e + ⌊(now − t_e) / dt⌋`, never ahead of the plant).
+//! Every transition is logged and reported as the status mode; entries count
+//! in `failsafe_entries` (and as a deadline miss). The next accepted estimate
+//! returns to `running`: the law is stepped by one period (not by the gap)
+//! and, after `motors_off`, its integrators are reset. In lockstep the ladder
+//! never runs: the plant waits for command `k` and its lockstep timeout rules.
 //!
 //! Inputs are validated by the contract ([`se3_core::msg::StateEstimate::validate`]);
 //! a rejected estimate is counted and never reaches the law (no command is
@@ -19,9 +32,11 @@ use std::time::Duration;
 
 use iceoryx2::prelude::*;
 use nalgebra::{Matrix3, Vector3};
+use se3_core::Wrench;
 use se3_core::clock::{self, TimeBase, monotonic_ns};
 use se3_core::msg::{
-    ActuatorCommand, Mode, ProcessKind, StateEstimate, Status, command_flags, estimate_flags,
+    ActuatorCommand, ClockMode, Mode, ProcessKind, StateEstimate, Status, command_flags,
+    estimate_flags,
 };
 use se3_core::services::{
     self, NodeContext, NodeError, PIPELINE_BUFFER, PeerWatch, ResolvedConfig, SilenceWatch,
@@ -32,6 +47,7 @@ use se3_core::tick::{MAX_TICK_JUMP, TickGate};
 
 use crate::config::{AnyController, ControllerConfig};
 use crate::flatness;
+use crate::ladder::{FailsafeConfig, Ladder, LadderParams, Rung, Transition};
 use crate::law::TrackingController;
 use crate::reference::{ReferenceConfig, Trajectory};
 
@@ -80,6 +96,32 @@ impl ControllerCore {
 
     pub fn law_name(&self) -> &'static str {
         self.law.name()
+    }
+
+    /// Hover thrust of the controller's model, `m̂ g`, N.
+    pub fn hover_thrust_n(&self) -> f64 {
+        self.m_hat * self.g
+    }
+
+    /// A command of the failsafe ladder (flag `FAILSAFE`), for the wrench `w`
+    /// of the current rung; `estimate_seq` is that of the last estimate.
+    pub fn failsafe_command(&self, w: &Wrench, estimate_seq: u64) -> ActuatorCommand {
+        let mut cmd = ActuatorCommand {
+            flags: command_flags::FAILSAFE,
+            estimate_seq,
+            ..Default::default()
+        };
+        cmd.set_wrench(w);
+        cmd
+    }
+
+    /// Before the first estimate after a failsafe episode: the law steps by one
+    /// period on it (not by the gap), and `reset_law` clears its integrators.
+    pub fn resume(&mut self, reset_law: bool) {
+        self.last_tick = None;
+        if reset_law {
+            self.law.reset();
+        }
     }
 
     fn hold(&mut self) -> ActuatorCommand {
@@ -144,16 +186,25 @@ where
     iceoryx2::port::listener::Listener<S>: FileDescriptorBased,
 {
     let mut core = ControllerCore::from_config(&ctx.config, ctx.time)?;
+    let failsafe: FailsafeConfig = ctx.config.section("failsafe")?;
+    let lp = failsafe
+        .validate()
+        .map_err(|e| NodeError::Config(e.to_string()))?;
+    let realtime = ctx.clock == ClockMode::Realtime;
+    let mut ladder = Ladder::new(LadderParams {
+        enabled: lp.enabled && realtime,
+        ..lp
+    });
     let instance = ctx.instance();
     let node = services::create_node::<S>(&ctx.iceoryx, instance, ProcessKind::Controller)?;
     let estimates = services::open_channel::<S, StateEstimate>(&node, instance)?;
     let commands = services::open_channel::<S, ActuatorCommand>(&node, instance)?;
     let statuses = services::open_channel::<S, Status>(&node, instance)?;
     // The command topic admits one publisher: a second controller stops here with a clear error.
-    let mut command_out = commands.outlet()?;
+    let mut command_out = commands.outlet()?.with_faults(&ctx.faults);
     let estimate_in = estimates.inlet(PIPELINE_BUFFER)?;
     let mut status = StatusReporter::new(
-        statuses.outlet()?,
+        statuses.outlet()?.with_faults(&ctx.faults),
         ProcessKind::Controller,
         ctx.clock,
         ctx.stack.status_period,
@@ -175,20 +226,66 @@ where
         busy_poll = ctx.busy_poll,
         "se3-controller ready: estimate -> command"
     );
+    let lp = *ladder.params();
+    if lp.enabled {
+        tracing::info!(
+            estimate_timeout_ms = lp.estimate_timeout_ns as f64 * 1e-6,
+            hold_s = lp.hold_ns as f64 * 1e-9,
+            descend_s = lp.descend_ns as f64 * 1e-9,
+            descend_thrust_ratio = lp.descend_thrust_ratio,
+            "failsafe ladder armed: stale estimate -> hold -> descend -> motors_off"
+        );
+        if lp.estimate_timeout_ns as u128 >= ctx.stack.command_timeout.as_nanos() {
+            tracing::warn!(
+                "failsafe.estimate_timeout_ms is not below stack.command_timeout_ms: the plant's own failsafe engages before the ladder"
+            );
+        }
+    } else {
+        tracing::info!(
+            clock = %ctx.clock,
+            configured = failsafe.enabled,
+            "failsafe ladder off (lockstep: the plant's lockstep timeout rules)"
+        );
+    }
+    let dt_ns = ctx.time.dt_ns.max(1);
+    // The last accepted estimate: (tick, seq, receive time); the newest command tick sent.
+    let mut last_estimate: Option<(u64, u64, u64)> = None;
+    let mut last_command_tick: Option<u64> = None;
     status.publish_now()?;
     while !shutdown.load(Ordering::Relaxed) {
         // Event: a plain listener wait, one blocking receive on the event socket
         // (about 25 µs less per wake-up than a WaitSet with a deadline here).
-        estimate_in.wait_with(strategy, &window, Duration::from_millis(50))?;
+        // While the ladder is due or active, wake for its next event or command tick.
+        let mut wake_ns = ladder.next_change_ns();
+        if ladder.active()
+            && let Some((k_e, _, t_e)) = last_estimate
+        {
+            let next_k = last_command_tick.map_or(k_e, |c| c.max(k_e)) + 1;
+            let at = t_e.saturating_add((next_k - k_e).saturating_mul(dt_ns));
+            wake_ns = Some(wake_ns.map_or(at, |w| w.min(at)));
+        }
+        let timeout = wake_ns.map_or(Duration::from_millis(50), |w| {
+            Duration::from_nanos(w.saturating_sub(monotonic_ns()).clamp(1, 50_000_000))
+        });
+        estimate_in.wait_with(strategy, &window, timeout)?;
         if estimate_in.clear_events()? {
             tracing::warn!("the estimate publisher (se3-estimator) died");
+            if let Some(t) = ladder.on_publisher_dead(monotonic_ns()) {
+                ladder_step(&t, &mut status, last_estimate.map_or(0, |e| e.0))?;
+            }
         }
         while let Some(est) = estimate_in.take()? {
-            if status.mode() != Mode::Running {
-                status.set_mode(Mode::Running)?;
-            }
             let received_ns = estimate_in.last_receive_ns();
+            if ladder.active() {
+                core.resume(ladder.rung() == Rung::MotorsOff);
+            }
             if let Some(cmd) = core.on_estimate(&est) {
+                if let Some(t) = ladder.on_fresh(received_ns) {
+                    ladder_step(&t, &mut status, est.header.tick)?;
+                }
+                last_estimate = Some((est.header.tick, est.header.seq, received_ns));
+                last_command_tick =
+                    Some(last_command_tick.map_or(est.header.tick, |c| c.max(est.header.tick)));
                 // The injected delay of `se3 latency`'s attribution test (0: none).
                 clock::busy_wait_ns(lat.controller_delay_ns);
                 let sent = command_out.publish(cmd, est.header.tick, est.header.sample_time_ns)?;
@@ -203,8 +300,26 @@ where
                 status.tick = est.header.tick;
                 status.sample_time_ns = est.header.sample_time_ns;
             }
+            if !ladder.active() && status.mode() != Mode::Running {
+                status.set_mode(Mode::Running)?;
+            }
         }
         let now = monotonic_ns();
+        while let Some(t) = ladder.poll(now) {
+            ladder_step(&t, &mut status, last_estimate.map_or(0, |e| e.0))?;
+        }
+        // The ladder commands every tick of its own clock, extrapolated from the
+        // last estimate (never ahead of the plant, which published that tick earlier).
+        if let (Some(w), Some((k_e, seq_e, t_e))) =
+            (ladder.wrench(core.hover_thrust_n()), last_estimate)
+        {
+            let k = k_e + now.saturating_sub(t_e) / dt_ns;
+            if last_command_tick.is_none_or(|c| k > c) {
+                let cmd = core.failsafe_command(&w, seq_e);
+                command_out.publish(cmd, k, ctx.time.time_ns(k))?;
+                last_command_tick = Some(k);
+            }
+        }
         silence.check(
             estimate_in.last_receive_ns(),
             "se3-estimator (estimate)",
@@ -232,8 +347,47 @@ where
         rejected = status.status.rejected,
         lost = status.status.lost,
         holds = core.holds,
+        failsafe_entries = ladder.entries,
         "se3-controller stopped"
     );
+    Ok(())
+}
+
+/// Logs a ladder transition, counts an entry (and a deadline miss, unless the
+/// silence was already reported) and reports the rung as the status mode.
+fn ladder_step<S: Service>(
+    t: &Transition,
+    status: &mut StatusReporter<S>,
+    tick: u64,
+) -> Result<(), NodeError> {
+    if t.from == Rung::Running && t.to != Rung::Running {
+        status.status.failsafe_entries += 1;
+        if status.mode() == Mode::Running {
+            status.status.deadline_misses += 1;
+        }
+    }
+    let age_ms = t.age_ns as f64 * 1e-6;
+    match t.to {
+        Rung::Running => tracing::info!(
+            tick,
+            age_ms,
+            from = %t.from.mode(),
+            "a fresh estimate: leaving the failsafe ladder"
+        ),
+        to => tracing::warn!(
+            tick,
+            age_ms,
+            from = %t.from.mode(),
+            to = %to.mode(),
+            "failsafe ladder: no fresh estimate for {age_ms:.1} ms: {}",
+            match to {
+                Rung::Hold => "holding hover thrust m̂g, zero torque",
+                Rung::Descend => "descending (thrust below hover, zero torque)",
+                _ => "motors off",
+            }
+        ),
+    }
+    status.set_mode(t.to.mode())?;
     Ok(())
 }
 
@@ -282,6 +436,51 @@ mod tests {
         assert!((cmd.thrust_n - 0.48 * 9.81).abs() < 1e-12);
         assert_eq!(Vector3::from(cmd.torque_nm), Vector3::zeros());
         assert_eq!(c.holds, 1);
+    }
+
+    #[test]
+    fn failsafe_commands_are_flagged_valid_and_torque_free() {
+        let c = core();
+        let w = Wrench {
+            f: 0.9 * c.hover_thrust_n(),
+            tau: Vector3::zeros(),
+        };
+        let cmd = c.failsafe_command(&w, 41);
+        assert_eq!(cmd.validate(), Ok(()));
+        assert!(cmd.has_flag(command_flags::FAILSAFE));
+        assert!(!cmd.has_flag(command_flags::HOLD));
+        assert!((cmd.thrust_n - 0.9 * 0.48 * 9.81).abs() < 1e-12);
+        assert_eq!(cmd.estimate_seq, 41);
+        assert_eq!(Vector3::from(cmd.torque_nm), Vector3::zeros());
+    }
+
+    #[test]
+    fn resuming_after_motors_off_restarts_the_law_from_scratch() {
+        let flags = estimate_flags::PASSTHROUGH;
+        let mut flown = core();
+        for k in 0..200 {
+            flown.on_estimate(&estimate(k, flags)).expect("command");
+        }
+        let mut kept = core();
+        for k in 0..200 {
+            kept.on_estimate(&estimate(k, flags)).expect("command");
+        }
+        let mut fresh = core();
+        flown.resume(true);
+        kept.resume(false);
+        let after = estimate(250, flags);
+        let a = flown.on_estimate(&after).expect("command");
+        let b = fresh.on_estimate(&after).expect("command");
+        let c = kept.on_estimate(&after).expect("command");
+        assert_eq!(
+            a.thrust_n, b.thrust_n,
+            "reset: the same as a new controller"
+        );
+        assert_eq!(a.torque_nm, b.torque_nm);
+        assert_ne!(
+            c.thrust_n, b.thrust_n,
+            "kept: the integrators remember the flight"
+        );
     }
 
     #[test]

@@ -240,10 +240,18 @@ impl<S: Service> DriverPorts<S> {
     ) -> Result<Self, NodeError> {
         let instance = ctx.instance();
         let node = services::create_node::<S>(&ctx.iceoryx, instance, ProcessKind::Driver)?;
-        let imu_out = services::open_channel::<S, ImuSample>(&node, instance)?.outlet()?;
-        let pose_out = services::open_channel::<S, PoseFix>(&node, instance)?.outlet()?;
+        let imu_out = services::open_channel::<S, ImuSample>(&node, instance)?
+            .outlet()?
+            .with_faults(&ctx.faults);
+        let pose_out = services::open_channel::<S, PoseFix>(&node, instance)?
+            .outlet()?
+            .with_faults(&ctx.faults);
         let truth_out = if publish_truth {
-            Some(services::open_channel::<S, VehicleTruth>(&node, instance)?.outlet()?)
+            Some(
+                services::open_channel::<S, VehicleTruth>(&node, instance)?
+                    .outlet()?
+                    .with_faults(&ctx.faults),
+            )
         } else {
             None
         };
@@ -251,7 +259,9 @@ impl<S: Service> DriverPorts<S> {
             .inlet(PIPELINE_BUFFER)?;
         let control_in = services::open_channel::<S, RunControl>(&node, instance)?.inlet(8)?;
         let status = StatusReporter::new(
-            services::open_channel::<S, Status>(&node, instance)?.outlet()?,
+            services::open_channel::<S, Status>(&node, instance)?
+                .outlet()?
+                .with_faults(&ctx.faults),
             ProcessKind::Driver,
             ctx.clock,
             ctx.stack.status_period,

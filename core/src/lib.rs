@@ -8,9 +8,11 @@
 //!   names, QoS and the node plumbing; [`clock`]: the time base and timers.
 //! - [`driver`]: the kit a hardware or external-simulator driver is written with.
 //! - [`process`]: the entry point every process binary shares; [`tick`]: tick order at a node's input.
+//! - [`faults`]: test-only fault injection at the publishing outlet (`[faults]`).
 
 pub mod clock;
 pub mod driver;
+pub mod faults;
 pub mod msg;
 pub mod process;
 pub mod services;

@@ -611,7 +611,12 @@ pub mod command_flags {
     /// Not computed by the tracking law: the controller holds `m̂ g` thrust and zero
     /// torque (estimate not initialized yet, or the reference could not be evaluated).
     pub const HOLD: u32 = 1 << 2;
-    pub const ALL: u32 = ROTORS_VALID | THRUST_FLOOR_HIT | HOLD;
+    /// Not a tracking command: published by the controller's failsafe ladder
+    /// (no fresh estimate; `header.tick` extrapolated on the wall clock from the
+    /// last estimate's). Thrust `m̂ g` (hold), `descend_thrust_ratio · m̂ g`
+    /// (descend) or zero (motors off), always zero torque. See docs/failsafe.md.
+    pub const FAILSAFE: u32 = 1 << 3;
+    pub const ALL: u32 = ROTORS_VALID | THRUST_FLOOR_HIT | HOLD | FAILSAFE;
 }
 
 /// `command`: the actuator command derived from estimate `header.tick`, one

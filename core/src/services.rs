@@ -951,6 +951,8 @@ pub struct NodeContext {
     pub busy_poll: bool,
     pub wait_for_start: bool,
     pub iceoryx: Config,
+    /// Test-only fault injection for this process (`[faults]`; empty normally).
+    pub faults: crate::faults::FaultPlan,
 }
 
 impl NodeContext {
@@ -979,6 +981,8 @@ impl NodeContext {
         let stack = stack_cfg.validate()?;
         let run: RunSection = config.section("run")?;
         let time = run.validate()?;
+        // Test-only: `[faults]` makes this process's outlets corrupt messages.
+        let faults = crate::faults::plan_from_config(&config, kind, time.dt_ns)?;
         let iceoryx = iceoryx_config(stack.iceoryx_prefix.as_deref())
             .map_err(|e| invalid("stack.iceoryx_prefix", e.to_string()))?;
         Ok(Self {
@@ -995,6 +999,7 @@ impl NodeContext {
             busy_poll: opts.busy_poll,
             wait_for_start: opts.wait_for_start,
             iceoryx,
+            faults,
         })
     }
 

@@ -29,7 +29,7 @@ use se3_core::msg::{
 use se3_core::services::{
     self, NodeContext, NodeError, PIPELINE_BUFFER, PeerWatch, SilenceWatch, StatusReporter,
 };
-use se3_core::tick::TickGate;
+use se3_core::tick::{MAX_TICK_JUMP, TickGate};
 
 use crate::config::{EstimatorConfig, EstimatorKind, SensorConfig};
 use crate::filter::Estimator;
@@ -111,6 +111,9 @@ pub struct EstimatorCore {
     pub late: u64,
     /// Fixes dropped because too many were pending (no IMU for a long time).
     pub pending_overflow: u64,
+    /// Fixes published more than `MAX_TICK_JUMP` ticks ahead of the IMU stream
+    /// (a bad clock): dropped and counted as rejected instead of waiting forever.
+    pub future_fixes: u64,
 }
 
 impl EstimatorCore {
@@ -131,6 +134,7 @@ impl EstimatorCore {
             ticks: TickGate::new(),
             late: 0,
             pending_overflow: 0,
+            future_fixes: 0,
         })
     }
 
@@ -178,6 +182,15 @@ impl EstimatorCore {
         }
         if !self.ticks.accept(k, &mut self.late) {
             return None;
+        }
+        // A fix stamped far ahead of the IMU stream would never fall due and would
+        // hold a pending slot until evicted: drop it now and count it.
+        let horizon = k.saturating_add(MAX_TICK_JUMP);
+        for slot in &mut self.pending {
+            if slot.is_some_and(|f| f.header.tick > horizon) {
+                *slot = None;
+                self.future_fixes += 1;
+            }
         }
         let time = self.time;
         let reading = ImuReading {
@@ -264,11 +277,15 @@ where
     let node = services::create_node::<S>(&ctx.iceoryx, instance, ProcessKind::Sensors)?;
     let truth_in =
         services::open_channel::<S, VehicleTruth>(&node, instance)?.inlet(PIPELINE_BUFFER)?;
-    let mut imu_out = services::open_channel::<S, ImuSample>(&node, instance)?.outlet()?;
-    let mut pose_out = services::open_channel::<S, PoseFix>(&node, instance)?.outlet()?;
+    let mut imu_out = services::open_channel::<S, ImuSample>(&node, instance)?
+        .outlet()?
+        .with_faults(&ctx.faults);
+    let mut pose_out = services::open_channel::<S, PoseFix>(&node, instance)?
+        .outlet()?
+        .with_faults(&ctx.faults);
     let statuses = services::open_channel::<S, Status>(&node, instance)?;
     let mut status = StatusReporter::new(
-        statuses.outlet()?,
+        statuses.outlet()?.with_faults(&ctx.faults),
         ProcessKind::Sensors,
         ctx.clock,
         ctx.stack.status_period,
@@ -346,10 +363,12 @@ where
     let mut core = EstimatorCore::new(&cfg, ctx.time)?;
     let instance = ctx.instance();
     let node = services::create_node::<S>(&ctx.iceoryx, instance, ProcessKind::Estimator)?;
-    let mut estimate_out = services::open_channel::<S, StateEstimate>(&node, instance)?.outlet()?;
+    let mut estimate_out = services::open_channel::<S, StateEstimate>(&node, instance)?
+        .outlet()?
+        .with_faults(&ctx.faults);
     let statuses = services::open_channel::<S, Status>(&node, instance)?;
     let mut status = StatusReporter::new(
-        statuses.outlet()?,
+        statuses.outlet()?.with_faults(&ctx.faults),
         ProcessKind::Estimator,
         ctx.clock,
         ctx.stack.status_period,
@@ -454,8 +473,11 @@ where
             let (ci, cp) = (imu_in.counters(), pose_in.counters());
             let s = &mut status.status;
             s.received = ci.received + cp.received;
-            s.rejected =
-                ci.rejected + cp.rejected + core.filter_rejections() + core.rejected_jumps();
+            s.rejected = ci.rejected
+                + cp.rejected
+                + core.filter_rejections()
+                + core.rejected_jumps()
+                + core.future_fixes;
             s.lost = ci.lost + cp.lost + core.pending_overflow;
             s.late = core.late;
             s.published = estimate_out.published();
@@ -539,6 +561,35 @@ mod tests {
         }
         assert_eq!(s.rejected_jumps(), 1);
         assert_eq!(s.late, 0);
+    }
+
+    #[test]
+    fn fixes_stamped_far_ahead_of_the_imu_stream_are_dropped_and_counted() {
+        let tb = TimeBase::from_rate_hz(500.0);
+        let mut s = SensorsCore::new(&SensorConfig::default(), 3, tb).expect("defaults");
+        let mut e = EstimatorCore::new(&EstimatorConfig::default(), tb).expect("defaults");
+        for k in 0..400 {
+            let (pose, mut imu) = s.on_truth(&truth(k)).expect("tick");
+            if let Some(mut p) = pose {
+                p.header.tick = k;
+                if (200..250).contains(&k) {
+                    // A driver clock that jumped: stamped 10⁶ ticks ahead, self-consistent.
+                    let mut bad = p;
+                    bad.header.tick += 1_000_000;
+                    bad.measured_time_ns += 1_000_000 * tb.dt_ns;
+                    e.on_pose(bad);
+                }
+                e.on_pose(p);
+            }
+            imu.header.tick = k;
+            e.on_imu(&imu).expect("estimate");
+        }
+        assert_eq!(e.future_fixes, 10, "one per fix period of 5 ticks");
+        assert!(
+            e.pending.iter().all(Option::is_none),
+            "nothing left waiting"
+        );
+        assert_eq!(e.pending_overflow, 0);
     }
 
     #[test]

@@ -279,10 +279,10 @@ where
     let statuses = services::open_channel::<S, Status>(&node, instance)?;
     let controls = services::open_channel::<S, RunControl>(&node, instance)?;
     let mut io = Io {
-        truth_out: truth.outlet()?,
+        truth_out: truth.outlet()?.with_faults(&ctx.faults),
         command_in: commands.inlet(PIPELINE_BUFFER)?,
         status: StatusReporter::new(
-            statuses.outlet()?,
+            statuses.outlet()?.with_faults(&ctx.faults),
             ProcessKind::Plant,
             ctx.clock,
             ctx.stack.status_period,

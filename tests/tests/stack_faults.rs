@@ -3,7 +3,8 @@
 //! iceoryx2 resources; `kill -9` of the controller makes the plant enter its
 //! failsafe within the command timeout and the launcher report the dead
 //! process by name, and a second run right after starts cleanly; a second
-//! command publisher is refused.
+//! command publisher is refused; `kill -9` of the controller or the
+//! estimator in the middle of a lockstep run with `--restart 1` recovers.
 
 use std::time::{Duration, Instant};
 
@@ -286,4 +287,78 @@ fn a_killed_controller_is_restarted_and_the_plant_leaves_its_failsafe() {
             .is_some_and(|e| e < 0.5),
         "tracks again: {json}"
     );
+}
+
+/// `kill -9` of `victim` in the middle of a lockstep run with `--restart 1`:
+/// the run completes and tracks again, with the recording nearly complete.
+fn killed_in_lockstep_and_restarted(victim: ProcessKind, tag: &str) {
+    let _serial = stack::exclusive();
+    // Lockstep runs at tens of kHz: a long simulated run so that the kill lands mid-run.
+    let mut child = stack::spawn_se3_run(
+        tag,
+        &[
+            "--config",
+            "config/stack.toml",
+            "--lockstep",
+            "--duration",
+            "120",
+            "--restart",
+            "1",
+            "--json",
+        ],
+    );
+    let pids = stack::wait_for_stack(&mut child, tag, Duration::from_secs(20));
+    std::thread::sleep(Duration::from_millis(500));
+    let pid = pids
+        .iter()
+        .find(|(k, _)| *k == victim)
+        .map(|(_, p)| *p)
+        .expect("the victim");
+    let killed_at = Instant::now();
+    stack::signal(pid, libc::SIGKILL);
+    let (status, json) = stack::finish_se3_run(child);
+    let json = json.expect("a summary");
+    let exe = victim.executable();
+    eprintln!(
+        "kill -9 {exe} (lockstep, --restart 1): status {status}, run went on for {:?}, restarts {}, \
+         failsafe entries {}, ticks missing {}, lost {}, final error {} m, estimator rms {} m",
+        killed_at.elapsed(),
+        json["restarts"],
+        json["failsafe_entries"],
+        json["ticks_missing"],
+        json["lost_messages"],
+        json["final_position_error_m"],
+        json["estimator_position_rms_m"]
+    );
+    assert_eq!(status.code(), Some(0), "the run completes: {json}");
+    assert_eq!(
+        json["restarts"][0],
+        format!("{exe} pid {pid}: killed by signal 9 (SIGKILL)"),
+        "killed mid-run and restarted: {json}"
+    );
+    assert_eq!(json["processes"][exe]["restarts"], 1);
+    let ticks = json["ticks"].as_u64().expect("ticks");
+    let missing = json["ticks_missing"].as_u64().expect("ticks_missing");
+    assert_eq!(ticks + missing, 60_001);
+    // The plant waited out its lockstep timeout for the tick the dead process never
+    // answered (and maybe one more while the new one subscribed), then flew on.
+    let entries = json["failsafe_entries"].as_u64().expect("entries");
+    assert!((1..=3).contains(&entries), "{entries} failsafe entries");
+    assert!(missing <= 3, "{missing} ticks without a command");
+    assert!(
+        json["final_position_error_m"]
+            .as_f64()
+            .is_some_and(|e| e < 0.1),
+        "tracks again: {json}"
+    );
+}
+
+#[test]
+fn a_killed_estimator_in_lockstep_is_restarted_and_the_run_recovers() {
+    killed_in_lockstep_and_restarted(ProcessKind::Estimator, "ke9");
+}
+
+#[test]
+fn a_killed_controller_in_lockstep_is_restarted_and_the_run_recovers() {
+    killed_in_lockstep_and_restarted(ProcessKind::Controller, "kc9");
 }

@@ -96,7 +96,10 @@ fn a_nan_estimate_is_rejected_counted_and_never_turned_into_a_command() {
     let mut ticks = Vec::new();
     while let Ok(Some(c)) = commands.take() {
         assert!(c.thrust_n.is_finite() && c.thrust_n > 0.0);
-        ticks.push(c.header.tick);
+        // The failsafe ladder's own commands once the estimates stop are not tracking commands.
+        if !c.has_flag(se3_core::msg::command_flags::FAILSAFE) {
+            ticks.push(c.header.tick);
+        }
     }
     stop.store(true, Ordering::Relaxed);
     controller.join().expect("thread").expect("controller ran");

@@ -14,6 +14,8 @@
 //! | `[sensors]`     | [`se3_estimator::config::SensorConfig`] | `se3-sensors` (stack) |
 //! | `[estimator]`   | [`se3_estimator::config::EstimatorConfig`] | `se3-estimator` (stack) |
 //! | `[stack]`       | [`se3_core::services::StackConfig`]   | every process (stack)   |
+//! | `[failsafe]`    | [`se3_controller::ladder::FailsafeConfig`] | `se3-controller` (stack) |
+//! | `[faults]`      | [`se3_core::faults::FaultsConfig`]    | every process (tests only) |
 //!
 //! Parsing is strict: an unknown or misspelled key anywhere is an error that
 //! names it. Every key has a documented default; the defaults together are the
@@ -218,9 +220,13 @@ pub struct Scenario {
     pub sensors: se3_estimator::config::SensorConfig,
     pub estimator: se3_estimator::config::EstimatorConfig,
     pub stack: se3_core::services::StackConfig,
+    pub failsafe: se3_controller::ladder::FailsafeConfig,
+    pub faults: se3_core::faults::FaultsConfig,
     /// `[mavlink]`: the se3-mavlink driver's table, checked by the driver itself
     /// when it starts (`stack.plant = "mavlink"`).
     pub mavlink: toml::Table,
+    /// `[supervisor]`: restart policies of `se3 run`.
+    pub supervisor: crate::run::supervisor::SupervisorConfig,
 }
 
 impl Scenario {
@@ -292,6 +298,13 @@ impl Scenario {
             .check_covers_delay(sensors.position_delay_s)
             .map_err(|e| section(e.to_string()))?;
         self.stack.validate().map_err(|e| section(e.to_string()))?;
+        self.failsafe
+            .validate()
+            .map_err(|e| section(e.to_string()))?;
+        let dt_ns = (1e9 / self.sim.control_rate_hz).round() as u64;
+        self.faults
+            .validate(dt_ns)
+            .map_err(|e| section(e.to_string()))?;
         let mc = &self.montecarlo;
         for (field, v) in [
             ("montecarlo.duration_s", mc.duration_s),

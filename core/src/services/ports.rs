@@ -57,6 +57,8 @@ pub struct Outlet<S: Service, M: Message> {
     notifier: Notifier<S>,
     seq: u64,
     published: u64,
+    /// Test-only fault injection (`[faults]`); `None` in every normal run.
+    faults: Option<Box<crate::faults::Injector>>,
 }
 
 impl<S: Service, M: Message> Outlet<S, M> {
@@ -71,6 +73,7 @@ impl<S: Service, M: Message> Outlet<S, M> {
             notifier,
             seq: 0,
             published: 0,
+            faults: None,
         }
     }
 
@@ -79,9 +82,12 @@ impl<S: Service, M: Message> Outlet<S, M> {
     pub fn publish(
         &mut self,
         mut msg: M,
-        tick: u64,
-        sample_time_ns: u64,
+        mut tick: u64,
+        mut sample_time_ns: u64,
     ) -> Result<Header, ContractError> {
+        if let Some(f) = self.faults.as_mut() {
+            f.apply(&mut msg, &mut tick, &mut sample_time_ns);
+        }
         let header = Header {
             seq: self.seq,
             tick,
@@ -104,6 +110,13 @@ impl<S: Service, M: Message> Outlet<S, M> {
             detail: format!("{e:?}"),
         })?;
         Ok(header)
+    }
+
+    /// Test-only: corrupts the messages `plan` names for this topic (`[faults]`);
+    /// an empty plan leaves the outlet as it is.
+    pub fn with_faults(mut self, plan: &crate::faults::FaultPlan) -> Self {
+        self.faults = plan.injector(M::TOPIC).map(Box::new);
+        self
     }
 
     /// Advances the sequence number without sending (tests: simulates lost samples).

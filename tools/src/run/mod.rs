@@ -145,6 +145,9 @@ pub struct RunSummary {
     pub rejected_messages: u64,
     /// RMS of `|ρ̂ − ρ|` over the ticks with an initialized estimate, m.
     pub estimator_position_rms_m: f64,
+    /// What the tracking figures are measured on: `vehicle` (the plant's or a
+    /// simulator driver's truth) or `estimate` (a driver without ground truth).
+    pub truth_source: &'static str,
     /// Plant steps whose command was not that of the previous tick.
     pub stale_commands: u64,
     /// Times the plant entered its command-timeout failsafe.
@@ -418,6 +421,7 @@ pub fn launch_with(
 
     // Wait until every process reported and every service is connected.
     let start_wait = Instant::now();
+    let mut truth_from_estimate = false;
     let connected = loop {
         rec.drain()?;
         for (kind, status, by_us) in kids.poll_exits() {
@@ -438,8 +442,17 @@ pub fn launch_with(
             exit_code = EXIT_INTERRUPTED;
             break false;
         }
+        if stack.iter().all(|k| rec.status(*k).is_some()) {
+            // Every process has opened its ports by its first status: a driver
+            // without truth publisher has no ground truth (a real vehicle).
+            truth_from_estimate = plant != PlantChoice::Sim && channels.truth.publishers() == 0;
+        }
         if stack.iter().all(|k| rec.status(*k).is_some())
-            && channels.ready(resolved.passthrough(), plant == PlantChoice::Sim)
+            && channels.ready(
+                resolved.passthrough(),
+                plant == PlantChoice::Sim,
+                !truth_from_estimate,
+            )
         {
             break true;
         }
@@ -450,12 +463,7 @@ pub fn launch_with(
                 .map(|k| k.executable())
                 .collect();
             failures.push(format!(
-                "the stack did not connect within 20 s (no status from: {missing:?}{})",
-                if plant != PlantChoice::Sim && channels.truth.publishers() == 0 {
-                    "; the driver publishes no truth, which se3 run records and scores"
-                } else {
-                    ""
-                }
+                "the stack did not connect within 20 s (no status from: {missing:?})"
             ));
             exit_code = EXIT_NOT_CONNECTED;
             break false;
@@ -466,6 +474,12 @@ pub fn launch_with(
     let mut wall_start = Instant::now();
     let mut cpu_at_stop: HashMap<ProcessKind, f64> = HashMap::new();
     if connected {
+        if truth_from_estimate {
+            tracing::warn!(
+                "the driver publishes no truth: recording the estimate in its place (the tracking figures are against the estimate)"
+            );
+            rec.set_truth_from_estimate(true);
+        }
         tracing::info!(
             instance,
             clock,
@@ -694,7 +708,16 @@ pub fn launch_with(
         skipped_deadlines: plant.skipped_deadlines,
         lost_messages: totals.0 + own.lost,
         rejected_messages: totals.1 + own.rejected,
-        estimator_position_rms_m: built.estimator_position_rms_m,
+        estimator_position_rms_m: if truth_from_estimate {
+            f64::NAN
+        } else {
+            built.estimator_position_rms_m
+        },
+        truth_source: if truth_from_estimate {
+            "estimate"
+        } else {
+            "vehicle"
+        },
         stale_commands: plant.stale_commands,
         failsafe_entries: plant.failsafe_entries,
         failsafe_latency_ms,
@@ -771,8 +794,8 @@ impl Connections {
     }
 
     /// Every stream has its publisher and its subscribers (the recorder's included;
-    /// `sim`: se3-sensors subscribes to the truth too).
-    fn ready(&self, passthrough: bool, sim: bool) -> bool {
+    /// `sim`: se3-sensors subscribes to the truth too; `truth`: a truth is published).
+    fn ready(&self, passthrough: bool, sim: bool, truth: bool) -> bool {
         let truth_subs = if passthrough {
             3
         } else if sim {
@@ -781,8 +804,7 @@ impl Connections {
             1
         };
         let (imu_subs, pose_subs) = if passthrough { (0, 0) } else { (1, 1) };
-        self.truth.publishers() == 1
-            && self.truth.subscribers() >= truth_subs
+        (!truth || (self.truth.publishers() == 1 && self.truth.subscribers() >= truth_subs))
             && self.imu.publishers() == 1
             && self.imu.subscribers() >= imu_subs
             && self.pose.publishers() == 1

@@ -82,6 +82,8 @@ pub struct Recorder<S: Service> {
     pub last_failsafe_entry: Option<VehicleTruth>,
     /// Whether the newest truth taken carried the failsafe flag.
     in_failsafe: bool,
+    /// No vehicle truth exists (a hardware driver): the estimate stands in for it.
+    truth_from_estimate: bool,
 }
 
 fn slot(kind: ProcessKind) -> usize {
@@ -114,7 +116,31 @@ impl<S: Service> Recorder<S> {
             contiguous: None,
             last_failsafe_entry: None,
             in_failsafe: false,
+            truth_from_estimate: false,
         })
+    }
+
+    /// Records the estimate as the truth of its tick (a driver without ground
+    /// truth: the tracking figures are then against the estimate).
+    pub fn set_truth_from_estimate(&mut self, on: bool) {
+        self.truth_from_estimate = on;
+    }
+
+    fn store_truth(&mut self, t: VehicleTruth) {
+        let failsafe = t.has_flag(truth_flags::FAILSAFE);
+        if failsafe && !self.in_failsafe {
+            self.last_failsafe_entry = Some(t);
+        }
+        self.in_failsafe = failsafe;
+        if let Some(s) = self.truths.get_mut(t.header.tick as usize) {
+            *s = Some(t);
+        }
+        if self
+            .newest_truth
+            .is_none_or(|n| t.header.tick >= n.header.tick)
+        {
+            self.newest_truth = Some(t);
+        }
     }
 
     /// Takes everything queued.
@@ -128,19 +154,19 @@ impl<S: Service> Recorder<S> {
             inlet_events?;
         }
         while let Some(t) = self.truth_in.take()? {
-            let failsafe = t.has_flag(truth_flags::FAILSAFE);
-            if failsafe && !self.in_failsafe {
-                self.last_failsafe_entry = Some(t);
+            self.store_truth(t);
+        }
+        while let Some(e) = self.estimate_in.take()? {
+            if let Some(s) = self.estimates.get_mut(e.header.tick as usize) {
+                *s = Some(e);
             }
-            self.in_failsafe = failsafe;
-            if let Some(s) = self.truths.get_mut(t.header.tick as usize) {
-                *s = Some(t);
-            }
-            if self
-                .newest_truth
-                .is_none_or(|n| t.header.tick >= n.header.tick)
-            {
-                self.newest_truth = Some(t);
+            if self.truth_from_estimate {
+                let mut t = VehicleTruth {
+                    header: e.header,
+                    ..Default::default()
+                };
+                t.set_state(&e.state());
+                self.store_truth(t);
             }
         }
         let mut next = self.contiguous.map_or(0, |c| c + 1) as usize;
@@ -148,11 +174,6 @@ impl<S: Service> Recorder<S> {
             next += 1;
         }
         self.contiguous = next.checked_sub(1).map(|c| c as u64);
-        while let Some(e) = self.estimate_in.take()? {
-            if let Some(s) = self.estimates.get_mut(e.header.tick as usize) {
-                *s = Some(e);
-            }
-        }
         while let Some(c) = self.command_in.take()? {
             if let Some(s) = self.commands.get_mut(c.header.tick as usize) {
                 *s = Some(c);

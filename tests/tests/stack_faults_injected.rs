@@ -1,0 +1,426 @@
+//! Issue 5, fault injection on the real processes (the `[faults]` table makes
+//! the publishing process corrupt its own messages, see `se3_core::faults`),
+//! and stalled processes (SIGSTOP/SIGCONT) in realtime:
+//!
+//! - NaN and garbage on every topic: every receiver rejects and counts them,
+//!   nothing non-finite reaches the law or the plant, and the run completes
+//!   with exactly one tick missing per corrupted pipeline message;
+//! - timestamps from the future and the far past on `imu` and `pose` (a
+//!   misbehaving driver): rejected or ignored, counted, the stack keeps flying;
+//! - a stalled controller: the plant's command-timeout failsafe engages and
+//!   ends on SIGCONT;
+//! - a stalled estimator: the controller's failsafe ladder goes to `hold`
+//!   (then `descend`), publishes `FAILSAFE` commands meanwhile, and returns to
+//!   `running` on SIGCONT.
+//!
+//! Timings are printed (`eprintln!`) and asserted only against generous
+//! bounds: this is a shared 2-vCPU VM where 100 ms host stalls happen.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+use iceoryx2::prelude::ipc;
+use se3_core::clock::monotonic_ns;
+use se3_core::msg::{Mode, ProcessKind, Status, command_flags};
+use se3_core::services;
+use se3_tests::stack;
+use se3_tools::run::RunOutcome;
+
+/// `config/stack.toml` plus `extra` tables.
+fn config_with(tag: &str, extra: &str) -> PathBuf {
+    let base = std::fs::read_to_string(stack::config("stack.toml")).expect("config/stack.toml");
+    stack::write_config(tag, &format!("{base}\n{extra}"))
+}
+
+/// Every status a monitor saw: mode changes per process (publish time, kind, mode).
+#[derive(Debug, Default)]
+struct StatusLog {
+    rejected: u64,
+    changes: Vec<(u64, ProcessKind, Mode)>,
+}
+
+impl StatusLog {
+    /// Publish time of the first change of `kind` to `mode` at or after `after_ns`.
+    fn first(&self, kind: ProcessKind, mode: Mode, after_ns: u64) -> Option<u64> {
+        self.changes
+            .iter()
+            .find(|(t, k, m)| *t >= after_ns && *k == kind && *m == mode)
+            .map(|c| c.0)
+    }
+
+    fn modes_of(&self, kind: ProcessKind) -> Vec<Mode> {
+        self.changes
+            .iter()
+            .filter(|c| c.1 == kind)
+            .map(|c| c.2)
+            .collect()
+    }
+}
+
+/// A status subscriber of the test's own (a monitor), subscribed before the
+/// stack starts.
+struct Monitor {
+    stop: Arc<AtomicBool>,
+    thread: std::thread::JoinHandle<StatusLog>,
+}
+
+impl Monitor {
+    fn start(tag: &str) -> Self {
+        let name = stack::unique(tag);
+        let stop = Arc::new(AtomicBool::new(false));
+        let flag = stop.clone();
+        let (ready_tx, ready_rx) = std::sync::mpsc::channel();
+        let thread = std::thread::spawn(move || {
+            let cfg = services::iceoryx_config(Some(&stack::prefix_of(&name))).expect("prefix");
+            let node = services::create_node::<ipc::Service>(&cfg, &name, ProcessKind::Other)
+                .expect("monitor node");
+            let inlet = services::open_channel::<ipc::Service, Status>(&node, &name)
+                .expect("status")
+                .inlet(256)
+                .expect("status subscriber");
+            ready_tx.send(()).expect("ready");
+            let mut log = StatusLog::default();
+            let mut last = [None; 8];
+            loop {
+                let stopping = flag.load(Ordering::Relaxed);
+                inlet.wait(Duration::from_millis(10)).expect("wait");
+                while let Some(s) = inlet.take().expect("take") {
+                    let (Ok(kind), Ok(mode)) = (s.process_kind(), s.mode_kind()) else {
+                        continue;
+                    };
+                    let slot = &mut last[kind as usize % 8];
+                    if *slot != Some(mode) {
+                        *slot = Some(mode);
+                        log.changes.push((s.header.publish_time_ns, kind, mode));
+                    }
+                }
+                if stopping {
+                    break;
+                }
+            }
+            log.rejected = inlet.counters().rejected;
+            log
+        });
+        ready_rx
+            .recv_timeout(Duration::from_secs(10))
+            .expect("the monitor subscribed");
+        Self { stop, thread }
+    }
+
+    fn finish(self) -> StatusLog {
+        self.stop.store(true, Ordering::Relaxed);
+        self.thread.join().expect("monitor thread")
+    }
+}
+
+fn process<'a>(run: &'a RunOutcome, exe: &str) -> &'a se3_tools::run::ProcessReport {
+    run.summary
+        .processes
+        .get(exe)
+        .unwrap_or_else(|| panic!("no report of {exe}"))
+}
+
+/// Every recorded truth and command is finite and every command in range.
+fn assert_recording_is_clean(run: &RunOutcome) {
+    for r in &run.records {
+        assert!(r.state.is_finite(), "non-finite truth at t = {}", r.t);
+        let w = r.command;
+        assert!(
+            w.f.is_finite() && (0.0..=200.0).contains(&w.f) && w.tau.iter().all(|v| v.is_finite()),
+            "bad command at t = {}: {w:?}",
+            r.t
+        );
+    }
+}
+
+#[test]
+fn nan_and_garbage_on_every_topic_are_rejected_counted_and_never_applied() {
+    let _serial = stack::exclusive();
+    let tag = "fgarb";
+    // Lockstep: each corrupted pipeline message costs the plant one lockstep timeout.
+    let pipeline = |topic: &str, from: u64| {
+        format!(
+            "[[faults.inject]]\ntopic = \"{topic}\"\nkind = \"nan\"\nfrom_tick = {from}\ncount = 2\nstride = 200\n\
+             [[faults.inject]]\ntopic = \"{topic}\"\nkind = \"garbage\"\nfrom_tick = {}\ncount = 2\nstride = 200\n",
+            from + 100
+        )
+    };
+    let extra = format!(
+        "[stack]\nlockstep_timeout_ms = 250\n[faults]\nseed = 11\n{}{}{}{}\
+         [[faults.inject]]\ntopic = \"pose\"\nkind = \"nan\"\nfrom_tick = 2000\ncount = 2\nstride = 10\n\
+         [[faults.inject]]\ntopic = \"pose\"\nkind = \"garbage\"\nfrom_tick = 2100\ncount = 2\nstride = 10\n\
+         [[faults.inject]]\ntopic = \"status\"\nkind = \"garbage\"\nprocess = \"sensors\"\ncount = 3\n",
+        pipeline("truth", 1000),
+        pipeline("imu", 1400),
+        pipeline("estimate", 2400),
+        pipeline("command", 2800),
+    );
+    let mut args = stack::run_args(&config_with(tag, &extra), tag);
+    args.scenario.duration = Some(8.0);
+    let monitor = Monitor::start(tag);
+    let run = stack::launch(&args);
+    let statuses = monitor.finish();
+    let s = &run.summary;
+    let rejected = |exe| process(&run, exe).rejected;
+    let own = s.rejected_messages
+        - [
+            "se3-plant",
+            "se3-sensors",
+            "se3-estimator",
+            "se3-controller",
+        ]
+        .iter()
+        .map(|p| rejected(p))
+        .sum::<u64>();
+    eprintln!(
+        "garbage/NaN: exit {}, ticks {}, missing {}, failsafe entries {}, rejected total {} (plant {}, sensors {}, \
+         estimator {}, controller {}, recorder {own}), statuses rejected by the monitor {}, final error {:.4} m, wall {:.1} s",
+        run.exit_code,
+        s.base.ticks,
+        s.ticks_missing,
+        s.failsafe_entries,
+        s.rejected_messages,
+        rejected("se3-plant"),
+        rejected("se3-sensors"),
+        rejected("se3-estimator"),
+        rejected("se3-controller"),
+        statuses.rejected,
+        s.base.final_position_error_m,
+        s.base.wall_time_s
+    );
+    assert_eq!(run.exit_code, 0, "{:?}", s.failures);
+    assert_eq!(s.base.ticks + s.ticks_missing, 4001);
+    // One tick without a truth or a command per corrupted truth, imu, estimate, command.
+    assert_eq!(s.ticks_missing, 16);
+    assert!(
+        s.failsafe_entries >= 16,
+        "{} failsafe entries",
+        s.failsafe_entries
+    );
+    // Each receiver rejected exactly what was corrupted on its inputs.
+    assert_eq!(rejected("se3-sensors"), 4, "truth");
+    assert_eq!(rejected("se3-controller"), 4, "estimate");
+    assert_eq!(rejected("se3-plant"), 4, "command");
+    assert!(rejected("se3-estimator") >= 8, "imu and pose");
+    assert_eq!(own, 12, "the recorder: truth, estimate, command");
+    assert_eq!(statuses.rejected, 3, "garbage statuses seen by a monitor");
+    assert_recording_is_clean(&run);
+    assert!(
+        s.base.final_position_error_m < 0.1,
+        "tracks after the faults: {} m",
+        s.base.final_position_error_m
+    );
+}
+
+#[test]
+fn timestamps_from_the_future_or_the_far_past_on_imu_and_pose_are_rejected_and_the_stack_keeps_flying()
+ {
+    let _serial = stack::exclusive();
+    let tag = "ftime";
+    let fault = |topic: &str, kind: &str, from: u64, stride: u64| {
+        format!(
+            "[[faults.inject]]\ntopic = \"{topic}\"\nkind = \"{kind}\"\nfrom_tick = {from}\ncount = 3\nstride = {stride}\n"
+        )
+    };
+    let extra = format!(
+        "[stack]\nlockstep_timeout_ms = 250\n{}{}{}{}",
+        fault("imu", "future_time", 1000, 100),
+        fault("imu", "past_time", 1500, 100),
+        fault("pose", "future_time", 2000, 10),
+        fault("pose", "past_time", 2500, 10),
+    );
+    let mut args = stack::run_args(&config_with(tag, &extra), tag);
+    args.scenario.duration = Some(8.0);
+    let run = stack::launch(&args);
+    let s = &run.summary;
+    let est = process(&run, "se3-estimator");
+    eprintln!(
+        "timestamps: exit {}, ticks missing {}, estimator rejected {} late {}, failsafe entries {}, \
+         estimator position rms {:.4} m, final error {:.4} m",
+        run.exit_code,
+        s.ticks_missing,
+        est.rejected,
+        est.late,
+        s.failsafe_entries,
+        s.estimator_position_rms_m,
+        s.base.final_position_error_m
+    );
+    assert_eq!(run.exit_code, 0, "{:?}", s.failures);
+    // An IMU sample from the future is held and rejected, one from the past is late:
+    // no estimate, so no command for those six ticks.
+    assert_eq!(s.ticks_missing, 6);
+    assert_eq!(est.late, 3, "imu from the past");
+    // 3 imu jumps not confirmed + 3 fixes far ahead + 3 fixes older than the buffer.
+    assert!(est.rejected >= 9, "estimator rejected {}", est.rejected);
+    assert_recording_is_clean(&run);
+    assert!(
+        s.estimator_position_rms_m < 0.05,
+        "the estimate stays good: {} m",
+        s.estimator_position_rms_m
+    );
+    assert!(
+        s.base.final_position_error_m < 0.1,
+        "{}",
+        s.base.final_position_error_m
+    );
+}
+
+/// Starts a realtime run in a thread; waits until the plant runs; returns the
+/// run's thread, the monitor and the pid of `victim`.
+fn realtime_run(
+    tag: &str,
+    duration_s: f64,
+    victim: ProcessKind,
+) -> (std::thread::JoinHandle<RunOutcome>, Monitor, i32) {
+    let mut args = stack::run_args(&stack::config("stack.toml"), tag);
+    args.lockstep = false;
+    args.scenario.duration = Some(duration_s);
+    let monitor = Monitor::start(tag);
+    let run = std::thread::spawn(move || stack::launch(&args));
+    let name = stack::unique(tag);
+    let pid = stack::wait_for(Duration::from_secs(20), || {
+        stack::pid_of(&stack::prefix_of(&name), &name, victim)
+    })
+    .expect("the victim is up");
+    (run, monitor, pid)
+}
+
+#[test]
+fn a_stalled_controller_trips_the_plant_failsafe_which_ends_on_sigcont() {
+    let _serial = stack::exclusive();
+    let tag = "fstopc";
+    let (run, monitor, pid) = realtime_run(tag, 7.0, ProcessKind::Controller);
+    std::thread::sleep(Duration::from_secs(3));
+    let stopped_ns = monotonic_ns();
+    stack::signal(pid, libc::SIGSTOP);
+    std::thread::sleep(Duration::from_millis(500));
+    let resumed_ns = monotonic_ns();
+    stack::signal(pid, libc::SIGCONT);
+    let run = run.join().expect("run thread");
+    let log = monitor.finish();
+    let s = &run.summary;
+    let entered = log.first(ProcessKind::Plant, Mode::Failsafe, stopped_ns);
+    let left = log.first(ProcessKind::Plant, Mode::Running, resumed_ns);
+    let ms = |a: u64, b: Option<u64>| b.map(|b| b.saturating_sub(a) as f64 * 1e-6);
+    eprintln!(
+        "SIGSTOP controller 500 ms: exit {}, plant failsafe latency {:?} ms (summary: {:?} ms after the last command), \
+         left {:?} ms after SIGCONT, failsafe entries {}, ticks missing {}, final error {:.4} m",
+        run.exit_code,
+        ms(stopped_ns, entered),
+        s.failsafe_latency_ms,
+        ms(resumed_ns, left),
+        s.failsafe_entries,
+        s.ticks_missing,
+        s.base.final_position_error_m
+    );
+    assert_eq!(run.exit_code, 0, "{:?}", s.failures);
+    assert!(s.failsafe_entries >= 1);
+    let latency = s.failsafe_latency_ms.expect("failsafe latency measured");
+    assert!(
+        (20.0..=150.0).contains(&latency),
+        "failsafe {latency} ms after the last command (timeout 20 ms)"
+    );
+    assert!(
+        entered.is_some_and(|t| t < resumed_ns),
+        "entered while stopped"
+    );
+    assert!(
+        left.is_some_and(|t| t - resumed_ns < 1_000_000_000),
+        "left the failsafe within 1 s of SIGCONT: {:?}",
+        log.modes_of(ProcessKind::Plant)
+    );
+    // No command exists for the ticks while the controller was stopped (~250).
+    assert!(s.ticks_missing < 400, "{} ticks missing", s.ticks_missing);
+    assert!(
+        s.base.final_position_error_m < 0.3,
+        "tracks again: {} m",
+        s.base.final_position_error_m
+    );
+}
+
+#[test]
+fn a_stalled_estimator_sends_the_controller_down_its_failsafe_ladder_and_back() {
+    let _serial = stack::exclusive();
+    let tag = "fstope";
+    let (run, monitor, pid) = realtime_run(tag, 12.0, ProcessKind::Estimator);
+    std::thread::sleep(Duration::from_secs(3));
+    let stopped_ns = monotonic_ns();
+    stack::signal(pid, libc::SIGSTOP);
+    // Longer than hold_s (1 s): hold, then descend.
+    std::thread::sleep(Duration::from_millis(1300));
+    let resumed_ns = monotonic_ns();
+    stack::signal(pid, libc::SIGCONT);
+    let run = run.join().expect("run thread");
+    let log = monitor.finish();
+    let s = &run.summary;
+    let c = ProcessKind::Controller;
+    let hold = log.first(c, Mode::Hold, stopped_ns);
+    let descend = log.first(c, Mode::Descend, stopped_ns);
+    let back = log.first(c, Mode::Running, resumed_ns);
+    let ms = |a: u64, b: Option<u64>| b.map(|b| b.saturating_sub(a) as f64 * 1e-6);
+    let failsafe_ticks = run
+        .extra
+        .iter()
+        .filter(|e| e.command_flags & command_flags::FAILSAFE != 0)
+        .count();
+    eprintln!(
+        "SIGSTOP estimator 1.3 s: exit {}, controller hold after {:?} ms, descend after {:?} ms, running {:?} ms after SIGCONT; \
+         modes {:?}; FAILSAFE commands recorded at {failsafe_ticks} ticks; plant failsafe entries {}; ticks missing {}; final error {:.4} m",
+        run.exit_code,
+        ms(stopped_ns, hold),
+        ms(stopped_ns, descend),
+        ms(resumed_ns, back),
+        log.modes_of(c),
+        s.failsafe_entries,
+        s.ticks_missing,
+        s.base.final_position_error_m
+    );
+    assert_eq!(run.exit_code, 0, "{:?}", s.failures);
+    let hold = hold.expect("the controller reported hold");
+    let descend = descend.expect("the controller reported descend");
+    assert!(hold < resumed_ns && descend < resumed_ns && hold < descend);
+    // estimate_timeout_ms = 15; allow for a loaded host.
+    assert!(
+        hold - stopped_ns < 200_000_000,
+        "hold {} ms after SIGSTOP",
+        (hold - stopped_ns) as f64 * 1e-6
+    );
+    // hold_s = 1 s after entering hold.
+    let in_hold_ms = (descend - hold) as f64 * 1e-6;
+    assert!(
+        (900.0..1200.0).contains(&in_hold_ms),
+        "{in_hold_ms} ms in hold"
+    );
+    assert!(
+        back.is_some_and(|t| t - resumed_ns < 1_000_000_000),
+        "back to running within 1 s of SIGCONT"
+    );
+    // The ladder kept the plant fed: FAILSAFE commands for (about) every tick of the stall.
+    assert!(
+        failsafe_ticks > 500,
+        "{failsafe_ticks} ticks commanded by the ladder"
+    );
+    assert!(s.ticks_missing < 100, "{} ticks missing", s.ticks_missing);
+    assert!(
+        s.failsafe_entries <= 1,
+        "the plant's own failsafe stayed (almost) out: {}",
+        s.failsafe_entries
+    );
+    // Recovers: the error the stall caused decays again (the paper's start converges
+    // slowly from 3.4 m, so the bound is loose).
+    let resumed_t = (resumed_ns - stopped_ns) as f64 * 1e-9 + 3.0;
+    let worst_after = run
+        .records
+        .iter()
+        .filter(|r| r.t > resumed_t)
+        .map(|r| (r.state.rho - r.rho_r).norm())
+        .fold(0.0, f64::max);
+    eprintln!("worst error after the stall {worst_after:.3} m");
+    assert!(
+        s.base.final_position_error_m < 0.3 && s.base.final_position_error_m < worst_after,
+        "tracks again: {} m (worst after the stall {worst_after} m)",
+        s.base.final_position_error_m
+    );
+}

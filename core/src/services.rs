@@ -569,6 +569,9 @@ pub struct StackConfig {
     /// (the se3-mavlink driver next to `se3`), or the path of a driver executable
     /// written with the driver kit (`se3 run --plant` overrides).
     pub plant: String,
+    /// Extra command-line arguments for a driver (after the node arguments), e.g.
+    /// its device path (default none; ignored with `plant = "sim"`).
+    pub plant_args: Vec<String>,
 }
 
 /// What `se3 run` starts in place of the vehicle (`stack.plant`).
@@ -612,6 +615,7 @@ impl Default for StackConfig {
             cpu_pinning: CpuPinning::Lockstep,
             pinned_cpu: -1,
             plant: "sim".to_string(),
+            plant_args: Vec::new(),
         }
     }
 }
@@ -633,6 +637,7 @@ pub struct StackParams {
     /// `None`: the highest-numbered allowed CPU.
     pub pinned_cpu: Option<usize>,
     pub plant: PlantChoice,
+    pub plant_args: Vec<String>,
 }
 
 impl StackParams {
@@ -720,6 +725,7 @@ impl StackConfig {
             cpu_pinning: self.cpu_pinning,
             pinned_cpu: usize::try_from(self.pinned_cpu).ok(),
             plant: PlantChoice::parse(&self.plant)?,
+            plant_args: self.plant_args.clone(),
         })
     }
 }

@@ -54,6 +54,54 @@ fn a_driver_written_with_the_kit_flies_the_stack_as_the_simulator_pair_does() {
 }
 
 #[test]
+fn a_driver_without_ground_truth_is_flown_and_scored_against_its_estimate() {
+    // A relative path is relative to where `se3 run` runs (here: the package directory).
+    let driver = std::path::absolute(sim_driver()).expect("absolute");
+    let cwd = std::env::current_dir().expect("cwd");
+    let relative = pathdiff(&driver, &cwd);
+    let config = stack::write_config(
+        "drt",
+        &format!(
+            "{}\n[stack]\nplant = {:?}\nplant_args = [\"--no-truth\"]\n",
+            std::fs::read_to_string(stack::config("stack.toml")).expect("stack.toml"),
+            relative.display().to_string()
+        ),
+    );
+    let mut args = stack::run_args(&config, "drt");
+    args.scenario.duration = Some(4.0);
+    let run = stack::launch(&args);
+    assert_eq!(run.exit_code, 0, "{:?}", run.summary.failures);
+    assert_eq!(run.summary.truth_source, "estimate");
+    assert_eq!(run.summary.ticks_missing, 0);
+    assert!(run.summary.estimator_position_rms_m.is_nan());
+    // The same flight as the native run: scored against the estimate instead of
+    // the truth, the final error differs by the estimator's error (~1 cm).
+    let mut native = stack::run_args(&stack::config("stack.toml"), "drtn");
+    native.scenario.duration = Some(4.0);
+    let native = stack::launch(&native);
+    let (a, b) = (
+        native.summary.base.final_position_error_m,
+        run.summary.base.final_position_error_m,
+    );
+    eprintln!("final error at 4 s: native (truth) {a:.4} m, no-truth driver (estimate) {b:.4} m");
+    assert!((a - b).abs() < 0.05, "{a} vs {b}");
+}
+
+/// `to` relative to `from` (both absolute).
+fn pathdiff(to: &std::path::Path, from: &std::path::Path) -> std::path::PathBuf {
+    let (t, f): (Vec<_>, Vec<_>) = (to.components().collect(), from.components().collect());
+    let common = t.iter().zip(&f).take_while(|(a, b)| a == b).count();
+    let mut out = std::path::PathBuf::new();
+    for _ in common..f.len() {
+        out.push("..");
+    }
+    for c in &t[common..] {
+        out.push(c);
+    }
+    out
+}
+
+#[test]
 fn a_missing_driver_or_a_passthrough_estimator_is_refused_before_anything_starts() {
     let mut args = stack::run_args(&stack::config("stack.toml"), "drx");
     args.plant = Some("/nonexistent/se3-driver".to_string());

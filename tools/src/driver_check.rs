@@ -33,7 +33,8 @@ use crate::cli::ScenarioArgs;
 use crate::run::children;
 use crate::run::resolve::{self, Overrides};
 
-/// `se3 driver-check [--config FILE] [--duration S] [--lockstep] [--json] -- DRIVER [ARGS...]`.
+/// `se3 driver-check [--config FILE] [--duration S] [--lockstep] [--json] -- DRIVER [ARGS...]`
+/// (`--duration` defaults to 5 s here).
 #[derive(Clone, Debug, clap::Args)]
 pub struct DriverCheckArgs {
     #[command(flatten)]

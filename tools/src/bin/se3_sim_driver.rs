@@ -15,6 +15,7 @@
 //! AHRS attitude), `old-fix` (fixes measured 1 s before they are published,
 //! beyond the estimator's buffer), `no-failsafe` (keeps applying the last
 //! command however old), `no-heartbeat` (never publishes a status after the start).
+//! `--no-truth` publishes no truth, as a real vehicle.
 
 use std::process::ExitCode;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -23,7 +24,7 @@ use std::time::Duration;
 use clap::Parser;
 use iceoryx2::prelude::*;
 use se3_core::clock::{PeriodicTimer, monotonic_ns};
-use se3_core::driver::DriverPorts;
+use se3_core::driver::{DriverError, DriverPorts};
 use se3_core::msg::{ClockMode, Mode, ProcessKind};
 use se3_core::process::{self, NodeArgs};
 use se3_core::services::{NodeContext, NodeError};
@@ -53,16 +54,19 @@ struct Args {
     /// Break one rule of the driver contract (for testing checkers).
     #[arg(long, value_enum)]
     r#break: Option<Break>,
+    /// Publish no truth, as a real vehicle (`se3 run` then records the estimate in its place).
+    #[arg(long)]
+    no_truth: bool,
 }
 
 fn main() -> ExitCode {
     let args = Args::parse();
-    let broken = args.r#break;
+    let (broken, truth) = (args.r#break, !args.no_truth);
     process::main(
         ProcessKind::Driver,
         args.node,
         args.wait_for_start,
-        |ctx, shutdown| run::<ipc::Service>(ctx, shutdown, broken),
+        |ctx, shutdown| run::<ipc::Service>(ctx, shutdown, broken, truth),
     )
 }
 
@@ -70,6 +74,7 @@ fn run<S: Service>(
     ctx: &NodeContext,
     shutdown: &AtomicBool,
     broken: Option<Break>,
+    publish_truth: bool,
 ) -> Result<(), NodeError> {
     if let Some(b) = broken {
         tracing::warn!("breaking the driver contract on purpose: {b:?}");
@@ -84,7 +89,7 @@ fn run<S: Service>(
     )?;
     let sensor_cfg: SensorConfig = ctx.config.section("sensors")?;
     let mut sensors = SensorsCore::new(&sensor_cfg, ctx.run.seed, ctx.time)?;
-    let mut ports = DriverPorts::<S>::open(ctx, true, hover)?;
+    let mut ports = DriverPorts::<S>::open(ctx, publish_truth, hover)?;
     tracing::info!(instance = ctx.instance(), clock = %ctx.clock, "se3-sim-driver ready");
     if !ports.wait_for_start(shutdown)? {
         return Ok(ports.stop()?);
@@ -100,21 +105,22 @@ fn run<S: Service>(
     while !stop() {
         let k = plant.tick();
         let mut truth = plant.truth();
-        ports.publish_truth(k, truth)?;
+        skip_invalid(ports.publish_truth(k, truth).map(|_| ()))?;
         truth.header.tick = k;
-        if broken != Some(Break::TickGap) || k.is_multiple_of(2) {
-            if let Some((fix, mut imu)) = sensors.on_truth(&truth) {
-                if let Some(mut fix) = fix {
-                    if broken == Some(Break::OldFix) {
-                        fix.measured_time_ns = fix.measured_time_ns.saturating_sub(1_000_000_000);
-                    }
-                    ports.publish_pose(k, fix)?;
+        let sampled = (broken != Some(Break::TickGap) || k.is_multiple_of(2))
+            .then(|| sensors.on_truth(&truth))
+            .flatten();
+        if let Some((fix, mut imu)) = sampled {
+            if let Some(mut fix) = fix {
+                if broken == Some(Break::OldFix) {
+                    fix.measured_time_ns = fix.measured_time_ns.saturating_sub(1_000_000_000);
                 }
-                if broken == Some(Break::NoAttitude) {
-                    imu.flags = 0;
-                }
-                ports.publish_imu(k, imu)?;
+                skip_invalid(ports.publish_pose(k, fix))?;
             }
+            if broken == Some(Break::NoAttitude) {
+                imu.flags = 0;
+            }
+            skip_invalid(ports.publish_imu(k, imu))?;
         }
         if k >= last_tick {
             break;
@@ -150,4 +156,14 @@ fn run<S: Service>(
         }
     }
     Ok(ports.stop()?)
+}
+
+/// An invalid outgoing message (say, an IMU reading beyond the contract's
+/// range after a crash) is not sent; the kit has counted and logged it. The
+/// driver goes on: the estimator sees a missing sample, not a dead driver.
+fn skip_invalid<T>(sent: Result<T, DriverError>) -> Result<(), DriverError> {
+    match sent {
+        Ok(_) | Err(DriverError::Invalid { .. }) => Ok(()),
+        Err(e) => Err(e),
+    }
 }

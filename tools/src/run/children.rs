@@ -175,6 +175,8 @@ pub struct Launch {
     pub cpu: Option<usize>,
     /// What flies (`stack.plant`).
     pub plant: PlantChoice,
+    /// A driver's own arguments (`stack.plant_args`).
+    pub plant_args: Vec<String>,
 }
 
 impl Launch {
@@ -197,6 +199,9 @@ impl Launch {
         }
         if kind == vehicle(&self.plant) {
             cmd.arg("--wait-for-start");
+        }
+        if kind == ProcessKind::Driver {
+            cmd.args(&self.plant_args);
         }
         cmd.stdin(Stdio::null())
             .stdout(Stdio::null())

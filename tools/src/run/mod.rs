@@ -351,7 +351,13 @@ pub fn launch_with(
         None => children::own_bin_dir()?,
     };
     children::build_if_run_by_cargo(&bin_dir);
-    let plant = resolved.stack.plant.clone();
+    // A relative driver path is relative to where `se3 run` was started.
+    let plant = match &resolved.stack.plant {
+        PlantChoice::Driver(p) => PlantChoice::Driver(
+            std::path::absolute(p).with_context(|| format!("stack.plant = {:?}", p.display()))?,
+        ),
+        other => other.clone(),
+    };
     children::check_binaries_for(&bin_dir, &plant)?;
     let stack = children::processes(&plant);
     let vehicle = children::vehicle(&plant);
@@ -411,6 +417,7 @@ pub fn launch_with(
         busy_poll: args.busy_poll,
         cpu,
         plant: plant.clone(),
+        plant_args: resolved.stack.plant_args.clone(),
     })?;
     for (kind, pid) in kids.pids() {
         tracing::info!(process = kind.executable(), pid, "started");

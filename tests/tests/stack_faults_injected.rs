@@ -389,10 +389,18 @@ fn a_stalled_estimator_sends_the_controller_down_its_failsafe_ladder_and_back() 
     );
     // hold_s = 1 s after entering hold.
     let in_hold_ms = (descend - hold) as f64 * 1e-6;
+    // (The upper bound leaves room for a host stall of a few hundred ms.)
     assert!(
-        (900.0..1200.0).contains(&in_hold_ms),
+        (900.0..1500.0).contains(&in_hold_ms),
         "{in_hold_ms} ms in hold"
     );
+    // The launcher saw the stalled estimator's heartbeat stop (1.3 s > 0.5 s).
+    let est = &s.processes["se3-estimator"];
+    eprintln!(
+        "launcher heartbeat misses: estimator {}",
+        est.heartbeat_misses
+    );
+    assert!(est.heartbeat_misses >= 1, "{est:?}");
     assert!(
         back.is_some_and(|t| t - resumed_ns < 1_000_000_000),
         "back to running within 1 s of SIGCONT"

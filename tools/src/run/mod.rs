@@ -121,6 +121,9 @@ pub struct ProcessReport {
     pub deadline_misses: u64,
     /// Times it was restarted (`--restart`).
     pub restarts: u32,
+    /// Heartbeat silences: no status for over 5 status periods (at least 0.5 s)
+    /// while the run went on (a stalled or hung process), one per episode.
+    pub heartbeat_misses: u64,
 }
 
 /// The summary of `se3 run`: the keys of `se3 sim`, then the stack's.
@@ -478,6 +481,7 @@ pub fn launch_with(
         std::thread::sleep(Duration::from_millis(5));
     };
 
+    let mut heartbeat = HeartbeatWatch::default();
     let mut wall_start = Instant::now();
     let mut cpu_at_stop: HashMap<ProcessKind, f64> = HashMap::new();
     if connected {
@@ -517,6 +521,9 @@ pub fn launch_with(
         };
         let mut stop_at: Option<Instant> = None;
         let mut pending_restarts: Vec<(ProcessKind, Instant)> = Vec::new();
+        heartbeat.deadline_ns = (resolved.stack.status_period * 5)
+            .max(Duration::from_millis(500))
+            .as_nanos() as u64;
         let mut progress_sent: Option<u64> = None;
         let mut finished_at: Option<Instant> = None;
         // After a child died: keep recording until the plant's failsafe is on record
@@ -598,6 +605,10 @@ pub fn launch_with(
                 }
             }
             pending_restarts.retain(|(_, at)| *at > now);
+            let pending: Vec<ProcessKind> = pending_restarts.iter().map(|(k, _)| *k).collect();
+            heartbeat.check(&rec, stack, |k| {
+                unexpected.contains_key(&k) || pending.contains(&k)
+            });
             peers.poll(&node, monotonic_ns(), |e| tracing::warn!("peer lost: {e}"));
             if stop_at.is_some()
                 && rec
@@ -680,6 +691,7 @@ pub fn launch_with(
                 late: s.late,
                 deadline_misses: s.deadline_misses,
                 restarts: kids.restart_count(c.kind),
+                heartbeat_misses: heartbeat.misses(c.kind),
             },
         );
     }
@@ -772,6 +784,47 @@ impl std::fmt::Display for ProcessReport {
             self.lost,
             self.late
         )
+    }
+}
+
+/// The launcher's heartbeat deadline on every child's `status` while the run goes on.
+#[derive(Default)]
+struct HeartbeatWatch {
+    deadline_ns: u64,
+    /// Per process slot: silent now, and silences so far.
+    silent: [bool; 8],
+    misses: [u64; 8],
+}
+
+impl HeartbeatWatch {
+    fn check(
+        &mut self,
+        rec: &Recorder<ipc::Service>,
+        stack: &[ProcessKind],
+        excused: impl Fn(ProcessKind) -> bool,
+    ) {
+        let now = monotonic_ns();
+        for &k in stack {
+            let i = k as usize % 8;
+            let rx = rec.status_rx_ns(k);
+            let silent_for = now.saturating_sub(rx);
+            let silent = rx > 0 && silent_for > self.deadline_ns && !excused(k);
+            if silent && !self.silent[i] {
+                self.misses[i] += 1;
+                tracing::warn!(
+                    "no heartbeat from {} for {:.0} ms (stalled or hung?)",
+                    k.executable(),
+                    silent_for as f64 * 1e-6
+                );
+            } else if !silent && self.silent[i] {
+                tracing::info!("{}: heartbeat back", k.executable());
+            }
+            self.silent[i] = silent;
+        }
+    }
+
+    fn misses(&self, k: ProcessKind) -> u64 {
+        self.misses[k as usize % 8]
     }
 }
 

@@ -75,6 +75,8 @@ pub struct Recorder<S: Service> {
     estimates: Vec<Option<StateEstimate>>,
     commands: Vec<Option<ActuatorCommand>>,
     statuses: [Option<Status>; 8],
+    /// When the last status of each process arrived (`CLOCK_MONOTONIC`, ns).
+    status_rx_ns: [u64; 8],
     newest_truth: Option<VehicleTruth>,
     /// Every truth up to this tick is recorded (`None`: not even tick 0).
     contiguous: Option<u64>,
@@ -112,6 +114,7 @@ impl<S: Service> Recorder<S> {
             estimates: vec![None; n],
             commands: vec![None; n],
             statuses: [None; 8],
+            status_rx_ns: [0; 8],
             newest_truth: None,
             contiguous: None,
             last_failsafe_entry: None,
@@ -182,6 +185,7 @@ impl<S: Service> Recorder<S> {
         while let Some(s) = self.status_in.take()? {
             if let Ok(kind) = s.process_kind() {
                 self.statuses[slot(kind)] = Some(s);
+                self.status_rx_ns[slot(kind)] = se3_core::clock::monotonic_ns();
             }
         }
         Ok(())
@@ -190,6 +194,11 @@ impl<S: Service> Recorder<S> {
     /// Every truth up to this tick is recorded.
     pub fn contiguous(&self) -> Option<u64> {
         self.contiguous
+    }
+
+    /// When the last status of `kind` arrived (0: never), ns.
+    pub fn status_rx_ns(&self, kind: ProcessKind) -> u64 {
+        self.status_rx_ns[slot(kind)]
     }
 
     pub fn status(&self, kind: ProcessKind) -> Option<&Status> {

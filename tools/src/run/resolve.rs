@@ -152,6 +152,15 @@ pub fn resolve_text(
     // The whole file, the stack's tables included, is validated by `Scenario`.
     let resolved_text = toml::to_string(&table).context("cannot re-serialise the config")?;
     let scenario = Scenario::from_toml(&resolved_text, origin)?;
+    // The stack has one IMU sample per tick: the estimator's nominal rate (its
+    // buffer and its time tolerance) must be the control rate.
+    let (imu, control) = (scenario.estimator.imu_rate_hz, scenario.sim.control_rate_hz);
+    if (imu - control).abs() > 1e-9 * control {
+        bail!(
+            "invalid config {origin}: estimator.imu_rate_hz = {imu} must equal sim.control_rate_hz = {control} \
+             (one IMU sample per tick)"
+        );
+    }
     let sensors = scenario.sensors.clone();
     let estimator = scenario.estimator.clone();
     let stack = scenario
@@ -243,6 +252,25 @@ mod tests {
         assert_eq!(c.kind_name(), "lee");
         let s: SensorConfig = back.section("sensors").expect("sensors");
         assert!(s.ideal);
+    }
+
+    #[test]
+    fn an_imu_rate_other_than_the_control_rate_is_refused() {
+        let e = resolve_text(
+            "[sim]\ncontrol_rate_hz = 1000.0\n",
+            "t",
+            &args(),
+            &Overrides::default(),
+        )
+        .expect_err("mismatch");
+        assert!(e.to_string().contains("estimator.imu_rate_hz = 500"), "{e}");
+        resolve_text(
+            "[sim]\ncontrol_rate_hz = 1000.0\n[estimator]\nimu_rate_hz = 1000.0\n",
+            "t",
+            &args(),
+            &Overrides::default(),
+        )
+        .expect("matching rates");
     }
 
     #[test]

@@ -14,14 +14,12 @@
 //!
 //! Bench use only: the vehicle sees thrust commands. On hardware, props off.
 
-use std::path::PathBuf;
 use std::process::{Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use iceoryx2::prelude::*;
-use se3_core::clock::monotonic_ns;
 use se3_core::msg::{
     ActuatorCommand, ControlCommand, ImuSample, Mode, PoseFix, ProcessKind, RunControl, Status,
     VehicleTruth, command_flags, imu_flags,
@@ -137,12 +135,11 @@ pub fn run(args: &DriverCheckArgs, shutdown: &AtomicBool) -> Result<Report> {
     let mut table = resolved.table.clone();
     if args.lockstep {
         // A short lockstep timeout, so that the outage is seen within the run.
-        if let Some(toml::Value::Table(s)) = table.get_mut("stack") {
+        let stack = table
+            .entry("stack")
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        if let Some(s) = stack.as_table_mut() {
             s.insert("lockstep_timeout_ms".into(), toml::Value::Float(100.0));
-        } else {
-            let mut s = toml::Table::new();
-            s.insert("lockstep_timeout_ms".into(), toml::Value::Float(100.0));
-            table.insert("stack".into(), toml::Value::Table(s));
         }
     }
     let failsafe_deadline = if args.lockstep {
@@ -480,7 +477,6 @@ pub fn run(args: &DriverCheckArgs, shutdown: &AtomicBool) -> Result<Report> {
             Mode::try_from(last.mode).map_or("?", |m| m.as_str())
         ),
     );
-    let _ = monotonic_ns();
     Ok(finish(args, duration_s, rules))
 }
 
@@ -575,9 +571,4 @@ pub fn print(report: &Report) {
     } else {
         println!("broken: {}", report.failed().join(", "));
     }
-}
-
-/// Where a workspace binary is (for tests and docs): next to `se3`.
-pub fn sibling(exe: &str) -> Result<PathBuf> {
-    Ok(children::own_bin_dir()?.join(exe))
 }

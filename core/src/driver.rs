@@ -25,11 +25,11 @@ use iceoryx2::prelude::*;
 use crate::clock::{TimeBase, monotonic_ns};
 use crate::msg::{
     ActuatorCommand, ControlCommand, Header, ImuSample, Invalid, Message, Mode, PoseFix,
-    ProcessKind, RECORDER_WINDOW_TICKS, RunControl, Status, VehicleTruth,
+    ProcessKind, RunControl, Status, VehicleTruth,
 };
 use crate::services::{
     self, ContractError, FailsafeMode, Inlet, NodeContext, NodeError, Outlet, PIPELINE_BUFFER,
-    PeerWatch, RateLimit, StatusReporter, Topic,
+    PeerWatch, RateLimit, RecorderPace, StatusReporter, Topic,
 };
 use crate::tick::MAX_TICK_JUMP;
 use crate::{STANDARD_GRAVITY, Wrench};
@@ -221,7 +221,7 @@ pub struct DriverPorts<S: Service> {
     command: Option<(ActuatorCommand, u64)>,
     /// Commands for a tick after the one asked for (kept for later).
     early: Option<(ActuatorCommand, u64)>,
-    recorded: u64,
+    pace: RecorderPace,
     outgoing_rejected: u64,
     log: RateLimit,
     /// Before the first command, its grace period runs from here.
@@ -287,7 +287,7 @@ impl<S: Service> DriverPorts<S> {
             watchdog: CommandWatchdog::new(timeout, ctx.stack.failsafe, hover_thrust_n),
             command: None,
             early: None,
-            recorded: 0,
+            pace: RecorderPace::default(),
             outgoing_rejected: 0,
             log: RateLimit::new(1_000_000_000),
             started_ns: monotonic_ns(),
@@ -478,25 +478,10 @@ impl<S: Service> DriverPorts<S> {
     }
 
     /// Lockstep under a launcher: waits until the recorder is within
-    /// [`RECORDER_WINDOW_TICKS`] of `tick`, so the recording loses nothing.
+    /// [`crate::msg::RECORDER_WINDOW_TICKS`] of `tick`, so the recording loses nothing.
     pub fn pace(&mut self, tick: u64, shutdown: &AtomicBool) -> Result<(), DriverError> {
-        if !(self.lockstep && self.wait_for_start) {
-            return Ok(());
-        }
-        let take = |control_in: &Inlet<S, RunControl>, up_to: &mut u64| {
-            while let Some(c) = control_in.take()? {
-                if ControlCommand::try_from(c.command) == Ok(ControlCommand::Progress) {
-                    *up_to = (*up_to).max(c.tick);
-                }
-            }
-            Ok::<(), ContractError>(())
-        };
-        if tick.is_multiple_of(256) || tick >= self.recorded + RECORDER_WINDOW_TICKS {
-            take(&self.control_in, &mut self.recorded)?;
-        }
-        while tick >= self.recorded + RECORDER_WINDOW_TICKS && !shutdown.load(Ordering::Relaxed) {
-            self.control_in.wait(Duration::from_millis(10))?;
-            take(&self.control_in, &mut self.recorded)?;
+        if self.lockstep && self.wait_for_start {
+            self.pace.wait(&self.control_in, tick, shutdown)?;
         }
         Ok(())
     }
@@ -535,8 +520,7 @@ impl<S: Service> DriverPorts<S> {
     /// The last status (`stopped`), then the summary line.
     pub fn stop(&mut self) -> Result<(), DriverError> {
         self.housekeeping()?;
-        self.set_mode(Mode::Stopped)?;
-        self.status.publish_now()?;
+        self.status.publish_stopped()?;
         let s = self.status.status;
         tracing::info!(
             imu = s.published,

@@ -57,7 +57,8 @@ use crate::msg::{self, Message, ProcessKind};
 
 mod ports;
 pub use ports::{
-    Inlet, InletCounters, Outlet, PeerEvent, PeerWatch, RateLimit, SilenceWatch, StatusReporter,
+    Inlet, InletCounters, Outlet, PeerEvent, PeerWatch, RateLimit, RecorderPace, SilenceWatch,
+    StatusReporter,
 };
 
 /// Root of every service name.

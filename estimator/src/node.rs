@@ -341,8 +341,7 @@ where
         status.maybe_publish(now)?;
         peers.poll(&node, now, |e| tracing::warn!("peer lost: {e}"));
     }
-    status.set_mode(Mode::Stopped)?;
-    status.publish_now()?;
+    status.publish_stopped()?;
     if let Err(e) = log.write() {
         tracing::warn!("cannot write the timing log: {e}");
     }
@@ -486,8 +485,7 @@ where
             peers.poll(&node, now, |e| tracing::warn!("peer lost: {e}"));
         }
     }
-    status.set_mode(Mode::Stopped)?;
-    status.publish_now()?;
+    status.publish_stopped()?;
     if let Err(e) = log.write() {
         tracing::warn!("cannot write the timing log: {e}");
     }

@@ -36,8 +36,8 @@ use se3_core::clock::{
     self, PeriodicTimer, TimeBase, TimingLog, WaitStrategy, WaitWindow, monotonic_ns,
 };
 use se3_core::msg::{
-    ActuatorCommand, ClockMode, ControlCommand, Mode, ProcessKind, RECORDER_WINDOW_TICKS,
-    RunControl, Status, VehicleTruth, truth_flags,
+    ActuatorCommand, ClockMode, ControlCommand, Mode, ProcessKind, RunControl, Status,
+    VehicleTruth, truth_flags,
 };
 use se3_core::services::{
     self, FailsafeMode, NodeContext, NodeError, PIPELINE_BUFFER, PeerWatch, StatusReporter,
@@ -331,8 +331,7 @@ where
 }
 
 fn stop<S: Service>(io: &mut Io<S>) -> Result<(), NodeError> {
-    io.status.set_mode(Mode::Stopped)?;
-    io.status.publish_now()?;
+    io.status.publish_stopped()?;
     let s = io.status.status;
     tracing::info!(
         ticks = s.published,
@@ -501,20 +500,6 @@ fn take_commands<S: Service>(
     Ok(())
 }
 
-/// The newest `Progress` tick on the control topic (`current` if none).
-fn recorded_up_to<S: Service>(
-    control_in: &services::Inlet<S, RunControl>,
-    current: u64,
-) -> Result<u64, NodeError> {
-    let mut up_to = current;
-    while let Some(c) = control_in.take()? {
-        if ControlCommand::try_from(c.command) == Ok(ControlCommand::Progress) {
-            up_to = up_to.max(c.tick);
-        }
-    }
-    Ok(up_to)
-}
-
 #[allow(clippy::too_many_arguments)]
 fn run_lockstep<S: Service>(
     ctx: &NodeContext,
@@ -527,19 +512,13 @@ fn run_lockstep<S: Service>(
 ) -> Result<(), NodeError> {
     let timeout_ns = ctx.stack.lockstep_timeout.as_nanos() as u64;
     let mut late = 0u64;
-    let mut recorded = 0u64;
+    let mut pace = services::RecorderPace::default();
     io.publish_truth(core)?;
     while core.tick() < last_tick && !shutdown.load(Ordering::Relaxed) {
         let k = core.tick();
         // Stay within the recorder's window, so that it never loses a sample.
         if let Some(control_in) = recorder {
-            if k.is_multiple_of(256) || k >= recorded + RECORDER_WINDOW_TICKS {
-                recorded = recorded_up_to(control_in, recorded)?;
-            }
-            while k >= recorded + RECORDER_WINDOW_TICKS && !shutdown.load(Ordering::Relaxed) {
-                control_in.wait(Duration::from_millis(10))?;
-                recorded = recorded_up_to(control_in, recorded)?;
-            }
+            pace.wait(control_in, k, shutdown)?;
         }
         let published_ns = monotonic_ns();
         let mut command = None;

@@ -17,7 +17,49 @@ use iceoryx2::prelude::*;
 
 use super::{ContractError, EVENT_PUBLISHER_DEAD};
 use crate::clock::monotonic_ns;
-use crate::msg::{ClockMode, Header, Invalid, Message, Mode, ProcessKind, Status};
+use crate::msg::{
+    ClockMode, ControlCommand, Header, Invalid, Message, Mode, ProcessKind, RECORDER_WINDOW_TICKS,
+    RunControl, Status,
+};
+
+/// Lockstep pacing by the launcher's recording: the vehicle process (plant or
+/// driver) stays within [`RECORDER_WINDOW_TICKS`] of the newest `Progress`
+/// tick on the control topic, so the recorder never loses a sample.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct RecorderPace {
+    recorded: u64,
+}
+
+impl RecorderPace {
+    /// Before publishing tick `tick`: waits (in 10 ms listener waits) while the
+    /// recorder is a whole window behind; returns early on `shutdown`.
+    pub fn wait<S: Service>(
+        &mut self,
+        control_in: &Inlet<S, RunControl>,
+        tick: u64,
+        shutdown: &std::sync::atomic::AtomicBool,
+    ) -> Result<(), ContractError> {
+        let stopped = || shutdown.load(std::sync::atomic::Ordering::Relaxed);
+        if tick.is_multiple_of(256) || tick >= self.recorded + RECORDER_WINDOW_TICKS {
+            self.take(control_in)?;
+        }
+        while tick >= self.recorded + RECORDER_WINDOW_TICKS && !stopped() {
+            control_in.wait(std::time::Duration::from_millis(10))?;
+            self.take(control_in)?;
+        }
+        Ok(())
+    }
+
+    /// Takes the queued `Progress` ticks.
+    fn take<S: Service>(&mut self, control_in: &Inlet<S, RunControl>) -> Result<(), ContractError> {
+        while let Some(c) = control_in.take()? {
+            if ControlCommand::try_from(c.command) == Ok(ControlCommand::Progress) {
+                self.recorded = self.recorded.max(c.tick);
+            }
+        }
+        Ok(())
+    }
+}
 
 /// At most one log line per `period_ns`, counting what it suppressed.
 #[derive(Clone, Copy, Debug)]
@@ -517,6 +559,12 @@ impl<S: Service> StatusReporter<S> {
             self.publish_now()?;
         }
         Ok(())
+    }
+
+    /// The last status of a process: mode `stopped`, published once.
+    pub fn publish_stopped(&mut self) -> Result<(), ContractError> {
+        self.status.mode = Mode::Stopped.into();
+        self.publish_now()
     }
 
     /// Publishes if the period has elapsed.

@@ -32,8 +32,13 @@ pub fn monotonic_ns() -> u64 {
 }
 
 /// Sleeps until `CLOCK_MONOTONIC` reaches `deadline_ns` (absolute, restarts after signals
-/// unless `stop` returns true). Returns immediately if the deadline has passed.
+/// unless `stop` returns true). Returns immediately if the deadline has passed: without
+/// entering the kernel, because `clock_nanosleep` on a past deadline is not free (27 µs p50
+/// on the 2-vCPU VM of docs/latency.md, which spin and hybrid ticks used to pay after spinning).
 pub fn sleep_until_ns(deadline_ns: u64, stop: impl Fn() -> bool) {
+    if monotonic_ns() >= deadline_ns {
+        return;
+    }
     let ts = libc::timespec {
         tv_sec: (deadline_ns / 1_000_000_000) as libc::time_t,
         tv_nsec: (deadline_ns % 1_000_000_000) as libc::c_long,
@@ -118,6 +123,31 @@ pub fn pin_to_cpu(cpu: usize) -> bool {
     unsafe { libc::sched_setaffinity(0, size_of::<libc::cpu_set_t>(), &set) == 0 }
 }
 
+/// Restricts the calling thread to the `cpus` (e.g. back to what
+/// [`allowed_cpus`] returned before a [`pin_to_cpu`]). Returns false if refused.
+pub fn set_allowed_cpus(cpus: &[usize]) -> bool {
+    // SAFETY: an all-zero cpu_set_t is a valid empty set; CPU_SET writes inside it.
+    let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
+    for &c in cpus.iter().filter(|&&c| c < libc::CPU_SETSIZE as usize) {
+        unsafe { libc::CPU_SET(c, &mut set) };
+    }
+    // SAFETY: `set` is a valid cpu_set_t of the size passed; pid 0 is the calling thread.
+    !cpus.is_empty()
+        && unsafe { libc::sched_setaffinity(0, size_of::<libc::cpu_set_t>(), &set) == 0 }
+}
+
+/// CPU time the calling thread has used (user + system), s (`RUSAGE_THREAD`).
+pub fn thread_cpu_seconds() -> f64 {
+    // SAFETY: an all-zero rusage is valid; getrusage writes inside it.
+    let mut u: libc::rusage = unsafe { std::mem::zeroed() };
+    // SAFETY: `u` is a valid, writable rusage.
+    if unsafe { libc::getrusage(libc::RUSAGE_THREAD, &mut u) } != 0 {
+        return f64::NAN;
+    }
+    let s = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
+    s(u.ru_utime) + s(u.ru_stime)
+}
+
 /// Asks the kernel to send `signal` to this process when its parent dies
 /// (`PR_SET_PDEATHSIG`), so children of a killed launcher do not linger.
 pub fn die_with_parent(signal: i32) -> bool {
@@ -149,6 +179,76 @@ impl WaitStrategy {
     }
 }
 
+/// Where the processes of a latency run run (`latency.placement`).
+///
+/// On the 2-vCPU VM of docs/latency.md a wake-up that crosses vCPUs costs
+/// ≈ 35 µs (the woken vCPU was halted: the host must run it again), one on the
+/// same vCPU ≈ 1 µs, so where the stages sit matters more than how they wait.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Placement {
+    /// The OS places every process (default; what `se3 run` does in realtime).
+    #[default]
+    Os,
+    /// Every process, the launcher and the baselines on one CPU (the last
+    /// allowed): no wake-up inside the pipeline crosses CPUs.
+    OneCpu,
+    /// The plant alone on the first allowed CPU, sensors, estimator,
+    /// controller and the launcher on the last: two hops cross CPUs (truth,
+    /// command), the two in between stay on one.
+    Split,
+    /// Consecutive stages on different CPUs (plant and estimator on the first
+    /// allowed CPU, sensors and controller on the second): every hop crosses CPUs.
+    Alternate,
+}
+
+/// The process each pipeline stage waits for (its upstream).
+pub fn upstream_of(process: &str) -> Option<&'static str> {
+    match process {
+        "sensors" => Some("plant"),
+        "estimator" => Some("sensors"),
+        "controller" => Some("estimator"),
+        "plant" => Some("controller"),
+        _ => None,
+    }
+}
+
+impl Placement {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Placement::Os => "os",
+            Placement::OneCpu => "one-cpu",
+            Placement::Split => "split",
+            Placement::Alternate => "alternate",
+        }
+    }
+
+    /// The CPU of `process` (`plant`, `sensors`, `estimator`, `controller`,
+    /// `launcher`) among the `cpus` (ascending), or `None` to leave it to the OS.
+    pub fn cpu_of(self, process: &str, cpus: &[usize]) -> Option<usize> {
+        let (first, last) = (*cpus.first()?, *cpus.last()?);
+        match self {
+            Placement::Os => None,
+            Placement::OneCpu => Some(last),
+            Placement::Split => Some(if process == "plant" { first } else { last }),
+            Placement::Alternate => Some(match process {
+                "sensors" | "controller" => cpus.get(1).copied().unwrap_or(first),
+                _ => first,
+            }),
+        }
+    }
+
+    /// Whether `process` and its upstream certainly share a CPU (then a hybrid
+    /// wait blocks: a wake-up on the same CPU is cheap and polling would only
+    /// take the CPU from the upstream that must run).
+    pub fn shares_cpu_with_upstream(self, process: &str, cpus: &[usize]) -> bool {
+        match (upstream_of(process), self.cpu_of(process, cpus)) {
+            (Some(up), Some(mine)) => self.cpu_of(up, cpus) == Some(mine),
+            _ => false,
+        }
+    }
+}
+
 /// `[latency]` of the resolved file: written by `se3 latency`, absent (all
 /// defaults: event waits, no log, normal scheduling) in `se3 run`.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -168,6 +268,12 @@ pub struct LatencyConfig {
     pub hybrid_after_us: f64,
     /// Rows each log can hold (default 1 800 000 = 1 h at 500 Hz; preallocated only when logging).
     pub log_capacity: u64,
+    /// CPU placement of the processes (default `os`: no pinning).
+    pub placement: Placement,
+    /// The CPUs the placement chooses from (default empty: the CPUs this
+    /// process may run on; `se3 latency` writes its own set, which children
+    /// forked from a pinned thread would otherwise not see).
+    pub cpus: Vec<usize>,
 }
 
 impl Default for LatencyConfig {
@@ -180,6 +286,8 @@ impl Default for LatencyConfig {
             hybrid_before_us: 150.0,
             hybrid_after_us: 250.0,
             log_capacity: 1_800_000,
+            placement: Placement::Os,
+            cpus: Vec::new(),
         }
     }
 }
@@ -205,6 +313,28 @@ pub struct LatencyParams {
     pub hybrid_before_ns: u64,
     pub hybrid_after_ns: u64,
     pub log_capacity: usize,
+    pub placement: Placement,
+    /// The CPUs the placement chooses from, ascending, never empty unless the kernel refused to tell.
+    pub cpus: Vec<usize>,
+}
+
+impl LatencyParams {
+    /// The CPU of `process` under the placement.
+    pub fn cpu_of(&self, process: &str) -> Option<usize> {
+        self.placement.cpu_of(process, &self.cpus)
+    }
+
+    /// How `process` waits for its input: `wait`, except that a hybrid wait
+    /// blocks when the placement puts the process on its upstream's CPU.
+    pub fn input_wait(&self, process: &str) -> WaitStrategy {
+        if self.wait == WaitStrategy::Hybrid
+            && self.placement.shares_cpu_with_upstream(process, &self.cpus)
+        {
+            WaitStrategy::Event
+        } else {
+            self.wait
+        }
+    }
 }
 
 impl Default for LatencyParams {
@@ -232,6 +362,15 @@ impl LatencyConfig {
             hybrid_before_ns: us("hybrid_before_us", self.hybrid_before_us, 1e4)?,
             hybrid_after_ns: us("hybrid_after_us", self.hybrid_after_us, 1e4)?,
             log_capacity: self.log_capacity.min(10_000_000) as usize,
+            placement: self.placement,
+            cpus: if self.cpus.is_empty() {
+                allowed_cpus()
+            } else {
+                let mut c = self.cpus.clone();
+                c.sort_unstable();
+                c.dedup();
+                c
+            },
         })
     }
 }
@@ -265,10 +404,12 @@ pub fn scheduling_policy() -> String {
     }
 }
 
-/// Applies `--rt` for a process (FIFO at [`realtime_priority`], `mlockall`) and
-/// returns a line saying what was obtained (logged by the node; refusals are not fatal).
+/// Applies a node's latency settings: 1 ns timer slack, `latency.placement`, and `--rt`
+/// (FIFO at [`realtime_priority`], `mlockall`); returns a line saying what was obtained
+/// (logged by the node; refusals are not fatal).
 pub fn apply_latency_scheduling(params: &LatencyParams, process: &str) -> String {
     set_timer_slack_ns(1);
+    let pinned = apply_placement(params, process);
     if params.realtime {
         let rt = try_realtime(realtime_priority(process), true);
         if !rt.fifo || !rt.memory_locked {
@@ -278,9 +419,29 @@ pub fn apply_latency_scheduling(params: &LatencyParams, process: &str) -> String
                 "--rt refused by the system (needs CAP_SYS_NICE / CAP_IPC_LOCK or rlimits): continuing unprivileged"
             );
         }
-        format!("{}, mlockall {}", scheduling_policy(), rt.memory_locked)
+        format!(
+            "{}, mlockall {}{pinned}",
+            scheduling_policy(),
+            rt.memory_locked
+        )
     } else {
-        format!("{}, mlockall false", scheduling_policy())
+        format!("{}, mlockall false{pinned}", scheduling_policy())
+    }
+}
+
+/// Pins the calling thread where `latency.placement` puts `process`; returns
+/// the suffix of the scheduling text (`", cpu 1"`, or empty when the OS places it).
+pub fn apply_placement(params: &LatencyParams, process: &str) -> String {
+    match params.cpu_of(process) {
+        Some(c) if pin_to_cpu(c) => format!(", cpu {c}"),
+        Some(c) => {
+            tracing::warn!(
+                cpu = c,
+                "latency.placement: cannot pin to the CPU; running unpinned"
+            );
+            ", unpinned (refused)".to_string()
+        }
+        None => String::new(),
     }
 }
 
@@ -384,12 +545,12 @@ impl PipelineTiming {
         let params = latency_params(&ctx.config)?;
         let mut log = TimingLog::new(&params, process, PIPELINE_COLUMNS);
         let sched = apply_latency_scheduling(&params, process);
-        log.set_info(format!("{process}: {sched}, wait {}", params.wait.as_str()));
         let strategy = if ctx.busy_poll {
             WaitStrategy::Spin
         } else {
-            params.wait
+            params.input_wait(process)
         };
+        log.set_info(format!("{process}: {sched}, wait {}", strategy.as_str()));
         let window = WaitWindow::new(&params, ctx.time.dt_ns);
         Ok(Self {
             params,
@@ -669,6 +830,110 @@ mod tests {
             std::thread::spawn(move || pin_to_cpu(last) && allowed_cpus() == vec![last]).join();
         assert_eq!(pinned.ok(), Some(true));
         assert!(!pin_to_cpu(1 << 20));
+        let restored = std::thread::spawn(move || {
+            pin_to_cpu(last) && set_allowed_cpus(&cpus) && allowed_cpus() == cpus
+        })
+        .join();
+        assert_eq!(restored.ok(), Some(true));
+        assert!(!set_allowed_cpus(&[]));
+    }
+
+    #[test]
+    fn a_busy_thread_uses_cpu_time() {
+        let t0 = thread_cpu_seconds();
+        busy_wait_ns(20_000_000);
+        assert!(
+            thread_cpu_seconds() - t0 > 0.005,
+            "{}",
+            thread_cpu_seconds() - t0
+        );
+    }
+
+    #[test]
+    fn placements_put_the_stages_on_one_cpu_or_alternate_them() {
+        let two = [0, 1];
+        for p in ["plant", "sensors", "estimator", "controller", "launcher"] {
+            assert_eq!(Placement::Os.cpu_of(p, &two), None);
+            assert_eq!(Placement::OneCpu.cpu_of(p, &two), Some(1));
+        }
+        let alt = |p| Placement::Alternate.cpu_of(p, &two);
+        assert_eq!(
+            [
+                alt("plant"),
+                alt("sensors"),
+                alt("estimator"),
+                alt("controller")
+            ],
+            [Some(0), Some(1), Some(0), Some(1)],
+            "every hop crosses CPUs"
+        );
+        assert_eq!(Placement::Alternate.cpu_of("sensors", &[3]), Some(3));
+        let split = |p| Placement::Split.cpu_of(p, &two);
+        assert_eq!(
+            [
+                split("plant"),
+                split("sensors"),
+                split("estimator"),
+                split("controller")
+            ],
+            [Some(0), Some(1), Some(1), Some(1)]
+        );
+        assert_eq!(split("launcher"), Some(1));
+        assert_eq!(Placement::OneCpu.cpu_of("plant", &[]), None);
+        let c: LatencyConfig = toml::from_str("placement = \"one-cpu\"").expect("toml");
+        assert_eq!(c.placement, Placement::OneCpu);
+        assert!(toml::from_str::<LatencyConfig>("placement = \"one\"").is_err());
+    }
+
+    #[test]
+    fn a_hybrid_wait_polls_only_for_an_input_from_another_cpu() {
+        let params = |placement| {
+            LatencyConfig {
+                wait: WaitStrategy::Hybrid,
+                placement,
+                cpus: vec![1, 0],
+                ..Default::default()
+            }
+            .validate()
+            .expect("valid")
+        };
+        let waits = |p: &LatencyParams| {
+            ["plant", "sensors", "estimator", "controller"].map(|n| p.input_wait(n))
+        };
+        let (h, e) = (WaitStrategy::Hybrid, WaitStrategy::Event);
+        let split = params(Placement::Split);
+        assert_eq!(split.cpus, vec![0, 1]);
+        assert_eq!(waits(&split), [h, h, e, e], "truth and command cross CPUs");
+        assert_eq!(waits(&params(Placement::OneCpu)), [e; 4]);
+        assert_eq!(waits(&params(Placement::Alternate)), [h; 4]);
+        assert_eq!(waits(&params(Placement::Os)), [h; 4], "unknown: poll");
+        let spin = LatencyConfig {
+            wait: WaitStrategy::Spin,
+            placement: Placement::OneCpu,
+            ..Default::default()
+        }
+        .validate()
+        .expect("valid");
+        assert_eq!(spin.input_wait("sensors"), WaitStrategy::Spin);
+    }
+
+    #[test]
+    fn sleeping_until_a_past_deadline_returns_at_once() {
+        let past = monotonic_ns();
+        // The fastest of 5 batches (a host stall hits one batch, not all): 1000
+        // kernel sleeps on a past deadline take ≈ 27 ms on the VM of docs/latency.md,
+        // 1000 clock reads a few µs.
+        let fastest = (0..5)
+            .map(|_| {
+                let t0 = monotonic_ns();
+                for _ in 0..1000 {
+                    sleep_until_ns(past, || false);
+                }
+                monotonic_ns() - t0
+            })
+            .min()
+            .unwrap_or(u64::MAX);
+        assert!(fastest < 2_000_000, "{fastest} ns for 1000 calls");
     }
 
     #[test]

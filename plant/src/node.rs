@@ -392,17 +392,24 @@ where
             );
         }
         format!(
-            "{}, mlockall {}",
+            "{}, mlockall {}{}",
             clock::scheduling_policy(),
-            rt.memory_locked
+            rt.memory_locked,
+            clock::apply_placement(&lat, "plant")
         )
     };
-    let strategy = if ctx.busy_poll {
-        WaitStrategy::Spin
+    // The tick's wait (`lat.wait`) and the command's (blocks under a hybrid
+    // wait when the controller shares the plant's CPU).
+    let (strategy, command_wait) = if ctx.busy_poll {
+        (WaitStrategy::Spin, WaitStrategy::Spin)
     } else {
-        lat.wait
+        (lat.wait, lat.input_wait("plant"))
     };
-    log.set_info(format!("plant: {sched}, wait {}", strategy.as_str()));
+    log.set_info(format!(
+        "plant: {sched}, wait {} (command {})",
+        strategy.as_str(),
+        command_wait.as_str()
+    ));
     let window = WaitWindow::new(&lat, ctx.time.dt_ns);
     // Stop waiting for the command this long before the deadline, so that the
     // tick itself is never delayed by a command wake-up.
@@ -436,8 +443,11 @@ where
             if row[4] != 0 || now >= wait_until || stop() {
                 break;
             }
-            io.command_in
-                .wait_with(strategy, &window, Duration::from_nanos(wait_until - now))?;
+            io.command_in.wait_with(
+                command_wait,
+                &window,
+                Duration::from_nanos(wait_until - now),
+            )?;
         }
         let (wake_ns, lateness_ns) = timer.wait_with(strategy, window.before_ns, 50, stop);
         take_commands(

@@ -81,3 +81,54 @@ fn an_injected_controller_delay_shows_in_its_hop_and_end_to_end_only() {
         assert_eq!(r.sequence["se3-controller (estimate)"].reordered, 0);
     }
 }
+
+/// `--placement` pins every process where it says, and a hybrid wait polls only
+/// for an input that comes from another CPU (what each process reports it got).
+#[test]
+fn the_placement_pins_each_process_and_hybrid_polls_only_across_cpus() {
+    let cpus = se3_core::clock::allowed_cpus();
+    let (first, last) = (cpus[0], cpus[cpus.len() - 1]);
+    let run = |placement| {
+        let args = LatencyArgs {
+            config: Some(stack::config("stack.toml")),
+            duration: 2.0,
+            baseline_duration: 0.0,
+            wait: latency::WaitArg::Hybrid,
+            placement,
+            iceoryx_prefix: Some(stack::prefix_of(&stack::unique("latplace"))),
+            bin_dir: Some(stack::ensure_binaries()),
+            ..Default::default()
+        };
+        latency::measure(&args, &AtomicBool::new(false))
+            .unwrap_or_else(|e| panic!("se3 latency failed: {e:#}"))
+            .report
+    };
+    let split = run(latency::PlacementArg::Split);
+    eprintln!("{:#?}", split.scheduling);
+    assert_eq!(split.placement, "split");
+    let sched = |r: &latency::LatencyReport, p: &str| r.scheduling[p].clone();
+    assert!(
+        sched(&split, "se3-plant").contains(&format!("cpu {first}, wait hybrid (command hybrid)")),
+        "{}",
+        sched(&split, "se3-plant")
+    );
+    assert!(sched(&split, "se3-sensors").ends_with(&format!("cpu {last}, wait hybrid")));
+    for p in ["se3-estimator", "se3-controller"] {
+        assert!(
+            sched(&split, p).ends_with(&format!("cpu {last}, wait event")),
+            "{p}: {}",
+            sched(&split, p)
+        );
+    }
+    // On one CPU nothing polls for an input; only the plant's tick spins its last 150 µs.
+    let one = run(latency::PlacementArg::OneCpu);
+    for (p, s) in &one.scheduling {
+        let wait = if p == "se3-plant" {
+            "wait hybrid (command event)"
+        } else {
+            "wait event"
+        };
+        assert!(s.ends_with(&format!("cpu {last}, {wait}")), "{p}: {s}");
+    }
+    assert!(one.cpu_percent.contains_key("se3 (launcher)"));
+}

@@ -360,8 +360,16 @@ impl<S: Service, M: Message> Inlet<S, M> {
                 let spin_from = due.saturating_sub(window.before_ns).min(end);
                 let spin_until = (due.max(now) + window.after_ns).min(end);
                 let mut dead = false;
-                if now < spin_from {
-                    dead |= self.wait_precise(Duration::from_nanos(spin_from - now))?;
+                // Sleep until the window opens. A wake-up without data (the
+                // notification of a sample already taken while polling) sleeps again:
+                // it must not turn into polling for the rest of the period.
+                let mut t = now;
+                while t < spin_from {
+                    dead |= self.wait_precise(Duration::from_nanos(spin_from - t))?;
+                    if self.has_data()? {
+                        return Ok(dead);
+                    }
+                    t = monotonic_ns();
                 }
                 while !self.has_data()? && monotonic_ns() < spin_until {
                     std::thread::yield_now();

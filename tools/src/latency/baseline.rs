@@ -101,7 +101,18 @@ fn peer_command(setup: &BaselineSetup, role: &str) -> Command {
     cmd.args(["latency", "--role", role])
         .args(["--instance", &setup.instance])
         .args(["--iceoryx-prefix", &setup.iceoryx_prefix])
-        .args(["--wait", setup.latency.wait.as_str()]);
+        .args(["--wait", setup.latency.wait.as_str()])
+        .args(["--placement", setup.latency.placement.as_str()])
+        .arg(format!(
+            "--cpus={}",
+            setup
+                .latency
+                .cpus
+                .iter()
+                .map(|c| c.to_string())
+                .collect::<Vec<_>>()
+                .join(",")
+        ));
     if setup.latency.realtime {
         cmd.arg("--rt");
     }
@@ -181,7 +192,10 @@ fn iceoryx_pingpong(setup: &BaselineSetup, out: &mut Baselines) -> Result<()> {
         std::thread::sleep(Duration::from_millis(5));
     }
     std::thread::sleep(Duration::from_millis(50));
+    // The ping ticks like the plant and its peer answers like the sensors (the
+    // stack's first hop): the same placement and, per input, the same wait.
     let strategy = setup.latency.wait;
+    let reply_wait = setup.latency.input_wait("plant");
     let window = WaitWindow::new(&setup.latency, setup.period_ns);
     let hot_window = WaitWindow {
         period_ns: 0,
@@ -203,7 +217,7 @@ fn iceoryx_pingpong(setup: &BaselineSetup, out: &mut Baselines) -> Result<()> {
             0,
         )?;
         let deadline = timer.next_deadline_ns().saturating_sub(30_000);
-        round_trip(&pong_in, strategy, &window, sent, deadline, out, false)?;
+        round_trip(&pong_in, reply_wait, &window, sent, deadline, out, false)?;
     }
     if let (Some(a), Some(b)) = (cpu0, cpu_seconds(pid)) {
         out.iceoryx_peer_cpu_percent =
@@ -220,7 +234,7 @@ fn iceoryx_pingpong(setup: &BaselineSetup, out: &mut Baselines) -> Result<()> {
         )?;
         round_trip(
             &pong_in,
-            strategy,
+            reply_wait,
             &hot_window,
             sent,
             monotonic_ns() + 100_000_000,
@@ -276,7 +290,7 @@ fn pair_instances(instance: &str) -> (String, String) {
 
 /// `se3 latency --role pong`: answers every ping until told to stop (or 30 s of silence).
 pub fn pong(instance: &str, prefix: &str, latency: &LatencyParams, period_ns: u64) -> Result<()> {
-    clock::apply_latency_scheduling(latency, "controller");
+    clock::apply_latency_scheduling(latency, "sensors");
     let cfg = services::iceoryx_config(Some(prefix))?;
     let node = services::create_node::<ipc::Service>(&cfg, instance, ProcessKind::Other)?;
     let (ping_i, pong_i) = pair_instances(instance);
@@ -293,7 +307,7 @@ pub fn pong(instance: &str, prefix: &str, latency: &LatencyParams, period_ns: u6
     let mut silent_since = monotonic_ns();
     loop {
         let w = if mode == MODE_HOT { &hot } else { &cadence };
-        ping_in.wait_with(latency.wait, w, Duration::from_millis(100))?;
+        ping_in.wait_with(latency.input_wait("sensors"), w, Duration::from_millis(100))?;
         while let Some(p) = ping_in.take()? {
             silent_since = monotonic_ns();
             if p.mode == MODE_STOP {
@@ -456,7 +470,14 @@ fn uds_pingpong(setup: &BaselineSetup, out: &mut Baselines) -> Result<()> {
             timer.next_deadline_ns().saturating_sub(30_000)
         };
         let w = if hot { &hot_window } else { &window };
-        while let Some(rx) = uds_recv(&sock, &mut buf, strategy, w, last_rx, deadline)? {
+        while let Some(rx) = uds_recv(
+            &sock,
+            &mut buf,
+            setup.latency.input_wait("plant"),
+            w,
+            last_rx,
+            deadline,
+        )? {
             last_rx = rx;
             let [seq, pong_sent, ping_rx, _] = decode(&buf);
             if seq == k {
@@ -480,7 +501,7 @@ fn uds_pingpong(setup: &BaselineSetup, out: &mut Baselines) -> Result<()> {
 
 /// `se3 latency --role uds-pong`.
 pub fn uds_pong(instance: &str, latency: &LatencyParams, period_ns: u64) -> Result<()> {
-    clock::apply_latency_scheduling(latency, "controller");
+    clock::apply_latency_scheduling(latency, "sensors");
     let (ping_path, pong_path) = socket_paths(instance);
     let sock = bind(&pong_path)?;
     sock.connect(&ping_path)
@@ -499,7 +520,7 @@ pub fn uds_pong(instance: &str, latency: &LatencyParams, period_ns: u64) -> Resu
         if let Some(rx) = uds_recv(
             &sock,
             &mut buf,
-            latency.wait,
+            latency.input_wait("sensors"),
             w,
             last_rx,
             monotonic_ns() + 100_000_000,

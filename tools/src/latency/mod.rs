@@ -23,7 +23,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::{Context, Result};
-use se3_core::clock::{LatencyConfig, WaitStrategy};
+use se3_core::clock::{self, LatencyConfig, Placement, WaitStrategy};
 use serde::Serialize;
 
 use crate::cli::ScenarioArgs;
@@ -52,6 +52,38 @@ impl From<WaitArg> for WaitStrategy {
     }
 }
 
+/// `--placement`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum PlacementArg {
+    /// `one-cpu` for `--wait event`, `split` for `hybrid`, `os` for `spin` (default).
+    Auto,
+    /// The OS places every process.
+    Os,
+    /// Every process, the launcher and the baselines on one CPU: no wake-up in the pipeline crosses CPUs.
+    OneCpu,
+    /// The plant alone on one CPU, the rest on another: truth and command cross CPUs.
+    Split,
+    /// Consecutive stages on different CPUs: every hop crosses CPUs.
+    Alternate,
+}
+
+impl PlacementArg {
+    /// The placement this flag means for a wait strategy.
+    pub fn resolve(self, wait: WaitArg) -> Placement {
+        match self {
+            PlacementArg::Auto => match wait {
+                WaitArg::Event => Placement::OneCpu,
+                WaitArg::Hybrid => Placement::Split,
+                WaitArg::Spin => Placement::Os,
+            },
+            PlacementArg::Os => Placement::Os,
+            PlacementArg::OneCpu => Placement::OneCpu,
+            PlacementArg::Split => Placement::Split,
+            PlacementArg::Alternate => Placement::Alternate,
+        }
+    }
+}
+
 /// Hidden roles: the baseline peers.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum Role {
@@ -74,6 +106,12 @@ pub struct LatencyArgs {
     /// SCHED_FIFO priorities and mlockall in every process (continues unprivileged if refused).
     #[arg(long)]
     pub rt: bool,
+    /// Which CPU each process runs on (the baselines follow the stack's placement).
+    #[arg(long, value_enum, default_value_t = PlacementArg::Auto)]
+    pub placement: PlacementArg,
+    /// The CPUs the placement uses, e.g. `--cpus 2,3` (default: those this process may run on).
+    #[arg(long, value_name = "LIST", value_delimiter = ',')]
+    pub cpus: Vec<usize>,
     /// A CPU hog per core during the measurement.
     #[arg(long)]
     pub load: bool,
@@ -108,6 +146,8 @@ impl Default for LatencyArgs {
             duration: 30.0,
             wait: WaitArg::Event,
             rt: false,
+            placement: PlacementArg::Auto,
+            cpus: Vec::new(),
             load: false,
             json: None,
             plots: None,
@@ -122,6 +162,15 @@ impl Default for LatencyArgs {
 }
 
 impl LatencyArgs {
+    /// `--cpus`, or the CPUs this process may run on.
+    fn cpus(&self) -> Vec<usize> {
+        if self.cpus.is_empty() {
+            clock::allowed_cpus()
+        } else {
+            self.cpus.clone()
+        }
+    }
+
     fn latency_config(&self, log_dir: &std::path::Path) -> LatencyConfig {
         LatencyConfig {
             wait: self.wait.into(),
@@ -129,6 +178,8 @@ impl LatencyArgs {
             realtime: self.rt,
             controller_delay_us: self.inject_delay_us,
             log_capacity: ((self.duration * 500.0 * 1.2) as u64 + 1000).max(2000),
+            placement: self.placement.resolve(self.wait),
+            cpus: self.cpus(),
             ..Default::default()
         }
     }
@@ -206,6 +257,8 @@ pub struct LatencyReport {
     pub command: String,
     pub host: Host,
     pub wait: String,
+    /// `--placement`, resolved (`os`, `one-cpu`, `alternate`).
+    pub placement: String,
     pub rt_requested: bool,
     pub load: bool,
     pub duration_s: f64,
@@ -217,6 +270,9 @@ pub struct LatencyReport {
     /// Σ of the four bare 500 Hz hop p99s, µs, and end-to-end p99 over it.
     pub bare_hop_p99_sum_us: Option<f64>,
     pub end_to_end_p99_ratio: Option<f64>,
+    /// What no wait strategy can beat in this run: 4 × the hot bare hop p50 +
+    /// Σ of the three stages' compute p50, µs (the end-to-end p50's floor).
+    pub end_to_end_p50_floor_us: Option<f64>,
     pub tick_lateness: Stats,
     pub tick_lateness_p99_ratio: Option<f64>,
     pub plant_compute: Stats,
@@ -344,7 +400,23 @@ pub fn measure(args: &LatencyArgs, shutdown: &AtomicBool) -> Result<Measurement>
             String::new()
         }
     );
-    let outcome = run::launch_with(&run_args, Some(&cfg), shutdown)?;
+    // The launcher (this thread: supervision, recording, progress) follows the placement too.
+    let allowed = clock::allowed_cpus();
+    let launcher_cpu = params.cpu_of("launcher");
+    if let Some(c) = launcher_cpu
+        && !clock::pin_to_cpu(c)
+    {
+        eprintln!("se3 latency: cannot pin the launcher to CPU {c}; it runs unpinned");
+    }
+    let launcher_cpu0 = clock::thread_cpu_seconds();
+    let launched_at = std::time::Instant::now();
+    let outcome = run::launch_with(&run_args, Some(&cfg), shutdown);
+    let launcher_cpu_percent =
+        100.0 * (clock::thread_cpu_seconds() - launcher_cpu0) / launched_at.elapsed().as_secs_f64();
+    if launcher_cpu.is_some() {
+        clock::set_allowed_cpus(&allowed);
+    }
+    let outcome = outcome?;
     anyhow::ensure!(
         outcome.exit_code == 0,
         "the stack run failed (exit code {}): {:?}",
@@ -376,7 +448,13 @@ pub fn measure(args: &LatencyArgs, shutdown: &AtomicBool) -> Result<Measurement>
         None
     };
     drop(load);
-    let report = build_report(args, &timing, baselines.as_ref(), &outcome);
+    let report = build_report(
+        args,
+        &timing,
+        baselines.as_ref(),
+        &outcome,
+        launcher_cpu_percent,
+    );
     Ok(Measurement {
         report,
         timing,
@@ -390,6 +468,7 @@ fn build_report(
     timing: &StackTiming,
     baselines: Option<&Baselines>,
     outcome: &RunOutcome,
+    launcher_cpu_percent: f64,
 ) -> LatencyReport {
     let bare = baselines.map(|b| b.iceoryx_cadence.stats());
     let hops = timing
@@ -417,6 +496,11 @@ fn build_report(
             total += c;
         }
     }
+    // The launcher's share is measured over the whole launch (start-up included): an upper bound.
+    if launcher_cpu_percent.is_finite() {
+        cpu.insert("se3 (launcher)".to_string(), launcher_cpu_percent);
+        total += launcher_cpu_percent;
+    }
     cpu.insert("total".to_string(), total);
     let mut command = "se3 latency".to_string();
     command += &format!(
@@ -424,6 +508,8 @@ fn build_report(
         args.duration,
         WaitStrategy::from(args.wait).as_str()
     );
+    let placement = args.placement.resolve(args.wait);
+    command += &format!(" --placement {}", placement.as_str());
     if args.rt {
         command += " --rt";
     }
@@ -437,6 +523,7 @@ fn build_report(
         command,
         host: Host::probe(),
         wait: WaitStrategy::from(args.wait).as_str().to_string(),
+        placement: placement.as_str().to_string(),
         rt_requested: args.rt,
         load: args.load,
         duration_s: args.duration,
@@ -450,6 +537,15 @@ fn build_report(
         end_to_end: e2e,
         bare_hop_p99_sum_us: bare_sum,
         end_to_end_p99_ratio: bare_sum.and_then(|s| ratio(e2e.p99_us, s)),
+        end_to_end_p50_floor_us: baselines.map(|b| {
+            let compute: f64 = timing
+                .hops
+                .iter()
+                .filter_map(|h| h.compute.as_ref())
+                .map(|c| c.stats().p50_us)
+                .sum();
+            b.iceoryx_hot.stats().p50_us * HOP_NAMES.len() as f64 + compute
+        }),
         tick_lateness: lateness,
         tick_lateness_p99_ratio: baselines
             .and_then(|b| ratio(lateness.p99_us, b.timer.stats().p99_us)),
@@ -528,6 +624,12 @@ pub fn render_table(r: &LatencyReport) -> String {
             opt(r.bare_hop_p99_sum_us, |x| format!("{x:.1}"))
         ),
     );
+    if let Some(f) = r.end_to_end_p50_floor_us {
+        out += &format!(
+            "{:<46} {:>17.1}  = 4 × hot hop p50 + Σ compute p50 (no wait strategy beats it)\n",
+            "    floor of the end-to-end p50", f
+        );
+    }
     out += &fmt_row(
         "tick lateness (plant vs absolute deadline)",
         &r.tick_lateness,
@@ -542,7 +644,7 @@ pub fn render_table(r: &LatencyReport) -> String {
         "",
     );
     if let Some(b) = &r.baselines {
-        out += "baselines (same wait strategy and scheduling)\n";
+        out += "baselines (same wait strategy, scheduling and placement)\n";
         out += &fmt_row("    iceoryx2 hop, 500 Hz cadence", &b.iceoryx_hop_500hz, "");
         out += &fmt_row(
             "    iceoryx2 hop, hot (back to back)",
@@ -600,6 +702,8 @@ pub fn main(args: LatencyArgs) -> Result<i32> {
         let cfg = LatencyConfig {
             wait: args.wait.into(),
             realtime: args.rt,
+            placement: args.placement.resolve(args.wait),
+            cpus: args.cpus(),
             ..Default::default()
         };
         let params = cfg.validate()?;

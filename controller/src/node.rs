@@ -267,8 +267,8 @@ where
         let timeout = wake_ns.map_or(Duration::from_millis(50), |w| {
             Duration::from_nanos(w.saturating_sub(monotonic_ns()).clamp(1, 50_000_000))
         });
-        estimate_in.wait_with(strategy, &window, timeout)?;
-        if estimate_in.clear_events()? {
+        // `wait_with` consumes the wake-ups; true if the publisher died.
+        if estimate_in.wait_with(strategy, &window, timeout)? {
             tracing::warn!("the estimate publisher (se3-estimator) died");
             if let Some(t) = ladder.on_publisher_dead(monotonic_ns()) {
                 ladder_step(&t, &mut status, last_estimate.map_or(0, |e| e.0))?;

@@ -440,6 +440,34 @@ impl<S: Service, M: Message> Channel<S, M> {
     /// A subscriber with a queue of `buffer` samples (at most the service's
     /// maximum) and its wake-up listener.
     pub fn inlet(&self, buffer: usize) -> Result<Inlet<S, M>, ContractError> {
+        let subscriber = self.subscriber(buffer)?;
+        let listener = self
+            .event
+            .listener_builder()
+            .create()
+            .map_err(|e| ContractError::Port {
+                service: self.service.clone(),
+                what: "creating the listener",
+                detail: format!("{e:?}"),
+            })?;
+        Ok(Inlet::new(self.service.clone(), subscriber, Some(listener)))
+    }
+
+    /// A subscriber without a listener, for a reader that polls on its own
+    /// clock (the launcher's recorder): publishers send it no wake-up, which
+    /// keeps one notification per message off every stage's critical path.
+    pub fn polled_inlet(&self, buffer: usize) -> Result<Inlet<S, M>, ContractError> {
+        Ok(Inlet::new(
+            self.service.clone(),
+            self.subscriber(buffer)?,
+            None,
+        ))
+    }
+
+    fn subscriber(
+        &self,
+        buffer: usize,
+    ) -> Result<iceoryx2::port::subscriber::Subscriber<S, M, ()>, ContractError> {
         let max = M::TOPIC.qos().max_subscribers;
         let buffer = buffer.clamp(1, M::TOPIC.qos().max_buffer_size);
         let subscriber = self
@@ -462,16 +490,7 @@ impl<S: Service, M: Message> Channel<S, M> {
                     }
                 }
             })?;
-        let listener = self
-            .event
-            .listener_builder()
-            .create()
-            .map_err(|e| ContractError::Port {
-                service: self.service.clone(),
-                what: "creating the listener",
-                detail: format!("{e:?}"),
-            })?;
-        Ok(Inlet::new(self.service.clone(), subscriber, listener))
+        Ok(subscriber)
     }
 
     pub fn publishers(&self) -> usize {

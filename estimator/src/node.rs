@@ -301,8 +301,8 @@ where
     tracing::info!(instance, ideal = cfg.ideal, seed = ctx.run.seed, clock = %ctx.clock, wait = strategy.as_str(), "se3-sensors ready: truth -> imu, pose");
     status.publish_now()?;
     while !shutdown.load(Ordering::Relaxed) {
-        truth_in.wait_with(strategy, &window, Duration::from_millis(50))?;
-        if truth_in.clear_events()? {
+        // `wait_with` consumes the wake-ups; true if the publisher died.
+        if truth_in.wait_with(strategy, &window, Duration::from_millis(50))? {
             tracing::warn!("the truth publisher (se3-plant) died");
         }
         while let Some(truth) = truth_in.take()? {
@@ -393,8 +393,7 @@ where
         let truth_in =
             services::open_channel::<S, VehicleTruth>(&node, instance)?.inlet(PIPELINE_BUFFER)?;
         while !shutdown.load(Ordering::Relaxed) {
-            truth_in.wait_with(strategy, &window, Duration::from_millis(50))?;
-            if truth_in.clear_events()? {
+            if truth_in.wait_with(strategy, &window, Duration::from_millis(50))? {
                 tracing::warn!("the truth publisher (se3-plant) died");
             }
             while let Some(truth) = truth_in.take()? {
@@ -437,8 +436,10 @@ where
         let pose_in =
             services::open_channel::<S, PoseFix>(&node, instance)?.inlet(PIPELINE_BUFFER)?;
         while !shutdown.load(Ordering::Relaxed) {
-            imu_in.wait_with(strategy, &window, Duration::from_millis(50))?;
-            if imu_in.clear_events()? | pose_in.clear_events()? {
+            // `wait_with` consumes the IMU's wake-ups; the pose's are cleared here.
+            if imu_in.wait_with(strategy, &window, Duration::from_millis(50))?
+                | pose_in.clear_events()?
+            {
                 tracing::warn!("a sensor publisher (se3-sensors) died");
             }
             // Fixes first: the sensors publish a tick's fix before its IMU sample.

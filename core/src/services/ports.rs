@@ -193,13 +193,15 @@ const SOURCES: usize = 4;
 
 /// A subscriber of one topic with its wake-up listener: validates every
 /// message, counts rejections and sequence gaps, and logs (rate-limited).
+/// A *polled* inlet (the launcher's recorder) has no listener: publishers
+/// then send it no wake-up, and its waits are plain sleeps.
 ///
 /// All methods take `&self` (the bookkeeping is in `Cell`s), so the listener
 /// can stay attached to a WaitSet while messages are taken.
 pub struct Inlet<S: Service, M: Message> {
     service: String,
     subscriber: Subscriber<S, M, ()>,
-    listener: Listener<S>,
+    listener: Option<Listener<S>>,
     counters: Cell<InletCounters>,
     /// Last sequence number per publisher (a new publisher starts a new sequence).
     sources: Cell<[Option<(u128, u64)>; SOURCES]>,
@@ -213,7 +215,7 @@ impl<S: Service, M: Message> Inlet<S, M> {
     pub(crate) fn new(
         service: String,
         subscriber: Subscriber<S, M, ()>,
-        listener: Listener<S>,
+        listener: Option<Listener<S>>,
     ) -> Self {
         Self {
             service,
@@ -228,9 +230,9 @@ impl<S: Service, M: Message> Inlet<S, M> {
         }
     }
 
-    /// The listener, to attach to a WaitSet.
-    pub fn listener(&self) -> &Listener<S> {
-        &self.listener
+    /// The listener, to attach to a WaitSet (`None` for a polled inlet).
+    pub fn listener(&self) -> Option<&Listener<S>> {
+        self.listener.as_ref()
     }
 
     fn update(&self, f: impl FnOnce(&mut InletCounters)) {
@@ -243,8 +245,11 @@ impl<S: Service, M: Message> Inlet<S, M> {
     /// listener, or the WaitSet wakes again at once). Returns true if a dead
     /// publisher was reported.
     pub fn clear_events(&self) -> Result<bool, ContractError> {
+        let Some(listener) = &self.listener else {
+            return Ok(false);
+        };
         let mut dead = false;
-        let result = self.listener.try_wait(|a| {
+        let result = listener.try_wait(|a| {
             if a.id.as_value() == EVENT_PUBLISHER_DEAD {
                 dead = true;
             }
@@ -269,8 +274,12 @@ impl<S: Service, M: Message> Inlet<S, M> {
     /// in); consumes the wake-ups. Returns true if a
     /// dead publisher was reported.
     pub fn wait(&self, timeout: std::time::Duration) -> Result<bool, ContractError> {
+        let Some(listener) = &self.listener else {
+            std::thread::sleep(timeout);
+            return Ok(false);
+        };
         let mut dead = false;
-        let result = self.listener.timed_wait(
+        let result = listener.timed_wait(
             |a| {
                 if a.id.as_value() == EVENT_PUBLISHER_DEAD {
                     dead = true;
@@ -314,7 +323,11 @@ impl<S: Service, M: Message> Inlet<S, M> {
     where
         Listener<S>: FileDescriptorBased,
     {
-        crate::clock::wait_readable(self.listener.file_descriptor(), timeout.as_nanos() as u64);
+        let Some(listener) = &self.listener else {
+            std::thread::sleep(timeout);
+            return Ok(false);
+        };
+        crate::clock::wait_readable(listener.file_descriptor(), timeout.as_nanos() as u64);
         self.clear_events()
     }
 

@@ -196,6 +196,10 @@ pub struct StackTiming {
     pub ticks: u64,
     /// Ticks whose command was not at the plant when the next tick needed it.
     pub deadline_misses: u64,
+    /// Misses in a tick whose plant wake-up (that tick or the next) was more than
+    /// [`STALL_NS`] late, or whose chain had a stage stalled that long (or one that
+    /// never ran): a process off the CPU for a millisecond, i.e. the host.
+    pub misses_in_stalls: u64,
     /// Ticks later than [`STALL_NS`] (host-side stalls).
     pub stalls: u64,
     /// Per input: sensors (truth), estimator (imu), controller (estimate), plant (command).
@@ -229,6 +233,16 @@ pub fn analyse(
     };
     let plant_rows = by_tick(plant);
     let ctrl = by_tick(controller);
+    let stages = [by_tick(sensors), by_tick(estimator), by_tick(controller)];
+    // Tick `k`'s chain was stalled: a stage took > STALL_NS from its input's
+    // publication to its own (its compute is µs: it was off the CPU), or never ran.
+    let chain_stalled = |k: u64| {
+        stages.iter().any(|rows| {
+            rows.get(&k)
+                .is_none_or(|r| r[4].saturating_sub(r[2]) > STALL_NS)
+        })
+    };
+    let late_ns = |k: u64| plant_rows.get(&k).map_or(0, |r| r[2].saturating_sub(r[1]));
     let stage = |log: &TimingLog, name: &'static str| {
         let mut hop = Hop {
             name,
@@ -259,7 +273,7 @@ pub fn analyse(
     let mut end_to_end = LatencyHist::default();
     let mut tick_lateness = LatencyHist::default();
     let mut plant_compute = LatencyHist::default();
-    let (mut ticks, mut misses, mut stalls) = (0, 0, 0);
+    let (mut ticks, mut misses, mut stalls, mut misses_in_stalls) = (0, 0, 0, 0);
     let mut lateness_series = Vec::new();
     let mut e2e_series = Vec::new();
     let mut cmd_seq = TimingLog::default();
@@ -288,6 +302,9 @@ pub fn analyse(
         ticks += 1;
         if r[4] == 0 {
             misses += 1;
+            if late_ns(k) > STALL_NS || late_ns(k + 1) > STALL_NS || chain_stalled(k) {
+                misses_in_stalls += 1;
+            }
             continue;
         }
         cmd_seq.rows.push([k, r[5], 0, 0, 0, 0]);
@@ -310,6 +327,7 @@ pub fn analyse(
         plant_compute,
         ticks,
         deadline_misses: misses,
+        misses_in_stalls,
         stalls,
         seq: vec![
             ("se3-sensors (truth)", seq_counts(sensors)),
@@ -427,7 +445,27 @@ mod tests {
         logs[0].rows[60][4] = 0;
         let s = run(&logs);
         assert_eq!(s.deadline_misses, 1);
+        assert_eq!(s.misses_in_stalls, 0, "nothing was stalled");
         assert_eq!(s.end_to_end.stats().count, s.ticks - 1);
+    }
+
+    #[test]
+    fn a_miss_in_a_stalled_tick_is_told_apart() {
+        let mut logs = synthetic(100, [1_000; 3], [1_000; 3], 1_000);
+        // Tick 40: the estimator published 1.5 ms after its input (off the CPU).
+        logs[0].rows[40][4] = 0;
+        logs[2].rows[40][4] += 1_500_000;
+        // Tick 50: the plant woke 1.2 ms late for tick 51.
+        logs[0].rows[50][4] = 0;
+        logs[0].rows[51][2] += 1_200_000;
+        // Tick 60: the controller never ran.
+        logs[0].rows[60][4] = 0;
+        logs[3].rows.retain(|r| r[0] != 60);
+        // Tick 70: a miss with nothing stalled.
+        logs[0].rows[70][4] = 0;
+        let s = run(&logs);
+        assert_eq!((s.deadline_misses, s.misses_in_stalls), (4, 3));
+        assert_eq!(s.stalls, 1);
     }
 
     #[test]

@@ -278,6 +278,8 @@ pub struct LatencyReport {
     pub plant_compute: Stats,
     pub ticks: u64,
     pub deadline_misses: u64,
+    /// Misses in ticks where the plant or a stage was stalled > 1 ms (the host).
+    pub misses_in_stalls: u64,
     /// Ticks more than 1 ms late (host stalls).
     pub stalls: u64,
     pub sequence: BTreeMap<String, analysis::SeqCounts>,
@@ -552,6 +554,7 @@ fn build_report(
         plant_compute: timing.plant_compute.stats(),
         ticks: timing.ticks,
         deadline_misses: timing.deadline_misses,
+        misses_in_stalls: timing.misses_in_stalls,
         stalls: timing.stalls,
         sequence: timing
             .seq
@@ -660,10 +663,13 @@ pub fn render_table(r: &LatencyReport) -> String {
         );
     }
     out += &format!(
-        "\nticks {}  deadline misses {} ({:.2e})  host stalls > 1 ms {}\n",
+        "\nticks {}  deadline misses {} ({:.2e}; {} in a tick with a stall > 1 ms, {} without)  \
+         host stalls > 1 ms {}\n",
         r.ticks,
         r.deadline_misses,
         r.deadline_misses as f64 / r.ticks.max(1) as f64,
+        r.misses_in_stalls,
+        r.deadline_misses - r.misses_in_stalls,
         r.stalls
     );
     let faults: u64 = r

@@ -103,13 +103,13 @@ impl<S: Service> Recorder<S> {
         let max = |t: services::Topic| t.qos().max_buffer_size;
         Ok(Self {
             truth_in: services::open_channel::<S, VehicleTruth>(node, instance)?
-                .inlet(max(services::Topic::Truth))?,
+                .polled_inlet(max(services::Topic::Truth))?,
             estimate_in: services::open_channel::<S, StateEstimate>(node, instance)?
-                .inlet(max(services::Topic::Estimate))?,
+                .polled_inlet(max(services::Topic::Estimate))?,
             command_in: services::open_channel::<S, ActuatorCommand>(node, instance)?
-                .inlet(max(services::Topic::Command))?,
+                .polled_inlet(max(services::Topic::Command))?,
             status_in: services::open_channel::<S, Status>(node, instance)?
-                .inlet(max(services::Topic::Status))?,
+                .polled_inlet(max(services::Topic::Status))?,
             truths: vec![None; n],
             estimates: vec![None; n],
             commands: vec![None; n],
@@ -147,15 +147,8 @@ impl<S: Service> Recorder<S> {
     }
 
     /// Takes everything queued.
+    /// The inlets are polled (no listener): publishers send the recorder no wake-ups.
     pub fn drain(&mut self) -> Result<(), services::ContractError> {
-        for inlet_events in [
-            self.truth_in.clear_events(),
-            self.estimate_in.clear_events(),
-            self.command_in.clear_events(),
-            self.status_in.clear_events(),
-        ] {
-            inlet_events?;
-        }
         while let Some(t) = self.truth_in.take()? {
             self.store_truth(t);
         }

@@ -10,13 +10,26 @@
 //!   published.
 //! - [`DeviceClock`]: maps the device's own time stamps to the run's time base
 //!   (first sample = tick 0), refusing time that runs backwards or leaps ahead.
+//!   Its [`TickEpoch`] (the device time of one tick) is what a restarted
+//!   driver needs to map the device's time to the same ticks again
+//!   ([`DeviceClock::resume`]); [`EpochFile`] keeps it on disk.
 //! - [`CommandWatchdog`]: the driver's own failsafe when commands stop
 //!   (`stack.command_timeout_ms`, then the wrench of `stack.failsafe`).
+//! - [`DriverArgs`]: the driver's own command line (`--wait-for-start`, and
+//!   for a restart by `se3 run`: `--epoch-file`, `--resume`, `--recorded-tick`).
 //!
 //! A driver binary calls `se3_core::process::main(ProcessKind::Driver, args,
-//! true, node_loop)`, so it takes the command line every node takes and
-//! `se3 run --plant <path>` can start it.
+//! driver.launched(), node_loop)`, so it takes the command line every node
+//! takes and `se3 run --plant <path>` can start it.
+//!
+//! Resuming a run (a driver restarted by the launcher's supervisor): the new
+//! process does not wait for `Start` ([`DriverPorts::start`]), maps the
+//! device's time with the dead process's epoch, skips the truth of ticks the
+//! launcher has already recorded and does not wait for the recorder's pace
+//! within a window of them. What it publishes again (the pending tick's IMU
+//! sample and fix) the receivers drop as late or duplicate and count.
 
+use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
@@ -25,7 +38,7 @@ use iceoryx2::prelude::*;
 use crate::clock::{TimeBase, monotonic_ns};
 use crate::msg::{
     ActuatorCommand, ControlCommand, Header, ImuSample, Invalid, Message, Mode, PoseFix,
-    ProcessKind, RunControl, Status, VehicleTruth,
+    ProcessKind, RECORDER_WINDOW_TICKS, RunControl, Status, VehicleTruth,
 };
 use crate::services::{
     self, ContractError, FailsafeMode, Inlet, NodeContext, NodeError, Outlet, PIPELINE_BUFFER,
@@ -71,11 +84,43 @@ pub enum ClockFault {
     Leap { last: u64, ticks: u64 },
 }
 
-/// The device's clock in the run's time base: the first sample mapped is tick 0.
+/// Where a device clock's tick grid lies: the device time stamp of one tick
+/// and the period the ticks are counted in. A restarted driver that starts
+/// its [`DeviceClock`] from the dead one's epoch maps the device's time to the
+/// same ticks.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct TickEpoch {
+    /// The device's time stamp of `tick`, ns.
+    pub device_ns: u64,
+    pub tick: u64,
+    /// The control period, ns (`1 / run.control_rate_hz`).
+    pub dt_ns: u64,
+}
+
+/// A tick epoch that cannot be saved, read or used.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+pub enum EpochError {
+    #[error("tick epoch file {path}: {message}")]
+    Io { path: String, message: String },
+    #[error("tick epoch file {path}: {message}")]
+    Parse { path: String, message: String },
+    #[error(
+        "the saved tick epoch counts ticks of {saved_ns} ns, this run of {dt_ns} ns (an epoch of another run?)"
+    )]
+    Period { saved_ns: u64, dt_ns: u64 },
+}
+
+/// The device's clock in the run's time base: the first sample mapped is tick
+/// 0 (or the tick given to [`DeviceClock::restart_at`], or the saved epoch's
+/// grid after [`DeviceClock::resume`]).
 #[derive(Clone, Copy, Debug)]
 pub struct DeviceClock {
     time: TimeBase,
-    first_ns: Option<u64>,
+    /// `(device_ns, tick)` of the anchor of the grid.
+    anchor: Option<(u64, u64)>,
+    /// The tick the next first sample gets.
+    first_tick: u64,
+    /// `(tick, device_ns)` of the last sample mapped.
     last: Option<(u64, u64)>,
 }
 
@@ -83,29 +128,69 @@ impl DeviceClock {
     pub fn new(time: TimeBase) -> Self {
         Self {
             time,
-            first_ns: None,
+            anchor: None,
+            first_tick: 0,
             last: None,
         }
     }
 
+    /// A clock on a saved grid: device time `epoch.device_ns` is tick
+    /// `epoch.tick` (a driver restarted mid-run continues the dead one's
+    /// ticks). Refused if the epoch counts ticks of another period.
+    pub fn resume(time: TimeBase, epoch: TickEpoch) -> Result<Self, EpochError> {
+        if epoch.dt_ns != time.dt_ns {
+            return Err(EpochError::Period {
+                saved_ns: epoch.dt_ns,
+                dt_ns: time.dt_ns,
+            });
+        }
+        Ok(Self {
+            time,
+            anchor: Some((epoch.device_ns, epoch.tick)),
+            first_tick: epoch.tick,
+            last: None,
+        })
+    }
+
+    /// The grid in use (`None` before the first sample).
+    pub fn epoch(&self) -> Option<TickEpoch> {
+        self.anchor.map(|(device_ns, tick)| TickEpoch {
+            device_ns,
+            tick,
+            dt_ns: self.time.dt_ns,
+        })
+    }
+
+    /// `(tick, device_ns)` of the last sample mapped.
+    pub fn last(&self) -> Option<(u64, u64)> {
+        self.last
+    }
+
     /// Forgets the epoch (the next sample is tick 0 again), e.g. after the device rebooted.
     pub fn reset(&mut self) {
-        self.first_ns = None;
+        self.restart_at(0);
+    }
+
+    /// Forgets the epoch; the next sample is tick `tick` (after the device
+    /// restarted its clock within a run: pass the last published tick + 1).
+    pub fn restart_at(&mut self, tick: u64) {
+        self.anchor = None;
+        self.first_tick = tick;
         self.last = None;
     }
 
     /// The tick of a sample the device stamped `device_ns`, and the sample time
-    /// of that tick in the run's time base: `k = round((t − t₀) / dt)`. Ticks
-    /// must increase by at least one and at most [`MAX_TICK_JUMP`] per sample.
+    /// of that tick in the run's time base: `k = k₀ + round((t − t₀) / dt)`.
+    /// Ticks must increase by at least one and at most [`MAX_TICK_JUMP`] per sample.
     pub fn map(&mut self, device_ns: u64) -> Result<(u64, u64), ClockFault> {
-        let first = *self.first_ns.get_or_insert(device_ns);
-        let Some(since) = device_ns.checked_sub(first) else {
+        let (anchor_ns, anchor_tick) = *self.anchor.get_or_insert((device_ns, self.first_tick));
+        let Some(since) = device_ns.checked_sub(anchor_ns) else {
             return Err(ClockFault::Backwards {
-                by_ns: first - device_ns,
+                by_ns: anchor_ns - device_ns,
             });
         };
         let dt = self.time.dt_ns;
-        let tick = (since + dt / 2) / dt;
+        let tick = anchor_tick.saturating_add(since.saturating_add(dt / 2) / dt);
         if let Some((last_tick, last_ns)) = self.last {
             if device_ns < last_ns {
                 return Err(ClockFault::Backwards {
@@ -127,11 +212,168 @@ impl DeviceClock {
     }
 
     /// A device time (e.g. when a position was measured) in the run's time
-    /// base, ns; `None` before the first sample or before the epoch.
+    /// base, ns; `None` before the first sample or before the anchor.
     pub fn run_time_ns(&self, device_ns: u64) -> Option<u64> {
-        device_ns.checked_sub(self.first_ns?)
+        let (anchor_ns, anchor_tick) = self.anchor?;
+        let since = device_ns.checked_sub(anchor_ns)?;
+        Some(self.time.time_ns(anchor_tick).saturating_add(since))
     }
 }
+
+const EPOCH_HEADER: &str =
+    "# se3 driver tick epoch (written by the driver kit, read by a restarted driver)";
+
+impl TickEpoch {
+    /// The file's text: `key = value` lines.
+    fn to_text(self) -> String {
+        format!(
+            "{EPOCH_HEADER}\ndevice_ns = {}\ntick = {}\ndt_ns = {}\n",
+            self.device_ns, self.tick, self.dt_ns
+        )
+    }
+
+    fn parse(text: &str, path: &str) -> Result<Self, EpochError> {
+        let bad = |message: String| EpochError::Parse {
+            path: path.to_string(),
+            message,
+        };
+        let (mut device_ns, mut tick, mut dt_ns) = (None, None, None);
+        for line in text.lines().map(str::trim) {
+            if line.is_empty() || line.starts_with('#') {
+                continue;
+            }
+            let (key, value) = line
+                .split_once('=')
+                .ok_or_else(|| bad(format!("not `key = value`: {line:?}")))?;
+            let value: u64 = value
+                .trim()
+                .parse()
+                .map_err(|e| bad(format!("{}: {e}", key.trim())))?;
+            match key.trim() {
+                "device_ns" => device_ns = Some(value),
+                "tick" => tick = Some(value),
+                "dt_ns" => dt_ns = Some(value),
+                other => return Err(bad(format!("unknown key {other:?}"))),
+            }
+        }
+        match (device_ns, tick, dt_ns) {
+            (Some(device_ns), Some(tick), Some(dt_ns)) if dt_ns > 0 => Ok(Self {
+                device_ns,
+                tick,
+                dt_ns,
+            }),
+            (_, _, Some(0)) => Err(bad("dt_ns must be positive, got 0".into())),
+            _ => Err(bad("needs device_ns, tick and dt_ns".into())),
+        }
+    }
+}
+
+/// The tick epoch on disk, next to the run's resolved config: written when it
+/// is first set or changes (to a temp file, then renamed over the old one, so
+/// a reader sees a whole epoch or none, even after a `kill -9` mid-write),
+/// read by the driver that replaces a dead one. It survives the process, not
+/// the machine (no fsync).
+#[derive(Clone, Debug)]
+pub struct EpochFile {
+    path: PathBuf,
+    saved: Option<TickEpoch>,
+}
+
+impl EpochFile {
+    pub fn new(path: impl Into<PathBuf>) -> Self {
+        Self {
+            path: path.into(),
+            saved: None,
+        }
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// The saved epoch; `None` if there is no file (the dead driver had not
+    /// mapped a sample yet).
+    pub fn load(&mut self) -> Result<Option<TickEpoch>, EpochError> {
+        let path = self.path.display().to_string();
+        match std::fs::read_to_string(&self.path) {
+            Ok(text) => {
+                let epoch = TickEpoch::parse(&text, &path)?;
+                self.saved = Some(epoch);
+                Ok(Some(epoch))
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+            Err(e) => Err(EpochError::Io {
+                path,
+                message: e.to_string(),
+            }),
+        }
+    }
+
+    /// Saves `epoch` if it differs from the one on disk (cheap to call every
+    /// tick: it writes once, and again only after the clock was restarted).
+    /// Returns whether it wrote. `None` (no epoch yet) leaves the file alone.
+    pub fn keep(&mut self, epoch: Option<TickEpoch>) -> Result<bool, EpochError> {
+        match epoch {
+            Some(e) if self.saved != Some(e) => {
+                self.save(e)?;
+                self.saved = Some(e);
+                Ok(true)
+            }
+            _ => Ok(false),
+        }
+    }
+
+    fn save(&self, epoch: TickEpoch) -> Result<(), EpochError> {
+        let io = |e: std::io::Error| EpochError::Io {
+            path: self.path.display().to_string(),
+            message: e.to_string(),
+        };
+        let mut tmp = self.path.clone().into_os_string();
+        tmp.push(format!(".tmp{}", std::process::id()));
+        let tmp = PathBuf::from(tmp);
+        std::fs::write(&tmp, epoch.to_text()).map_err(io)?;
+        std::fs::rename(&tmp, &self.path).map_err(|e| {
+            let _ = std::fs::remove_file(&tmp);
+            io(e)
+        })
+    }
+}
+
+/// The driver's own command line (flatten it next to `NodeArgs`): what
+/// `se3 run` and `se3 driver-check` pass to a driver besides the node options.
+#[derive(Clone, Debug, Default, PartialEq, Eq, clap::Args)]
+pub struct DriverArgs {
+    /// Wait for the launcher's start (se3 run and se3 driver-check pass it).
+    #[arg(long)]
+    pub wait_for_start: bool,
+    /// Keep the tick epoch in FILE, so that a restarted driver continues the
+    /// ticks (se3 run passes it when the driver may be restarted).
+    #[arg(long, value_name = "FILE")]
+    pub epoch_file: Option<PathBuf>,
+    /// Restarted mid-run by the launcher: do not wait for the start; map the
+    /// device's time with the epoch in --epoch-file.
+    #[arg(long, requires = "epoch_file", conflicts_with = "wait_for_start")]
+    pub resume: bool,
+    /// With --resume: the newest tick the launcher has recorded without a gap
+    /// (its truth is not published again).
+    #[arg(long, value_name = "TICK", requires = "resume")]
+    pub recorded_tick: Option<u64>,
+}
+
+impl DriverArgs {
+    /// Started by a launcher (the `wait_for_start` of `process::main`): the
+    /// recorder's pace applies, and the driver finishes after the duration.
+    pub fn launched(&self) -> bool {
+        self.wait_for_start || self.resume
+    }
+}
+
+/// After a resume: how long the driver waits for the command of a tick the
+/// launcher had already recorded. That command normally went out before the
+/// driver subscribed (`command` keeps no history), so it never comes; if the
+/// dead driver had not published the tick's IMU sample, the stack answers the
+/// repeat within microseconds.
+pub const RESUMED_COMMAND_WAIT: Duration = Duration::from_millis(20);
 
 /// The driver's own failsafe: a command older than the timeout is not applied;
 /// the failsafe wrench is, until commands resume.
@@ -226,6 +468,14 @@ pub struct DriverPorts<S: Service> {
     log: RateLimit,
     /// Before the first command, its grace period runs from here.
     started_ns: u64,
+    /// Resumed mid-run ([`DriverPorts::resume_run`]): the newest tick the
+    /// launcher had recorded (`None`: not resumed, or nothing recorded).
+    recorded_before: Option<u64>,
+    /// Truths not published again because the launcher had recorded them.
+    truth_not_repeated: u64,
+    /// Resumed, and the first tick's command was missed: the failsafe now,
+    /// not the first command's grace.
+    command_missed: bool,
 }
 
 impl<S: Service> DriverPorts<S> {
@@ -240,6 +490,13 @@ impl<S: Service> DriverPorts<S> {
     ) -> Result<Self, NodeError> {
         let instance = ctx.instance();
         let node = services::create_node::<S>(&ctx.iceoryx, instance, ProcessKind::Driver)?;
+        // A driver that replaces a dead one (a restart) finds its publishers
+        // still registered until some node cleans them up: do it now, or the
+        // single-publisher topics refuse this process.
+        let mut peers = PeerWatch::new(instance, Duration::from_millis(500));
+        peers.poll_now(&node, |e| {
+            tracing::info!("cleaned up after a dead peer: {e}")
+        });
         let imu_out = services::open_channel::<S, ImuSample>(&node, instance)?
             .outlet()?
             .with_faults(&ctx.faults);
@@ -283,7 +540,7 @@ impl<S: Service> DriverPorts<S> {
             command_in,
             control_in,
             status,
-            peers: PeerWatch::new(instance, Duration::from_millis(500)),
+            peers,
             watchdog: CommandWatchdog::new(timeout, ctx.stack.failsafe, hover_thrust_n),
             command: None,
             early: None,
@@ -291,6 +548,9 @@ impl<S: Service> DriverPorts<S> {
             outgoing_rejected: 0,
             log: RateLimit::new(1_000_000_000),
             started_ns: monotonic_ns(),
+            recorded_before: None,
+            truth_not_repeated: 0,
+            command_missed: false,
         };
         ports.status.publish_now()?;
         Ok(ports)
@@ -337,6 +597,42 @@ impl<S: Service> DriverPorts<S> {
         Ok(true)
     }
 
+    /// Starts the run as `args` say: [`Self::resume_run`] with `--resume`,
+    /// else [`Self::wait_for_start`] (false: stopped before the start).
+    pub fn start(&mut self, args: &DriverArgs, shutdown: &AtomicBool) -> Result<bool, DriverError> {
+        if args.resume {
+            self.resume_run(args.recorded_tick)?;
+            Ok(true)
+        } else {
+            self.wait_for_start(shutdown)
+        }
+    }
+
+    /// Resumes a run that is already going (a driver restarted by the
+    /// launcher): no wait for `Start` (it was sent before this process
+    /// existed), mode `running`, the first command's grace period from now.
+    /// `recorded_tick`: the newest tick the launcher had recorded without a
+    /// gap: the truth of ticks up to it is not published again (the recorder
+    /// keeps the dead driver's), and the recorder's pace is not waited for
+    /// within [`RECORDER_WINDOW_TICKS`] of it.
+    pub fn resume_run(&mut self, recorded_tick: Option<u64>) -> Result<(), DriverError> {
+        tracing::info!(
+            recorded_tick,
+            "resuming the run (restarted by the launcher): not waiting for the start"
+        );
+        // None: nothing recorded yet, not even tick 0's truth.
+        self.recorded_before = recorded_tick;
+        self.truth_not_repeated = 0;
+        self.started_ns = monotonic_ns();
+        self.set_mode(Mode::Running)?;
+        Ok(())
+    }
+
+    /// Truths not published again after a resume (the launcher had them).
+    pub fn truth_not_repeated(&self) -> u64 {
+        self.truth_not_repeated
+    }
+
     /// Stamps `tick` and its sample time into the header (the outlet sets the
     /// rest) and validates the message as its receivers will.
     fn checked<M: Message>(&mut self, msg: &mut M, tick: u64) -> Result<u64, DriverError> {
@@ -373,13 +669,27 @@ impl<S: Service> DriverPorts<S> {
         Ok(self.pose_out.publish(fix, tick, t)?)
     }
 
-    /// Validates and publishes ground truth (only if opened with `publish_truth`).
+    /// Validates and publishes ground truth (only if opened with
+    /// `publish_truth`, and after a resume only for ticks the launcher has
+    /// not recorded yet; `Ok(None)`: not sent).
     pub fn publish_truth(
         &mut self,
         tick: u64,
         mut truth: VehicleTruth,
     ) -> Result<Option<Header>, DriverError> {
         let t = self.checked(&mut truth, tick)?;
+        if self.recorded_before.is_some_and(|r| tick <= r) {
+            // Resumed: the dead driver's truth of this tick is on record (and
+            // knew what that step applied; this process does not).
+            if self.truth_not_repeated == 0 {
+                tracing::info!(
+                    tick,
+                    "the launcher has recorded this tick's truth already: not publishing it again"
+                );
+            }
+            self.truth_not_repeated += 1;
+            return Ok(None);
+        }
         match &mut self.truth_out {
             Some(out) => Ok(Some(out.publish(truth, tick, t)?)),
             None => Ok(None),
@@ -418,6 +728,9 @@ impl<S: Service> DriverPorts<S> {
 
     /// Lockstep: waits up to `timeout` for the command of exactly `tick`;
     /// returns the newest command `≤ tick` (which is older if it timed out).
+    /// After a resume, for a tick the launcher had recorded before this
+    /// process had any command, at most [`RESUMED_COMMAND_WAIT`]; if it does
+    /// not come, that step gets the failsafe (counted, see [`Self::wrench_to_apply`]).
     pub fn wait_command(
         &mut self,
         tick: u64,
@@ -425,6 +738,14 @@ impl<S: Service> DriverPorts<S> {
         shutdown: &AtomicBool,
     ) -> Result<Option<ActuatorCommand>, DriverError> {
         let start = monotonic_ns();
+        let missed_before = self.command.is_none()
+            && self.early.is_none()
+            && self.recorded_before.is_some_and(|r| tick <= r);
+        let timeout = if missed_before {
+            timeout.min(RESUMED_COMMAND_WAIT)
+        } else {
+            timeout
+        };
         let timeout_ns = u64::try_from(timeout.as_nanos()).unwrap_or(u64::MAX);
         loop {
             self.drain(tick)?;
@@ -440,6 +761,14 @@ impl<S: Service> DriverPorts<S> {
             let left = Duration::from_nanos((timeout_ns - waited).min(20_000_000));
             self.command_in.wait(left)?;
         }
+        if missed_before && self.command.is_none() {
+            tracing::warn!(
+                tick,
+                "resumed: the command of tick {tick} went out before this process subscribed (command keeps no history); \
+                 this step gets the failsafe"
+            );
+            self.command_missed = true;
+        }
         Ok(self.command.map(|(c, _)| c))
     }
 
@@ -451,6 +780,8 @@ impl<S: Service> DriverPorts<S> {
         let now = monotonic_ns();
         let (cmd, age) = match &self.command {
             Some((c, rx)) => (Some(c), now.saturating_sub(*rx)),
+            // Resumed and the pending tick's command missed: no grace.
+            None if self.command_missed => (None, u64::MAX),
             // The first command has the timeout's grace from the start.
             None => (None, now.saturating_sub(self.started_ns)),
         };
@@ -479,8 +810,14 @@ impl<S: Service> DriverPorts<S> {
 
     /// Lockstep under a launcher: waits until the recorder is within
     /// [`crate::msg::RECORDER_WINDOW_TICKS`] of `tick`, so the recording loses nothing.
+    /// After a resume, the tick the launcher had recorded is known: within a
+    /// window of it there is nothing to wait for (and the launcher sends its
+    /// next `Progress` only once this process publishes).
     pub fn pace(&mut self, tick: u64, shutdown: &AtomicBool) -> Result<(), DriverError> {
-        if self.lockstep && self.wait_for_start {
+        let resumed_window = self
+            .recorded_before
+            .is_some_and(|r| tick < r.saturating_add(RECORDER_WINDOW_TICKS));
+        if self.lockstep && self.wait_for_start && !resumed_window {
             self.pace.wait(&self.control_in, tick, shutdown)?;
         }
         Ok(())
@@ -529,6 +866,7 @@ impl<S: Service> DriverPorts<S> {
             lost = s.lost,
             outgoing_rejected = self.outgoing_rejected,
             failsafe_entries = s.failsafe_entries,
+            truth_not_repeated = self.truth_not_repeated,
             "driver stopped"
         );
         Ok(())
@@ -577,6 +915,161 @@ mod tests {
         assert_eq!(c.map(t0 + 4_000_000), Ok((2, 4_000_000)));
         c.reset();
         assert_eq!(c.map(5), Ok((0, 0)));
+    }
+
+    #[test]
+    fn a_clock_resumed_from_a_saved_epoch_maps_the_device_time_to_the_same_ticks() {
+        let t0 = 1_700_000_000_123_000_000u64;
+        let mut dead = clock();
+        for k in 0..1000u64 {
+            dead.map(t0 + k * 2_000_000 + 300_000).expect("tick");
+        }
+        let epoch = dead.epoch().expect("an epoch after the first sample");
+        assert_eq!(
+            epoch,
+            TickEpoch {
+                device_ns: t0 + 300_000,
+                tick: 0,
+                dt_ns: 2_000_000
+            }
+        );
+        // The new process sees the device resend the pending step (tick 999)
+        // and then go on: the same ticks, the same measurement times.
+        let mut new = DeviceClock::resume(TimeBase::from_rate_hz(500.0), epoch).expect("resume");
+        assert_eq!(
+            new.map(t0 + 999 * 2_000_000 + 300_000),
+            Ok((999, 1_998_000_000))
+        );
+        assert_eq!(
+            new.map(t0 + 1000 * 2_000_000 + 310_000),
+            Ok((1000, 2_000_000_000))
+        );
+        assert_eq!(
+            new.run_time_ns(t0 + 500 * 2_000_000 + 300_000),
+            dead.run_time_ns(t0 + 500 * 2_000_000 + 300_000)
+        );
+        assert_eq!(new.epoch(), Some(epoch));
+        // Before the epoch: a device that restarted its clock, refused.
+        assert!(matches!(new.map(t0 - 1), Err(ClockFault::Backwards { .. })));
+        // An epoch counted at another rate is refused by name.
+        let e = DeviceClock::resume(TimeBase::from_rate_hz(250.0), epoch).expect_err("rate");
+        assert_eq!(
+            e,
+            EpochError::Period {
+                saved_ns: 2_000_000,
+                dt_ns: 4_000_000
+            }
+        );
+    }
+
+    #[test]
+    fn a_clock_restarted_at_a_tick_continues_from_it_on_a_new_grid() {
+        let mut c = clock();
+        c.map(7_000_000).expect("first");
+        c.map(9_000_000).expect("second");
+        c.restart_at(2);
+        assert_eq!(c.epoch(), None);
+        assert_eq!(c.run_time_ns(9_000_000), None);
+        // The device restarted its clock at 0.
+        assert_eq!(c.map(100), Ok((2, 4_000_000)));
+        assert_eq!(
+            c.epoch(),
+            Some(TickEpoch {
+                device_ns: 100,
+                tick: 2,
+                dt_ns: 2_000_000
+            })
+        );
+        assert_eq!(c.run_time_ns(1_100), Some(4_001_000));
+        assert_eq!(c.run_time_ns(99), None);
+        assert_eq!(c.last(), Some((2, 100)));
+    }
+
+    fn temp_path(name: &str) -> PathBuf {
+        std::env::temp_dir().join(format!("se3-driver-{}-{name}", std::process::id()))
+    }
+
+    #[test]
+    fn the_epoch_file_is_written_once_replaced_whole_and_read_back() {
+        let path = temp_path("epoch");
+        let _ = std::fs::remove_file(&path);
+        let mut file = EpochFile::new(&path);
+        assert_eq!(file.load(), Ok(None), "no file: nothing mapped yet");
+        let e = TickEpoch {
+            device_ns: u64::MAX - 5,
+            tick: 3,
+            dt_ns: 2_000_000,
+        };
+        assert_eq!(file.keep(None), Ok(false));
+        assert_eq!(file.keep(Some(e)), Ok(true));
+        assert_eq!(
+            file.keep(Some(e)),
+            Ok(false),
+            "unchanged: not written again"
+        );
+        let later = TickEpoch { tick: 9, ..e };
+        assert_eq!(file.keep(Some(later)), Ok(true));
+        assert_eq!(EpochFile::new(&path).load(), Ok(Some(later)));
+        // No temp file is left next to it.
+        let dir: Vec<_> = std::fs::read_dir(std::env::temp_dir())
+            .expect("temp dir")
+            .flatten()
+            .map(|d| d.file_name().to_string_lossy().to_string())
+            .filter(|n| n.starts_with(&format!("se3-driver-{}-epoch.tmp", std::process::id())))
+            .collect();
+        assert!(dir.is_empty(), "{dir:?}");
+        // A damaged file is an error naming the file, not a silent tick 0.
+        std::fs::write(&path, "device_ns = 12\ntick = x\ndt_ns = 2000000\n").expect("write");
+        let err = EpochFile::new(&path).load().expect_err("bad tick");
+        assert!(
+            err.to_string().contains("tick epoch file") && err.to_string().contains("tick"),
+            "{err}"
+        );
+        std::fs::write(&path, "device_ns = 12\ntick = 1\n").expect("write");
+        assert!(EpochFile::new(&path).load().is_err(), "dt_ns missing");
+        std::fs::write(&path, "device_ns = 12\ntick = 1\ndt_ns = 2\nspeed = 3\n").expect("write");
+        assert!(EpochFile::new(&path).load().is_err(), "unknown key");
+        let _ = std::fs::remove_file(&path);
+    }
+
+    #[test]
+    fn resume_needs_an_epoch_file_and_excludes_waiting_for_the_start() {
+        use clap::Parser;
+        #[derive(Parser)]
+        struct Cli {
+            #[command(flatten)]
+            driver: DriverArgs,
+        }
+        let a = Cli::try_parse_from(["d", "--wait-for-start", "--epoch-file", "/tmp/e"])
+            .expect("first start");
+        assert!(a.driver.launched() && !a.driver.resume);
+        let a = Cli::try_parse_from([
+            "d",
+            "--resume",
+            "--epoch-file",
+            "/tmp/e",
+            "--recorded-tick",
+            "41",
+        ])
+        .expect("restart");
+        assert!(a.driver.launched());
+        assert_eq!(a.driver.recorded_tick, Some(41));
+        assert!(
+            Cli::try_parse_from(["d", "--resume"]).is_err(),
+            "no epoch file"
+        );
+        assert!(
+            Cli::try_parse_from(["d", "--resume", "--wait-for-start", "--epoch-file", "e"])
+                .is_err(),
+            "a restarted driver must not wait for a start that was sent before it existed"
+        );
+        assert!(Cli::try_parse_from(["d", "--recorded-tick", "3"]).is_err());
+        assert!(
+            !Cli::try_parse_from(["d"])
+                .expect("by hand")
+                .driver
+                .launched()
+        );
     }
 
     fn command(thrust: f64) -> ActuatorCommand {

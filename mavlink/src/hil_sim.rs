@@ -8,6 +8,13 @@
 //! `[mavlink]` table) and steps the plant ([`PlantCore`]) under the wrench of
 //! those thrusts. After `run.duration_s` it closes the link and reports.
 //!
+//! When the link drops (the autopilot died or closed it), it does what a
+//! lockstep simulator does while it waits for its answer: it holds the
+//! step, accepts the next autopilot that connects (within
+//! `--reconnect-timeout-s`), waits for its HEARTBEAT and sends the pending
+//! step's messages again, with the same `time_usec`. The plant never steps
+//! without an answer.
+//!
 //! The scenario is read as the plant reads it: `[vehicle]`, `[actuator]`,
 //! `[disturbance]`, `[plant]` through `se3_plant::node::plant_params`, the
 //! time base and initial state from `[run]` (a resolved file), or, in a plain
@@ -39,6 +46,16 @@ pub struct SimArgs {
     pub connect_timeout: Duration,
     /// How long to wait for each answer before giving up.
     pub step_timeout: Duration,
+    /// After the link dropped: how long to wait for an autopilot to connect
+    /// again (zero: a dropped link ends the run).
+    pub reconnect_timeout: Duration,
+}
+
+/// A reconnection: the step that was pending and how long the link was down.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Reconnection {
+    pub step: u64,
+    pub down_s: f64,
 }
 
 /// What a finished run did.
@@ -52,6 +69,8 @@ pub struct SimSummary {
     /// Answers for another step than the one waited for (ignored).
     pub stray_answers: u64,
     pub lost_frames: u64,
+    /// Times the autopilot connected again after the link dropped.
+    pub reconnections: Vec<Reconnection>,
 }
 
 impl std::fmt::Display for SimSummary {
@@ -60,16 +79,22 @@ impl std::fmt::Display for SimSummary {
         write!(
             f,
             "se3-hil-sim: {} steps ({:.3} s simulated) in {:.2} s wall, {} answers ({} stray), \
-             {} frames lost, final position [{:.4}, {:.4}, {:.4}] m",
+             {} frames lost, {} reconnections",
             self.steps,
             self.simulated_s,
             self.wall_s,
             self.answers,
             self.stray_answers,
             self.lost_frames,
-            p[0],
-            p[1],
-            p[2]
+            self.reconnections.len(),
+        )?;
+        for r in &self.reconnections {
+            write!(f, " (step {} after {:.3} s)", r.step, r.down_s)?;
+        }
+        write!(
+            f,
+            ", final position [{:.4}, {:.4}, {:.4}] m",
+            p[0], p[1], p[2]
         )
     }
 }
@@ -154,92 +179,43 @@ pub fn run(args: &SimArgs, shutdown: &AtomicBool) -> Result<SimSummary, String> 
         .map_err(|e| format!("cannot listen on {}: {e}", args.listen))?;
     listener.set_nonblocking(true).map_err(|e| e.to_string())?;
     tracing::info!(listen = %args.listen, steps = last + 1, "se3-hil-sim: waiting for the autopilot");
-    let deadline = Instant::now() + args.connect_timeout;
-    let stream = loop {
-        if shutdown.load(Ordering::Relaxed) {
-            return Err("stopped before the autopilot connected".into());
-        }
-        match listener.accept() {
-            Ok((s, peer)) => {
-                tracing::info!(%peer, "autopilot connected");
-                break s;
-            }
-            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
-                if Instant::now() > deadline {
-                    return Err(format!(
-                        "no autopilot connected to {} within {:?}",
-                        args.listen, args.connect_timeout
-                    ));
-                }
-                std::thread::sleep(Duration::from_millis(10));
-            }
-            Err(e) => return Err(format!("accept: {e}")),
-        }
-    };
-    stream.set_nonblocking(false).map_err(|e| e.to_string())?;
-    let mut link = Link::from_tcp(stream, 1, 51).map_err(|e| e.to_string())?;
-    // PX4's simulators start sending once the autopilot's HEARTBEAT arrived.
-    loop {
-        if shutdown.load(Ordering::Relaxed) || Instant::now() > deadline {
-            return Err("no HEARTBEAT from the autopilot".into());
-        }
-        let got = link
-            .recv()
-            .map_err(|e| format!("link lost before the start: {e}"))?;
-        if let Received::Message(_, MavMessage::HEARTBEAT(_)) = got {
-            break;
-        }
-    }
+    let mut link = accept_autopilot(&listener, args.connect_timeout, shutdown)?;
 
     let start = Instant::now();
     let t0_us = 1_000_000u64;
-    let (mut answers, mut stray) = (0u64, 0u64);
-    let send = |link: &Link, m: MavMessage| link.send(&m).map_err(|e| format!("send: {e}"));
+    let (mut answers, mut stray, mut lost_frames) = (0u64, 0u64, 0u64);
+    let mut reconnections = Vec::new();
     for k in 0..=last {
-        if shutdown.load(Ordering::Relaxed) {
-            return Err(format!("stopped at step {k}"));
-        }
         let truth = core.truth();
-        let time_usec = t0_us + k * dt_us;
-        send(
-            &link,
-            MavMessage::HIL_STATE_QUATERNION(sim::hil_state(&truth, &home, time_usec)),
-        )?;
-        if k.is_multiple_of(gps_every) {
-            send(
-                &link,
-                MavMessage::HIL_GPS(sim::hil_gps(&truth, &home, time_usec)),
-            )?;
-        }
-        send(
-            &link,
-            MavMessage::HIL_SENSOR(sim::hil_sensor(&truth, time_usec)),
-        )?;
-        // Lockstep: the answer to this step's sensor message.
-        let step_deadline = Instant::now() + args.step_timeout;
+        let step = StepMessages {
+            k,
+            time_usec: t0_us + k * dt_us,
+            gps: k.is_multiple_of(gps_every),
+        };
+        // Lockstep: the answer to this step's sensor message, over whichever
+        // link is up (a dropped one is replaced and the step sent again).
         let answer = loop {
-            if shutdown.load(Ordering::Relaxed) {
-                return Err(format!("stopped at step {k}"));
-            }
-            if Instant::now() > step_deadline {
-                return Err(format!(
-                    "no HIL_ACTUATOR_CONTROLS for step {k} within {:?}",
-                    args.step_timeout
-                ));
-            }
-            match link
-                .recv()
-                .map_err(|e| format!("link lost at step {k}: {e}"))?
-            {
-                Received::Message(_, m) => {
-                    if let MavMessage::HIL_ACTUATOR_CONTROLS(c) = m {
-                        if c.time_usec == time_usec {
-                            break c;
-                        }
-                        stray += 1;
+            match exchange(&mut link, &step, &truth, &home, args, shutdown, &mut stray) {
+                Ok(a) => break a,
+                Err(Failure::Fatal(e)) => return Err(e),
+                Err(Failure::Lost(e)) => {
+                    if args.reconnect_timeout.is_zero() {
+                        return Err(format!("link lost at step {k}: {e}"));
                     }
+                    tracing::warn!(
+                        "link lost at step {k}: {e}; holding the step, waiting up to {:?} for the autopilot to reconnect",
+                        args.reconnect_timeout
+                    );
+                    let down = Instant::now();
+                    lost_frames += link.lost_frames();
+                    link = accept_autopilot(&listener, args.reconnect_timeout, shutdown)?;
+                    let down_s = down.elapsed().as_secs_f64();
+                    tracing::info!(
+                        step = k,
+                        "autopilot reconnected after {down_s:.3} s: sending step {k} again"
+                    );
+                    reconnections.push(Reconnection { step: k, down_s });
                 }
-                Received::Nothing => {}
             }
         };
         answers += 1;
@@ -258,6 +234,7 @@ pub fn run(args: &SimArgs, shutdown: &AtomicBool) -> Result<SimSummary, String> 
         command.set_wrench(&w);
         core.step(Some(&command));
     }
+    lost_frames += link.lost_frames();
     let p = core.state().rho;
     Ok(SimSummary {
         steps: last + 1,
@@ -266,13 +243,258 @@ pub fn run(args: &SimArgs, shutdown: &AtomicBool) -> Result<SimSummary, String> 
         final_position_m: [p.x, p.y, p.z],
         answers,
         stray_answers: stray,
-        lost_frames: link.lost_frames(),
+        lost_frames,
+        reconnections,
     })
+}
+
+/// Accepts one autopilot within `timeout` and waits for its HEARTBEAT (PX4's
+/// simulators start sending once it arrived).
+fn accept_autopilot(
+    listener: &TcpListener,
+    timeout: Duration,
+    shutdown: &AtomicBool,
+) -> Result<Link, String> {
+    let deadline = Instant::now() + timeout;
+    let addr = listener
+        .local_addr()
+        .map_or_else(|_| "?".to_string(), |a| a.to_string());
+    let stream = loop {
+        if shutdown.load(Ordering::Relaxed) {
+            return Err("stopped while waiting for the autopilot".into());
+        }
+        match listener.accept() {
+            Ok((s, peer)) => {
+                tracing::info!(%peer, "autopilot connected");
+                break s;
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
+                if Instant::now() > deadline {
+                    return Err(format!(
+                        "no autopilot connected to {addr} within {timeout:?}"
+                    ));
+                }
+                std::thread::sleep(Duration::from_millis(10));
+            }
+            Err(e) => return Err(format!("accept: {e}")),
+        }
+    };
+    stream.set_nonblocking(false).map_err(|e| e.to_string())?;
+    let mut link = Link::from_tcp(stream, 1, 51).map_err(|e| e.to_string())?;
+    loop {
+        if shutdown.load(Ordering::Relaxed) || Instant::now() > deadline {
+            return Err("no HEARTBEAT from the autopilot".into());
+        }
+        let got = link
+            .recv()
+            .map_err(|e| format!("link lost before the autopilot's HEARTBEAT: {e}"))?;
+        if let Received::Message(_, MavMessage::HEARTBEAT(_)) = got {
+            return Ok(link);
+        }
+    }
+}
+
+/// What one step sends.
+struct StepMessages {
+    k: u64,
+    time_usec: u64,
+    gps: bool,
+}
+
+/// Why a step got no answer.
+enum Failure {
+    /// The link is gone: reconnect and send the step again.
+    Lost(String),
+    /// Stopped, or no answer within the step timeout.
+    Fatal(String),
+}
+
+/// Sends step `k` (state, GPS when due, sensor) and waits for its answer.
+fn exchange(
+    link: &mut Link,
+    step: &StepMessages,
+    truth: &se3_core::msg::VehicleTruth,
+    home: &crate::config::Geodetic,
+    args: &SimArgs,
+    shutdown: &AtomicBool,
+    stray: &mut u64,
+) -> Result<mavlink::dialects::common::HIL_ACTUATOR_CONTROLS_DATA, Failure> {
+    let k = step.k;
+    let send = |link: &Link, m: MavMessage| {
+        link.send(&m)
+            .map_err(|e| Failure::Lost(format!("send: {e}")))
+    };
+    send(
+        link,
+        MavMessage::HIL_STATE_QUATERNION(sim::hil_state(truth, home, step.time_usec)),
+    )?;
+    if step.gps {
+        send(
+            link,
+            MavMessage::HIL_GPS(sim::hil_gps(truth, home, step.time_usec)),
+        )?;
+    }
+    send(
+        link,
+        MavMessage::HIL_SENSOR(sim::hil_sensor(truth, step.time_usec)),
+    )?;
+    let step_deadline = Instant::now() + args.step_timeout;
+    loop {
+        if shutdown.load(Ordering::Relaxed) {
+            return Err(Failure::Fatal(format!("stopped at step {k}")));
+        }
+        if Instant::now() > step_deadline {
+            return Err(Failure::Fatal(format!(
+                "no HIL_ACTUATOR_CONTROLS for step {k} within {:?}",
+                args.step_timeout
+            )));
+        }
+        match link.recv().map_err(|e| Failure::Lost(e.to_string()))? {
+            Received::Message(_, MavMessage::HIL_ACTUATOR_CONTROLS(c)) => {
+                if c.time_usec == step.time_usec {
+                    return Ok(c);
+                }
+                *stray += 1;
+            }
+            Received::Message(..) | Received::Nothing => {}
+        }
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::config::Transport;
+    use mavlink::dialects::common::{HEARTBEAT_DATA, HIL_ACTUATOR_CONTROLS_DATA};
+
+    fn sim_args(tag: &str, reconnect_timeout: Duration) -> SimArgs {
+        let cfg =
+            std::env::temp_dir().join(format!("se3-hil-sim-{}-{tag}.toml", std::process::id()));
+        // 0.1 s: steps 0..=50.
+        std::fs::write(&cfg, "[sim]\nduration_s = 0.1\n").expect("config");
+        let port = TcpListener::bind("127.0.0.1:0")
+            .and_then(|l| l.local_addr())
+            .expect("a free port")
+            .port();
+        SimArgs {
+            config: Some(cfg),
+            listen: format!("127.0.0.1:{port}"),
+            connect_timeout: Duration::from_secs(10),
+            step_timeout: Duration::from_secs(10),
+            reconnect_timeout,
+        }
+    }
+
+    /// Connects as the autopilot (retrying while the simulator starts) and says hello.
+    fn autopilot(args: &SimArgs) -> Link {
+        let t = Transport::TcpOut(args.listen.clone());
+        for _ in 0..500 {
+            if let Ok(link) = Link::open(&t, 1, 1) {
+                link.send(&MavMessage::HEARTBEAT(HEARTBEAT_DATA::default()))
+                    .expect("heartbeat");
+                return link;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        panic!("the simulator does not listen on {}", args.listen);
+    }
+
+    fn answer(link: &Link, time_usec: u64) {
+        link.send(&MavMessage::HIL_ACTUATOR_CONTROLS(
+            HIL_ACTUATOR_CONTROLS_DATA {
+                time_usec,
+                ..Default::default()
+            },
+        ))
+        .expect("answer");
+    }
+
+    #[test]
+    fn a_dropped_autopilot_is_replaced_and_gets_the_pending_step_again() {
+        let args = sim_args("reconnect", Duration::from_secs(10));
+        let shutdown = AtomicBool::new(false);
+        std::thread::scope(|scope| {
+            let sim = scope.spawn(|| run(&args, &shutdown));
+            let mut link = autopilot(&args);
+            let (mut answered, mut dropped, mut resent) = (0u64, None, None);
+            let mut state_after_reconnect = None;
+            loop {
+                match link.recv() {
+                    // The simulator closes the link after its last step.
+                    Err(_) => break,
+                    Ok(Received::Message(_, MavMessage::HIL_STATE_QUATERNION(q))) => {
+                        if dropped.is_some() && state_after_reconnect.is_none() {
+                            state_after_reconnect = Some(q.time_usec);
+                        }
+                    }
+                    Ok(Received::Message(_, MavMessage::HIL_SENSOR(s))) => {
+                        if answered == 20 && dropped.is_none() {
+                            // Die with step 20 unanswered, as a killed driver does.
+                            dropped = Some(s);
+                            drop(link);
+                            link = autopilot(&args);
+                            continue;
+                        }
+                        if dropped.is_some() && resent.is_none() {
+                            resent = Some(s.clone());
+                        }
+                        answer(&link, s.time_usec);
+                        answered += 1;
+                    }
+                    Ok(_) => {}
+                }
+            }
+            let summary = sim
+                .join()
+                .expect("the simulator thread")
+                .expect("the run completes");
+            let dropped = dropped.expect("the link was dropped");
+            assert_eq!(
+                resent.as_ref(),
+                Some(&dropped),
+                "the pending step, sent again unchanged"
+            );
+            assert_eq!(state_after_reconnect, Some(dropped.time_usec));
+            assert_eq!(
+                (summary.steps, summary.answers, summary.stray_answers),
+                (51, 51, 0)
+            );
+            assert_eq!(answered, 51);
+            assert_eq!(summary.reconnections.len(), 1);
+            assert_eq!(summary.reconnections[0].step, 20);
+            assert!(
+                summary
+                    .to_string()
+                    .contains("1 reconnections (step 20 after"),
+                "{summary}"
+            );
+        });
+        let _ = std::fs::remove_file(args.config.as_ref().expect("config"));
+    }
+
+    #[test]
+    fn without_a_reconnect_timeout_a_dropped_link_ends_the_run() {
+        let args = sim_args("noreconnect", Duration::ZERO);
+        let shutdown = AtomicBool::new(false);
+        std::thread::scope(|scope| {
+            let sim = scope.spawn(|| run(&args, &shutdown));
+            let mut link = autopilot(&args);
+            let mut answered = 0;
+            while answered < 5 {
+                if let Ok(Received::Message(_, MavMessage::HIL_SENSOR(s))) = link.recv() {
+                    answer(&link, s.time_usec);
+                    answered += 1;
+                }
+            }
+            drop(link);
+            let err = sim
+                .join()
+                .expect("the simulator thread")
+                .expect_err("link lost");
+            assert!(err.contains("link lost at step 5"), "{err}");
+        });
+        let _ = std::fs::remove_file(args.config.as_ref().expect("config"));
+    }
 
     #[test]
     fn a_plain_scenario_file_resolves_like_the_launcher() {

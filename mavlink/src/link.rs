@@ -11,6 +11,13 @@
 //! `HIL_ACTUATOR_CONTROLS` ([`actuator_controls`]), also when the sensor
 //! message was unusable, so a simulator that blocks on the answer never
 //! stalls.
+//!
+//! The tick grid survives the link and the process: after a reconnection
+//! ([`LinkCore::restart`]) the grid is kept while the simulator's clock goes
+//! on (a lockstep simulator resends the step it is waiting for:
+//! [`SensorError::Resent`], answered without publishing it again) and starts
+//! after the last tick only if the simulator's clock went back; a restarted
+//! driver takes the dead one's grid ([`LinkCore::resume`]).
 
 use mavlink::dialects::common::{
     HEARTBEAT_DATA, HIL_ACTUATOR_CONTROLS_DATA, HIL_GPS_DATA, HIL_SENSOR_DATA,
@@ -19,7 +26,7 @@ use mavlink::dialects::common::{
 };
 use nalgebra::Vector3;
 use se3_core::clock::TimeBase;
-use se3_core::driver::{ClockFault, DeviceClock};
+use se3_core::driver::{ClockFault, DeviceClock, EpochError, TickEpoch};
 use se3_core::msg::{ImuSample, PoseFix, VehicleTruth, imu_flags, limits};
 use se3_plant::Allocation;
 
@@ -34,6 +41,10 @@ pub enum SensorError {
     Convert(#[from] ConvertError),
     #[error("HIL_SENSOR: {0}")]
     Clock(#[from] ClockFault),
+    /// After a reconnection: the simulator resent the step of tick `tick`,
+    /// already published (answer it, do not publish it again).
+    #[error("HIL_SENSOR of tick {tick} resent after the reconnection (already published)")]
+    Resent { tick: u64 },
 }
 
 /// What one `HIL_SENSOR` becomes on the stack side.
@@ -60,6 +71,8 @@ pub struct LinkCounters {
     pub bad_gps: u64,
     /// IMU samples clamped to the contract's range.
     pub saturated: u64,
+    /// Sensor messages resent by the simulator after a reconnection.
+    pub resent: u64,
 }
 
 /// The driver's per-message logic.
@@ -74,8 +87,9 @@ pub struct LinkCore {
     ahrs_period_ns: u64,
     pose_noise_std_m: f64,
     publish_truth: bool,
-    /// After a reconnection: ticks continue after the last one published.
-    tick_offset: u64,
+    /// After a reconnection or a resume: the next sample may be a resent one,
+    /// or come from a simulator whose clock restarted.
+    reconnected: bool,
     last_tick: Option<u64>,
     state: Option<StateReading>,
     gps: Option<GpsReading>,
@@ -108,7 +122,7 @@ impl LinkCore {
             ahrs_period_ns: ns(params.ahrs_period_s),
             pose_noise_std_m: params.pose_noise_std_m,
             publish_truth: params.publish_truth,
-            tick_offset: 0,
+            reconnected: false,
             last_tick: None,
             state: None,
             gps: None,
@@ -129,15 +143,72 @@ impl LinkCore {
         self.origin
     }
 
-    /// After the link was re-established: the device clock starts again, the
-    /// ticks continue after the last one (the stack never sees them go back).
+    /// The tick grid (the device time of one tick), to keep for a restarted
+    /// driver; `None` before the first sensor message.
+    pub fn epoch(&self) -> Option<TickEpoch> {
+        self.clock.epoch()
+    }
+
+    /// A driver restarted mid-run: the dead one's grid, so that the step the
+    /// simulator resends maps to its tick again. `recorded_tick` (the
+    /// launcher's newest recorded tick) is where the ticks continue should
+    /// the simulator's clock have restarted meanwhile.
+    pub fn resume(
+        &mut self,
+        epoch: TickEpoch,
+        recorded_tick: Option<u64>,
+    ) -> Result<(), EpochError> {
+        self.clock = DeviceClock::resume(self.time, epoch)?;
+        self.last_tick = recorded_tick;
+        self.reconnected = true;
+        Ok(())
+    }
+
+    /// After the link was re-established: the grid is kept if the
+    /// simulator's clock goes on; if it went back (the simulator restarted),
+    /// the ticks continue after the last one (the stack never sees them go back).
     pub fn restart(&mut self) {
-        self.tick_offset = self.last_tick.map_or(0, |t| t + 1);
-        self.clock.reset();
+        self.reconnected = true;
         self.state = None;
         self.gps = None;
         self.attitude_used = None;
         self.pose_used = None;
+    }
+
+    /// The tick of a sensor message's device time (see [`Self::restart`]).
+    fn tick_of(&mut self, device_ns: u64) -> Result<u64, SensorError> {
+        if self.reconnected {
+            self.reconnected = false;
+            if self
+                .clock
+                .last()
+                .is_some_and(|(_, last_ns)| last_ns == device_ns)
+            {
+                self.counters.resent += 1;
+                let tick = self.last_tick.unwrap_or(0);
+                return Err(SensorError::Resent { tick });
+            }
+            match self.clock.map(device_ns) {
+                Ok((k, _)) => return Ok(k),
+                Err(ClockFault::Backwards { .. } | ClockFault::Leap { .. }) => {
+                    let next = self.last_tick.map_or(0, |t| t + 1);
+                    tracing::info!(
+                        tick = next,
+                        "the simulator's clock restarted: the ticks continue after the last one"
+                    );
+                    self.clock.restart_at(next);
+                }
+                Err(fault) => {
+                    self.counters.clock_faults += 1;
+                    return Err(fault.into());
+                }
+            }
+        }
+        let (k, _) = self
+            .clock
+            .map(device_ns)
+            .inspect_err(|_| self.counters.clock_faults += 1)?;
+        Ok(k)
     }
 
     fn ensure_origin(&mut self, lat: i32, lon: i32, alt: i32) -> Geodetic {
@@ -191,8 +262,7 @@ impl LinkCore {
     /// Run time of a device stamp, ns (`None` before the epoch).
     fn run_ns(&self, time_usec: u64) -> Option<u64> {
         let ns = convert::device_ns(time_usec).ok()?;
-        let t = self.clock.run_time_ns(ns)?;
-        Some(t + self.time.time_ns(self.tick_offset))
+        self.clock.run_time_ns(ns)
     }
 
     fn due(
@@ -216,11 +286,7 @@ impl LinkCore {
         let reading =
             convert::imu_from_hil_sensor(m).inspect_err(|_| self.counters.bad_sensors += 1)?;
         let device = convert::device_ns(reading.time_usec)?;
-        let (k0, _) = self
-            .clock
-            .map(device)
-            .inspect_err(|_| self.counters.clock_faults += 1)?;
-        let tick = k0 + self.tick_offset;
+        let tick = self.tick_of(device)?;
         let t_ns = self.time.time_ns(tick);
         self.last_tick = Some(tick);
         let dt_ns = self.time.dt_ns;
@@ -537,6 +603,67 @@ mod tests {
             })
             .expect("sensor");
         assert_eq!((s.tick, s.sample_time_ns), (3, 6_000_000));
+    }
+
+    #[test]
+    fn after_a_reconnection_a_resent_step_is_answered_and_the_grid_is_kept() {
+        let mut c = core(MavlinkConfig::default());
+        for k in 0..5 {
+            c.on_state(&state(k, 489_000)).expect("state");
+            c.on_sensor(&sensor(k)).expect("sensor");
+        }
+        c.restart();
+        // A lockstep simulator resends the step it waits for (tick 4) ...
+        c.on_state(&state(4, 489_000)).expect("state");
+        assert_eq!(
+            c.on_sensor(&sensor(4)),
+            Err(SensorError::Resent { tick: 4 })
+        );
+        // ... and goes on with its own clock: the same grid.
+        c.on_state(&state(5, 489_000)).expect("state");
+        let s = c.on_sensor(&sensor(5)).expect("sensor");
+        assert_eq!((s.tick, s.sample_time_ns), (5, 10_000_000));
+        assert!(s.imu.attitude_valid() && s.pose.is_some() && s.truth.is_some());
+        assert_eq!((c.counters.resent, c.counters.clock_faults), (1, 0));
+        assert_eq!(
+            c.epoch().map(|e| (e.tick, e.device_ns)),
+            Some((0, T0_US * 1000))
+        );
+    }
+
+    #[test]
+    fn a_resumed_core_maps_the_resent_step_to_the_dead_drivers_tick() {
+        let mut dead = core(MavlinkConfig::default());
+        for k in 0..40 {
+            dead.on_state(&state(k, 489_000)).expect("state");
+            dead.on_sensor(&sensor(k)).expect("sensor");
+        }
+        let epoch = dead.epoch().expect("epoch");
+        let mut new = core(MavlinkConfig::default());
+        new.resume(epoch, Some(39)).expect("resume");
+        // The simulator resends step 39, which the dead driver may or may not
+        // have published: it is published as tick 39 (receivers drop a repeat).
+        new.on_state(&state(39, 489_000)).expect("state");
+        let s = new.on_sensor(&sensor(39)).expect("resent step");
+        assert_eq!((s.tick, s.sample_time_ns), (39, 78_000_000));
+        assert!(s.imu.attitude_valid() && s.pose.is_some() && s.truth.is_some());
+        assert_eq!(new.on_sensor(&sensor(40)).expect("next").tick, 40);
+        // A simulator that restarted its clock instead: ticks after the recorded one.
+        let mut other = core(MavlinkConfig::default());
+        other.resume(epoch, Some(39)).expect("resume");
+        let s = other
+            .on_sensor(&HIL_SENSOR_DATA {
+                time_usec: 0,
+                ..sensor(0)
+            })
+            .expect("sensor");
+        assert_eq!(s.tick, 40);
+        // An epoch of another rate is refused.
+        let mut slow = LinkCore::new(
+            &MavlinkConfig::default().validate().expect("valid"),
+            TimeBase::from_rate_hz(250.0),
+        );
+        assert!(slow.resume(epoch, None).is_err());
     }
 
     #[test]

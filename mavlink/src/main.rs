@@ -7,6 +7,7 @@ use std::process::ExitCode;
 
 use clap::Parser;
 use iceoryx2::prelude::ipc;
+use se3_core::driver::DriverArgs;
 use se3_core::msg::ProcessKind;
 use se3_core::process::{self, NodeArgs};
 
@@ -16,17 +17,18 @@ use se3_core::process::{self, NodeArgs};
 struct Args {
     #[command(flatten)]
     node: NodeArgs,
-    /// Wait for the launcher's start message before connecting.
-    #[arg(long)]
-    wait_for_start: bool,
+    /// --wait-for-start (before connecting), and the restart options of se3 run.
+    #[command(flatten)]
+    driver: DriverArgs,
 }
 
 fn main() -> ExitCode {
     let args = Args::parse();
+    let driver = args.driver;
     process::main(
         ProcessKind::Driver,
         args.node,
-        args.wait_for_start,
-        se3_mavlink::node::run::<ipc::Service>,
+        driver.launched(),
+        |ctx, shutdown| se3_mavlink::node::run::<ipc::Service>(ctx, &driver, shutdown),
     )
 }

@@ -3,7 +3,9 @@
 //! driver that does I/O.
 //!
 //! 1. Opens [`DriverPorts`] (`imu`, `pose`, `truth` if `publish_truth`,
-//!    `command`, `status`) and waits for the launcher's start.
+//!    `command`, `status`) and waits for the launcher's start; restarted by
+//!    the launcher (`--resume`), it does not wait and takes the dead
+//!    driver's tick grid from `--epoch-file` instead (see [`resume`]).
 //! 2. Connects the transport, retrying every 0.5 s with a log line
 //!    ("waiting for the simulator at tcpout:127.0.0.1:4560") until connected
 //!    or stopped; then sends HEARTBEAT (1 Hz from then on) and asks for
@@ -18,7 +20,13 @@
 //!
 //! Bad link input (a NaN, time going backwards, an undecodable frame, a CRC
 //! error seen as a sequence gap) is logged at most once a second, counted
-//! and skipped. A dropped link is reconnected; ticks continue after the last.
+//! and skipped. A dropped link is reconnected; the step the simulator resends
+//! is answered without publishing it again, and ticks continue on the same
+//! grid (after the last one, if the simulator's clock restarted).
+//!
+//! With `--epoch-file` the tick grid goes to that file (once, before the
+//! first tick is published, and again if it changes), so that a driver
+//! started with `--resume` maps the simulator's time to the same ticks.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
@@ -26,12 +34,12 @@ use std::time::Duration;
 use iceoryx2::prelude::*;
 use mavlink::dialects::common::{COMMAND_LONG_DATA, MavCmd, MavMessage};
 use se3_core::clock::monotonic_ns;
-use se3_core::driver::DriverPorts;
+use se3_core::driver::{DriverArgs, DriverPorts, EpochFile};
 use se3_core::msg::{ClockMode, Mode};
 use se3_core::services::{NodeContext, NodeError, RateLimit};
 
 use crate::config::{MavlinkConfig, MavlinkParams};
-use crate::link::{self, LinkCore};
+use crate::link::{self, LinkCore, SensorError};
 use crate::motor::{CHANNELS, MotorModel};
 use crate::transport::{Link, Received};
 
@@ -64,10 +72,40 @@ struct Driver<S: Service> {
     heartbeat_due_ns: u64,
     bad_input: RateLimit,
     link_errors: u64,
+    /// Where the tick grid is kept for a restarted driver (`--epoch-file`).
+    epoch_file: Option<EpochFile>,
 }
 
-/// Runs the driver until `shutdown` is set.
-pub fn run<S: Service>(ctx: &NodeContext, shutdown: &AtomicBool) -> Result<(), NodeError> {
+/// Restarted by the launcher: the dead driver's tick grid (`--epoch-file`),
+/// if it had mapped a sample; without one the run starts at tick 0.
+fn resume(core: &mut LinkCore, file: &mut EpochFile, args: &DriverArgs) -> Result<(), NodeError> {
+    let failed =
+        |e: se3_core::driver::EpochError| NodeError::Runtime(format!("cannot resume the run: {e}"));
+    match file.load().map_err(failed)? {
+        Some(epoch) => {
+            core.resume(epoch, args.recorded_tick).map_err(failed)?;
+            tracing::info!(
+                epoch_device_ns = epoch.device_ns,
+                epoch_tick = epoch.tick,
+                recorded_tick = args.recorded_tick,
+                "resuming on the dead driver's tick grid ({})",
+                file.path().display()
+            );
+        }
+        None => tracing::warn!(
+            "no saved tick epoch in {} (the dead driver had not mapped a sensor message): starting at tick 0",
+            file.path().display()
+        ),
+    }
+    Ok(())
+}
+
+/// Runs the driver until `shutdown` is set (`args`: its own command line).
+pub fn run<S: Service>(
+    ctx: &NodeContext,
+    args: &DriverArgs,
+    shutdown: &AtomicBool,
+) -> Result<(), NodeError> {
     let params = mavlink_params(ctx)?;
     let hover = hover_thrust(ctx)?;
     let lockstep = ctx.clock == ClockMode::Lockstep;
@@ -100,8 +138,14 @@ pub fn run<S: Service>(ctx: &NodeContext, shutdown: &AtomicBool) -> Result<(), N
         heartbeat_due_ns: 0,
         bad_input: RateLimit::new(1_000_000_000),
         link_errors: 0,
+        epoch_file: args.epoch_file.as_ref().map(EpochFile::new),
     };
-    if !d.ports.wait_for_start(shutdown)? {
+    if args.resume
+        && let Some(file) = &mut d.epoch_file
+    {
+        resume(&mut d.core, file, args)?;
+    }
+    if !d.ports.start(args, shutdown)? {
         d.ports.stop()?;
         return Ok(());
     }
@@ -114,6 +158,7 @@ pub fn run<S: Service>(ctx: &NodeContext, shutdown: &AtomicBool) -> Result<(), N
         bad_states = c.bad_states,
         bad_gps = c.bad_gps,
         saturated = c.saturated,
+        resent = c.resent,
         link_errors = d.link_errors,
         "se3-mavlink link summary"
     );
@@ -245,6 +290,18 @@ impl<S: Service> Driver<S> {
         Ok(())
     }
 
+    /// Saves the tick grid before its first tick goes out (and after it
+    /// changed). A failure is logged once: the run goes on, a restart would not resume.
+    fn keep_epoch(&mut self) {
+        let epoch = self.core.epoch();
+        if let Some(file) = &mut self.epoch_file
+            && let Err(e) = file.keep(epoch)
+        {
+            tracing::error!("{e}: a restarted driver could not resume this run");
+            self.epoch_file = None;
+        }
+    }
+
     fn bad(&mut self, what: &str) {
         if let Some(suppressed) = self.bad_input.allow(monotonic_ns()) {
             tracing::warn!(suppressed, "{what}");
@@ -265,6 +322,7 @@ impl<S: Service> Driver<S> {
         }
         let (tick, published) = match self.core.on_sensor(s) {
             Ok(step) => {
+                self.keep_epoch();
                 if step.saturated {
                     self.bad("HIL_SENSOR beyond the contract's IMU range (±35 rad/s, ±160 m/s²): clamped");
                 }
@@ -288,6 +346,13 @@ impl<S: Service> Driver<S> {
                     }
                 };
                 (Some(step.tick), published)
+            }
+            Err(SensorError::Resent { tick }) => {
+                tracing::info!(
+                    tick,
+                    "the simulator resent its pending step: answering with the command of tick {tick}"
+                );
+                (None, false)
             }
             Err(e) => {
                 self.bad(&format!("skipping {e}; answering with the last command"));

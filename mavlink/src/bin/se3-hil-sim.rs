@@ -1,7 +1,8 @@
 //! `se3-hil-sim`: the se3 plant behind the PX4 simulator interface (the
 //! simulator's side of the MAVLink HIL link), the CI peer of `se3-mavlink`.
 //! Listens on TCP, flies one run in lockstep with the autopilot that
-//! connects, prints a one-line summary and exits (0 done; 1 a bad
+//! connects (holding the pending step for the next one that connects if the
+//! link drops), prints a one-line summary and exits (0 done; 1 a bad
 //! configuration or a failed link, logged; 2 a bad command line).
 
 use std::process::ExitCode;
@@ -28,6 +29,10 @@ struct Args {
     /// Seconds to wait for each HIL_ACTUATOR_CONTROLS answer.
     #[arg(long, default_value_t = 10.0)]
     step_timeout_s: f64,
+    /// Seconds to wait for the autopilot to connect again after the link
+    /// dropped (the pending step is then sent again); 0: a dropped link ends the run.
+    #[arg(long, default_value_t = 30.0)]
+    reconnect_timeout_s: f64,
 }
 
 fn seconds(name: &str, s: f64) -> Result<Duration, String> {
@@ -41,14 +46,16 @@ fn main() -> ExitCode {
     let args = match (
         seconds("connect-timeout-s", a.connect_timeout_s),
         seconds("step-timeout-s", a.step_timeout_s),
+        seconds("reconnect-timeout-s", a.reconnect_timeout_s),
     ) {
-        (Ok(connect_timeout), Ok(step_timeout)) => SimArgs {
+        (Ok(connect_timeout), Ok(step_timeout), Ok(reconnect_timeout)) => SimArgs {
             config: a.config,
             listen: a.listen,
             connect_timeout,
             step_timeout,
+            reconnect_timeout,
         },
-        (Err(e), _) | (_, Err(e)) => {
+        (Err(e), _, _) | (_, Err(e), _) | (_, _, Err(e)) => {
             tracing::error!("{e}");
             return ExitCode::from(2);
         }

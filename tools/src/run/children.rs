@@ -1,6 +1,7 @@
 //! The child processes of `se3 run`: found next to the launcher's own
 //! executable (a driver: at its path), started with the resolved config,
-//! watched, and stopped.
+//! watched, restarted ([`Children::respawn`]; a driver resumes the run with
+//! `--resume`), and stopped.
 
 #![allow(unsafe_code)] // `kill(2)` to send SIGINT; one call with a SAFETY note.
 
@@ -177,10 +178,21 @@ pub struct Launch {
     pub plant: PlantChoice,
     /// A driver's own arguments (`stack.plant_args`).
     pub plant_args: Vec<String>,
+    /// Where a driver that may be restarted keeps its tick epoch
+    /// (`--epoch-file`; `None`: the driver is never restarted).
+    pub epoch_file: Option<PathBuf>,
+}
+
+/// The epoch file of a run's driver: next to its resolved config.
+pub fn epoch_file_for(config: &Path) -> PathBuf {
+    config.with_extension("driver-epoch")
 }
 
 impl Launch {
-    fn command(&self, kind: ProcessKind) -> Command {
+    /// The command line of `kind`. `resume`: a driver restarted mid-run, with
+    /// the newest tick recorded without a gap (`--resume --recorded-tick N`
+    /// instead of `--wait-for-start`: the start was sent before it existed).
+    fn command(&self, kind: ProcessKind, resume: Option<Option<u64>>) -> Command {
         // `join` keeps an absolute driver path as it is.
         let mut cmd = Command::new(self.bin_dir.join(executable(&self.plant, kind)));
         cmd.arg("--config")
@@ -197,10 +209,23 @@ impl Launch {
         if let Some(cpu) = self.cpu {
             cmd.arg("--cpu").arg(cpu.to_string());
         }
-        if kind == vehicle(&self.plant) {
-            cmd.arg("--wait-for-start");
+        let driver = kind == ProcessKind::Driver;
+        match resume {
+            Some(recorded) if driver => {
+                cmd.arg("--resume");
+                if let Some(tick) = recorded {
+                    cmd.arg("--recorded-tick").arg(tick.to_string());
+                }
+            }
+            _ if kind == vehicle(&self.plant) => {
+                cmd.arg("--wait-for-start");
+            }
+            _ => {}
         }
-        if kind == ProcessKind::Driver {
+        if driver {
+            if let Some(file) = &self.epoch_file {
+                cmd.arg("--epoch-file").arg(file);
+            }
             cmd.args(&self.plant_args);
         }
         cmd.stdin(Stdio::null())
@@ -228,7 +253,7 @@ impl Children {
             restarts: Vec::new(),
         };
         for &kind in processes(&launch.plant) {
-            let child = match launch.command(kind).spawn() {
+            let child = match launch.command(kind, None).spawn() {
                 Ok(c) => c,
                 Err(e) => {
                     out.stop(Duration::from_secs(1));
@@ -246,8 +271,13 @@ impl Children {
         Ok(out)
     }
 
-    /// Starts `kind` again after it exited (the restart policy); returns the new pid.
-    pub fn respawn(&mut self, kind: ProcessKind) -> Result<u32> {
+    /// Starts `kind` again after it exited (the restart policy); returns the
+    /// new pid. A driver resumes the run: `recorded_tick` is the newest tick
+    /// the launcher has recorded without a gap.
+    pub fn respawn(&mut self, kind: ProcessKind, recorded_tick: Option<u64>) -> Result<u32> {
+        if kind == ProcessKind::Driver && self.launch.epoch_file.is_none() {
+            bail!("the driver cannot be restarted: it was started without --epoch-file");
+        }
         let slot = self
             .list
             .iter_mut()
@@ -259,9 +289,10 @@ impl Children {
                 .as_ref()
                 .map_or_else(|| "running".to_string(), describe),
         );
+        let resume = (kind == ProcessKind::Driver).then_some(recorded_tick);
         let child = self
             .launch
-            .command(kind)
+            .command(kind, resume)
             .spawn()
             .with_context(|| format!("cannot restart {}", kind.executable()))?;
         let pid = child.id();
@@ -351,6 +382,57 @@ mod tests {
         assert_eq!(
             describe(&ExitStatus::from_raw(9)),
             "killed by signal 9 (SIGKILL)"
+        );
+    }
+
+    fn args(cmd: &Command) -> Vec<String> {
+        cmd.get_args()
+            .map(|a| a.to_string_lossy().to_string())
+            .collect()
+    }
+
+    #[test]
+    fn a_restarted_driver_resumes_instead_of_waiting_for_the_start() {
+        let launch = Launch {
+            bin_dir: PathBuf::from("/bin"),
+            config: PathBuf::from("/tmp/se3-run-x-1.toml"),
+            lockstep: true,
+            busy_poll: false,
+            cpu: None,
+            plant: PlantChoice::Mavlink,
+            plant_args: vec!["--extra".into()],
+            epoch_file: Some(epoch_file_for(Path::new("/tmp/se3-run-x-1.toml"))),
+        };
+        let first = args(&launch.command(ProcessKind::Driver, None));
+        assert!(first.contains(&"--wait-for-start".to_string()), "{first:?}");
+        assert!(!first.contains(&"--resume".to_string()));
+        let again = args(&launch.command(ProcessKind::Driver, Some(Some(1234))));
+        assert!(
+            !again.contains(&"--wait-for-start".to_string()),
+            "{again:?}"
+        );
+        let tail: Vec<&str> = again
+            .iter()
+            .map(String::as_str)
+            .skip_while(|a| *a != "--resume")
+            .collect();
+        assert_eq!(
+            tail,
+            [
+                "--resume",
+                "--recorded-tick",
+                "1234",
+                "--epoch-file",
+                "/tmp/se3-run-x-1.driver-epoch",
+                "--extra"
+            ]
+        );
+        // The others never get the driver's options.
+        let est = args(&launch.command(ProcessKind::Estimator, None));
+        assert!(
+            !est.iter()
+                .any(|a| a.contains("epoch") || a == "--wait-for-start"),
+            "{est:?}"
         );
     }
 

@@ -91,7 +91,8 @@ pub struct RunArgs {
     /// Restart a dead sensors, estimator or controller process up to N times, with
     /// back-off (short for `[supervisor] policy = "on_failure"`, `max_restarts = N`;
     /// default 0: the `[supervisor]` table decides, by default a dead child stops the run).
-    /// The vehicle (plant or driver) is never restarted.
+    /// The vehicle is not: se3-plant never, a resumable driver only when named
+    /// (`[supervisor.per_process] driver = "on_failure"`).
     #[arg(long, value_name = "N", default_value_t = 0)]
     pub restart: u32,
     /// What flies: `sim` (se3-plant + se3-sensors), `mavlink` (the se3-mavlink driver),
@@ -367,7 +368,7 @@ pub fn launch_with(
     let supervisor = resolved
         .scenario
         .supervisor
-        .validate(args.restart)
+        .validate(args.restart, &plant)
         .context("invalid [supervisor]")?;
     if plant != PlantChoice::Sim && resolved.passthrough() {
         anyhow::bail!(
@@ -405,6 +406,13 @@ pub fn launch_with(
 
     let config_path = resolve::resolved_path(&instance);
     resolved.write(&config_path)?;
+    // A driver that may be restarted keeps its tick epoch next to the config.
+    let epoch_file = supervisor
+        .restarts_driver()
+        .then(|| children::epoch_file_for(&config_path));
+    if let Some(f) = &epoch_file {
+        let _ = std::fs::remove_file(f);
+    }
     let lockstep = args.lockstep;
     let clock = if lockstep { "lockstep" } else { "realtime" };
     // Spinning processes must not share a CPU: no pinning with --busy-poll.
@@ -421,6 +429,7 @@ pub fn launch_with(
         cpu,
         plant: plant.clone(),
         plant_args: resolved.stack.plant_args.clone(),
+        epoch_file: epoch_file.clone(),
     })?;
     for (kind, pid) in kids.pids() {
         tracing::info!(process = kind.executable(), pid, "started");
@@ -594,7 +603,8 @@ pub fn launch_with(
             }
             let now = Instant::now();
             for (kind, _) in pending_restarts.iter().filter(|(_, at)| *at <= now) {
-                match kids.respawn(*kind) {
+                // A driver resumes after the newest tick recorded (drained above).
+                match kids.respawn(*kind, rec.contiguous()) {
                     Ok(pid) => tracing::warn!("restarted {} as pid {pid}", kind.executable()),
                     Err(e) => {
                         tracing::error!("{e:#}");
@@ -655,6 +665,9 @@ pub fn launch_with(
         );
     }
     let _ = std::fs::remove_file(&config_path);
+    if let Some(f) = &epoch_file {
+        let _ = std::fs::remove_file(f);
+    }
 
     // The outcome.
     let built = rec.records(&lp);

@@ -9,17 +9,25 @@
 //! backoff_max_ms = 2000     # each next one twice as long, up to this
 //! [supervisor.per_process]  # optional: a policy per process
 //! controller = "on_failure"
+//! driver = "on_failure"     # only a resumable driver (below)
+//! driver_resumable = false  # a driver at a path takes the kit's --resume (se3_core::driver::DriverArgs)
 //! ```
 //!
-//! The vehicle (`se3-plant` or the driver) is never restarted: it is the clock
-//! of the run (a new one would start again at tick 0) and a simulated plant
-//! would lose its state. Its death ends the run. `--restart N` is short for
-//! `policy = "on_failure"`, `max_restarts = N`.
+//! `policy` and `--restart N` (short for `policy = "on_failure"`,
+//! `max_restarts = N`) cover `sensors`, `estimator` and `controller`. The
+//! vehicle process is the clock of the run: it is restarted only when named,
+//! `per_process.driver = "on_failure"`, and only a driver that can resume
+//! the run (continue the dead one's ticks from its saved tick epoch):
+//! `se3-mavlink` (`stack.plant = "mavlink"`) can, a driver at a path when
+//! `driver_resumable = true` declares that it takes `--resume`,
+//! `--epoch-file` and `--recorded-tick`. `se3-plant` and `se3-sim-driver`
+//! never are (their simulated state dies with them): naming them is refused.
 
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
 use se3_core::msg::ProcessKind;
+use se3_core::services::PlantChoice;
 use serde::{Deserialize, Serialize};
 
 /// When a dead child is started again.
@@ -37,12 +45,21 @@ pub enum RestartPolicy {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SupervisorConfig {
+    /// Every process but the vehicle (default `never`).
     pub policy: RestartPolicy,
-    /// Policies by process: `sensors`, `estimator`, `controller` (the vehicle: see the module doc).
+    /// Policies by process: `sensors`, `estimator`, `controller`, and `driver`
+    /// for a resumable driver (see the module doc).
     pub per_process: BTreeMap<String, RestartPolicy>,
+    /// Restarts per process over the run (default 3).
     pub max_restarts: u32,
+    /// Wait before the first restart, ms (default 100; each next one doubles).
     pub backoff_initial_ms: f64,
+    /// Longest wait before a restart, ms (default 2000).
     pub backoff_max_ms: f64,
+    /// The driver at `stack.plant = <path>` can resume a run: it takes the
+    /// kit's `--epoch-file`, `--resume` and `--recorded-tick` (default false;
+    /// `se3-mavlink` can, whatever this says).
+    pub driver_resumable: bool,
 }
 
 impl Default for SupervisorConfig {
@@ -53,6 +70,7 @@ impl Default for SupervisorConfig {
             max_restarts: 3,
             backoff_initial_ms: 100.0,
             backoff_max_ms: 2000.0,
+            driver_resumable: false,
         }
     }
 }
@@ -61,13 +79,28 @@ impl Default for SupervisorConfig {
 #[derive(Debug, thiserror::Error)]
 pub enum SupervisorError {
     #[error(
-        "supervisor.per_process.{0}: no such restartable process (sensors, estimator, controller)"
+        "supervisor.per_process.{0}: no such restartable process (sensors, estimator, controller, driver)"
     )]
     UnknownProcess(String),
     #[error(
-        "supervisor.per_process.{0}: the vehicle process is never restarted (it is the run's clock)"
+        "supervisor.per_process.plant: se3-plant is never restarted: the simulated vehicle's state \
+         dies with it (only a resumable driver is: stack.plant = \"mavlink\" and per_process.driver)"
     )]
-    Vehicle(String),
+    Plant,
+    #[error(
+        "supervisor.per_process.driver: stack.plant = \"sim\" flies no driver (its vehicle, se3-plant, is never restarted)"
+    )]
+    NoDriver,
+    #[error(
+        "supervisor.per_process.driver: se3-sim-driver is never restarted: its plant model's state dies with it"
+    )]
+    SimDriver,
+    #[error(
+        "supervisor.per_process.driver: the driver {0} is not declared resumable; set \
+         supervisor.driver_resumable = true if it takes the driver kit's --epoch-file, --resume and \
+         --recorded-tick (se3_core::driver::DriverArgs)"
+    )]
+    NotResumable(String),
     #[error("supervisor.{field} must be in [0, 600000] ms, got {value}")]
     Backoff { field: &'static str, value: f64 },
 }
@@ -101,15 +134,36 @@ fn ms(field: &'static str, value: f64) -> Result<Duration, SupervisorError> {
     }
 }
 
+/// Whether `plant`'s driver can resume a run (see the module doc).
+fn driver_resumable(plant: &PlantChoice, declared: bool) -> Result<(), SupervisorError> {
+    match plant {
+        PlantChoice::Sim => Err(SupervisorError::NoDriver),
+        PlantChoice::Mavlink => Ok(()),
+        PlantChoice::Driver(path) if path.file_name().is_some_and(|n| n == "se3-sim-driver") => {
+            Err(SupervisorError::SimDriver)
+        }
+        PlantChoice::Driver(_) if declared => Ok(()),
+        PlantChoice::Driver(path) => Err(SupervisorError::NotResumable(path.display().to_string())),
+    }
+}
+
 impl SupervisorConfig {
-    /// Validates; `restart_flag` is `--restart N` (N > 0 turns `on_failure` on, N restarts).
-    pub fn validate(&self, restart_flag: u32) -> Result<Supervisor, SupervisorError> {
+    /// Validates for the stack flying `plant`; `restart_flag` is `--restart N`
+    /// (N > 0 turns `on_failure` on, N restarts).
+    pub fn validate(
+        &self,
+        restart_flag: u32,
+        plant: &PlantChoice,
+    ) -> Result<Supervisor, SupervisorError> {
         let mut per_process = Vec::new();
         for (name, policy) in &self.per_process {
+            let restarts = *policy == RestartPolicy::OnFailure;
             match kind_of(name) {
                 None => return Err(SupervisorError::UnknownProcess(name.clone())),
-                Some(ProcessKind::Plant | ProcessKind::Driver) => {
-                    return Err(SupervisorError::Vehicle(name.clone()));
+                Some(ProcessKind::Plant) if restarts => return Err(SupervisorError::Plant),
+                Some(ProcessKind::Driver) if restarts => {
+                    driver_resumable(plant, self.driver_resumable)?;
+                    per_process.push((ProcessKind::Driver, *policy));
                 }
                 Some(kind) => {
                     per_process.push((kind, *policy));
@@ -136,7 +190,7 @@ impl SupervisorConfig {
 pub enum Decision {
     /// Start it again at this instant (the back-off).
     RestartAt(Instant),
-    /// The policy is `never`, or it is the vehicle.
+    /// The policy is `never` (the vehicle's unless named, see the module doc).
     GiveUp,
     /// `max_restarts` reached.
     Exhausted,
@@ -144,13 +198,18 @@ pub enum Decision {
 
 impl Supervisor {
     pub fn policy(&self, kind: ProcessKind) -> RestartPolicy {
-        if matches!(kind, ProcessKind::Plant | ProcessKind::Driver) {
-            return RestartPolicy::Never;
+        let named = self.per_process.iter().find(|(k, _)| *k == kind);
+        match kind {
+            ProcessKind::Plant => RestartPolicy::Never,
+            // Only by name: validate() allowed it for a resumable driver.
+            ProcessKind::Driver => named.map_or(RestartPolicy::Never, |(_, p)| *p),
+            _ => named.map_or(self.default, |(_, p)| *p),
         }
-        self.per_process
-            .iter()
-            .find(|(k, _)| *k == kind)
-            .map_or(self.default, |(_, p)| *p)
+    }
+
+    /// The driver may be restarted (it then needs its tick epoch kept: `--epoch-file`).
+    pub fn restarts_driver(&self) -> bool {
+        self.policy(ProcessKind::Driver) == RestartPolicy::OnFailure
     }
 
     /// The back-off before restart number `n` (1-based): `initial · 2^(n−1)`, capped.
@@ -177,11 +236,13 @@ mod tests {
 
     #[test]
     fn by_default_nothing_is_restarted_and_the_restart_flag_turns_it_on() {
-        let s = SupervisorConfig::default().validate(0).expect("defaults");
+        let s = SupervisorConfig::default()
+            .validate(0, &PlantChoice::Sim)
+            .expect("defaults");
         let now = Instant::now();
         assert_eq!(s.decide(ProcessKind::Controller, 0, now), Decision::GiveUp);
         let s = SupervisorConfig::default()
-            .validate(2)
+            .validate(2, &PlantChoice::Mavlink)
             .expect("--restart 2");
         assert_eq!(
             s.decide(ProcessKind::Controller, 0, now),
@@ -191,9 +252,79 @@ mod tests {
             s.decide(ProcessKind::Controller, 2, now),
             Decision::Exhausted
         );
-        // The vehicle never, whatever the flag says.
+        // The vehicle never, whatever the flag says (a driver only by name).
         assert_eq!(s.decide(ProcessKind::Plant, 0, now), Decision::GiveUp);
         assert_eq!(s.decide(ProcessKind::Driver, 0, now), Decision::GiveUp);
+        assert!(!s.restarts_driver());
+    }
+
+    fn driver_on_failure(declared: bool) -> SupervisorConfig {
+        let mut c = SupervisorConfig {
+            driver_resumable: declared,
+            ..Default::default()
+        };
+        c.per_process
+            .insert("driver".into(), RestartPolicy::OnFailure);
+        c
+    }
+
+    #[test]
+    fn a_resumable_driver_named_on_failure_is_restarted() {
+        let now = Instant::now();
+        let s = driver_on_failure(false)
+            .validate(0, &PlantChoice::Mavlink)
+            .expect("se3-mavlink resumes");
+        assert!(s.restarts_driver());
+        assert_eq!(
+            s.decide(ProcessKind::Driver, 0, now),
+            Decision::RestartAt(now + Duration::from_millis(100))
+        );
+        assert_eq!(s.decide(ProcessKind::Driver, 3, now), Decision::Exhausted);
+        // The others keep the global policy (never).
+        assert_eq!(s.decide(ProcessKind::Controller, 0, now), Decision::GiveUp);
+        let path = PlantChoice::Driver("/opt/my-driver".into());
+        assert!(
+            driver_on_failure(true)
+                .validate(0, &path)
+                .expect("declared")
+                .restarts_driver()
+        );
+    }
+
+    #[test]
+    fn restarting_a_vehicle_that_cannot_resume_is_refused_by_name() {
+        let message = |c: &SupervisorConfig, plant: &PlantChoice| {
+            c.validate(0, plant).expect_err("refused").to_string()
+        };
+        let e = message(
+            &driver_on_failure(true),
+            &PlantChoice::Driver("target/release/se3-sim-driver".into()),
+        );
+        assert!(e.contains("se3-sim-driver is never restarted"), "{e}");
+        let e = message(
+            &driver_on_failure(false),
+            &PlantChoice::Driver("/opt/my-driver".into()),
+        );
+        assert!(
+            e.contains("/opt/my-driver is not declared resumable")
+                && e.contains("supervisor.driver_resumable = true"),
+            "{e}"
+        );
+        let e = message(&driver_on_failure(false), &PlantChoice::Sim);
+        assert!(e.contains("flies no driver"), "{e}");
+        let mut c = SupervisorConfig::default();
+        c.per_process
+            .insert("plant".into(), RestartPolicy::OnFailure);
+        let e = message(&c, &PlantChoice::Sim);
+        assert!(
+            e.contains("se3-plant is never restarted") && e.contains("state"),
+            "{e}"
+        );
+        // Saying "never" is always allowed.
+        let mut c = SupervisorConfig::default();
+        c.per_process.insert("plant".into(), RestartPolicy::Never);
+        c.per_process.insert("driver".into(), RestartPolicy::Never);
+        assert!(c.validate(0, &PlantChoice::Sim).is_ok());
     }
 
     #[test]
@@ -203,7 +334,7 @@ mod tests {
             max_restarts: 10,
             ..Default::default()
         }
-        .validate(0)
+        .validate(0, &PlantChoice::Sim)
         .expect("valid");
         let ms: Vec<u128> = (1..=7).map(|n| s.backoff(n).as_millis()).collect();
         assert_eq!(ms, [100, 200, 400, 800, 1600, 2000, 2000]);
@@ -214,12 +345,12 @@ mod tests {
         let mut c = SupervisorConfig::default();
         c.per_process
             .insert("estimator".into(), RestartPolicy::OnFailure);
-        let s = c.validate(0).expect("valid");
+        let s = c.validate(0, &PlantChoice::Sim).expect("valid");
         assert_eq!(s.policy(ProcessKind::Estimator), RestartPolicy::OnFailure);
         assert_eq!(s.policy(ProcessKind::Controller), RestartPolicy::Never);
         c.per_process
             .insert("contoller".into(), RestartPolicy::Never);
-        let e = c.validate(0).expect_err("typo");
+        let e = c.validate(0, &PlantChoice::Sim).expect_err("typo");
         assert!(
             e.to_string().contains("supervisor.per_process.contoller"),
             "{e}"
@@ -228,7 +359,7 @@ mod tests {
         c.per_process
             .insert("plant".into(), RestartPolicy::OnFailure);
         assert!(
-            c.validate(0)
+            c.validate(0, &PlantChoice::Sim)
                 .expect_err("vehicle")
                 .to_string()
                 .contains("never restarted")
@@ -238,7 +369,7 @@ mod tests {
             ..Default::default()
         };
         assert!(
-            c.validate(0)
+            c.validate(0, &PlantChoice::Sim)
                 .expect_err("negative")
                 .to_string()
                 .contains("backoff_max_ms")

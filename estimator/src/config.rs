@@ -353,6 +353,10 @@ pub struct EstimatorConfig {
     /// An IMU gap longer than this restarts the estimator (dead reckoning across it is
     /// meaningless), s. Default 0.1.
     pub max_imu_gap_s: f64,
+    /// The `pose` input's deadline: no position fix for this long (of IMU sample time) is
+    /// logged and counted as a deadline miss, once per silence, s. Default 0.5 (25 periods
+    /// of the default 50 Hz fixes, 5 of their 0.1 s delay).
+    pub pose_deadline_s: f64,
 }
 
 impl Default for EstimatorConfig {
@@ -373,6 +377,7 @@ impl Default for EstimatorConfig {
             initial_velocity_std_m_s: 3.0,
             initial_accel_bias_std_m_s2: 0.2,
             max_imu_gap_s: 0.1,
+            pose_deadline_s: 0.5,
         }
     }
 }
@@ -397,6 +402,7 @@ pub struct EstimatorParams {
     pub initial_velocity_std_m_s: f64,
     pub initial_accel_bias_std_m_s2: f64,
     pub max_imu_gap_s: f64,
+    pub pose_deadline_s: f64,
 }
 
 impl EstimatorParams {
@@ -478,6 +484,7 @@ impl EstimatorConfig {
                 self.initial_accel_bias_std_m_s2,
             )?,
             max_imu_gap_s: positive("estimator.max_imu_gap_s", self.max_imu_gap_s)?,
+            pose_deadline_s: positive("estimator.pose_deadline_s", self.pose_deadline_s)?,
         })
     }
 }

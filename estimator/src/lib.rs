@@ -11,6 +11,7 @@
 //!   position/velocity/accel-bias KF, Mahony correction from the attitude, and delayed position
 //!   fixes fused at their measurement time by buffer and replay (PX4 EKF2-style).
 //! - [`attitude`], [`position`]: the math of the two parts as free functions.
+//! - [`deadline`]: the deadline on the `pose` input (no fix for `estimator.pose_deadline_s`).
 //! - [`ring`]: the fixed-capacity ring buffer behind the delay line and the replay history.
 //!
 //! A hardware driver replaces plant + [`SensorModel`] by publishing the same readings
@@ -20,6 +21,7 @@
 mod alloc_counter;
 pub mod attitude;
 pub mod config;
+pub mod deadline;
 pub mod filter;
 pub mod node;
 pub mod position;

@@ -32,6 +32,7 @@ use se3_core::services::{
 use se3_core::tick::{MAX_TICK_JUMP, TickGate};
 
 use crate::config::{EstimatorConfig, EstimatorKind, SensorConfig};
+use crate::deadline::{PoseDeadline, PoseEvent};
 use crate::filter::Estimator;
 use crate::sensors::{AttitudeReading, ImuReading, PositionReading, SensorModel};
 
@@ -114,6 +115,8 @@ pub struct EstimatorCore {
     /// Fixes published more than `MAX_TICK_JUMP` ticks ahead of the IMU stream
     /// (a bad clock): dropped and counted as rejected instead of waiting forever.
     pub future_fixes: u64,
+    /// The deadline on the `pose` input (`estimator.pose_deadline_s`).
+    pub pose_deadline: PoseDeadline,
 }
 
 impl EstimatorCore {
@@ -135,6 +138,7 @@ impl EstimatorCore {
             late: 0,
             pending_overflow: 0,
             future_fixes: 0,
+            pose_deadline: PoseDeadline::new(params.pose_deadline_s),
         })
     }
 
@@ -435,6 +439,11 @@ where
             services::open_channel::<S, ImuSample>(&node, instance)?.inlet(PIPELINE_BUFFER)?;
         let pose_in =
             services::open_channel::<S, PoseFix>(&node, instance)?.inlet(PIPELINE_BUFFER)?;
+        let pose_back = |event: Option<PoseEvent>| {
+            if let Some(PoseEvent::Back { after_ns }) = event {
+                tracing::info!("pose fixes are back after {:.0} ms", after_ns as f64 * 1e-6);
+            }
+        };
         while !shutdown.load(Ordering::Relaxed) {
             // `wait_with` consumes the IMU's wake-ups; the pose's are cleared here.
             if imu_in.wait_with(strategy, &window, Duration::from_millis(50))?
@@ -444,6 +453,7 @@ where
             }
             // Fixes first: the sensors publish a tick's fix before its IMU sample.
             while let Some(fix) = pose_in.take()? {
+                pose_back(core.pose_deadline.on_fix(fix.header.sample_time_ns));
                 core.on_pose(fix);
             }
             while let Some(imu) = imu_in.take()? {
@@ -452,7 +462,19 @@ where
                     status.set_mode(Mode::Running)?;
                 }
                 while let Some(fix) = pose_in.take()? {
+                    pose_back(core.pose_deadline.on_fix(fix.header.sample_time_ns));
                     core.on_pose(fix);
+                }
+                if let Some(PoseEvent::Silent { for_ns }) =
+                    core.pose_deadline.on_imu(imu.header.sample_time_ns)
+                {
+                    status.status.deadline_misses += 1;
+                    tracing::warn!(
+                        tick = imu.header.tick,
+                        "no pose fix for {:.0} ms (estimator.pose_deadline_s): the position is \
+                         dead-reckoned on the IMU and drifts",
+                        for_ns as f64 * 1e-6
+                    );
                 }
                 if let Some(e) = core.on_imu(&imu) {
                     let sent =

@@ -200,6 +200,9 @@ struct Io<S: Service> {
     peers: PeerWatch,
     /// Publish stamp of the last truth, ns.
     last_truth_ns: u64,
+    /// Realtime: commands for a tick the plant has not reached (a bad clock
+    /// upstream): never applied, counted as rejected.
+    future_commands: u64,
 }
 
 impl<S: Service> Io<S> {
@@ -225,7 +228,7 @@ impl<S: Service> Io<S> {
         }
         let c = self.command_in.counters();
         let s = &mut self.status.status;
-        (s.received, s.rejected, s.lost) = (c.received, c.rejected, c.lost);
+        (s.received, s.rejected, s.lost) = (c.received, c.rejected + self.future_commands, c.lost);
         s.published = self.truth_out.published();
         s.stale_commands = core.stale_commands;
         if let Some(t) = stats {
@@ -289,6 +292,7 @@ where
         ),
         peers: PeerWatch::new(instance, Duration::from_millis(500)),
         last_truth_ns: 0,
+        future_commands: 0,
     };
     let control_in = controls.inlet(8)?;
     let last_tick = ctx.last_tick();
@@ -502,7 +506,16 @@ fn take_commands<S: Service>(
             row[4] = io.command_in.last_receive_ns();
             row[5] = c.header.seq;
         }
-        if c.header.tick <= k && command.is_none_or(|old| c.header.tick > old.header.tick) {
+        if c.header.tick > k {
+            io.future_commands += 1;
+            if io.future_commands == 1 {
+                tracing::warn!(
+                    tick = k,
+                    command_tick = c.header.tick,
+                    "a command for a tick not reached yet: rejected (further ones are counted)"
+                );
+            }
+        } else if command.is_none_or(|old| c.header.tick > old.header.tick) {
             *command = Some(c);
             *last_command_ns = io.command_in.last_receive_ns();
         }

@@ -446,3 +446,37 @@ fn a_stalled_estimator_sends_the_controller_down_its_failsafe_ladder_and_back() 
         s.base.final_position_error_m
     );
 }
+
+/// The `pose` input's deadline (`estimator.pose_deadline_s`, on sample time): a
+/// run whose fixes all drop out counts one estimator deadline miss (one silence,
+/// never ending); the same run with its fixes counts none.
+#[test]
+fn a_silent_pose_input_is_an_estimator_deadline_miss() {
+    let _serial = stack::exclusive();
+    let run = |tag: &str, dropout: f64| {
+        let base = std::fs::read_to_string(stack::config("stack.toml")).expect("stack.toml");
+        let text = base.replace(
+            "[sensors.position]        # external position fixes (motion capture / vision)\n",
+            &format!("[sensors.position]\ndropout_probability = {dropout}\n"),
+        );
+        assert_ne!(
+            text, base,
+            "config/stack.toml has no [sensors.position] to edit"
+        );
+        let mut args = stack::run_args(&stack::write_config(tag, &text), tag);
+        args.scenario.duration = Some(3.0);
+        stack::launch(&args)
+    };
+    let with_fixes = run("posed0", 0.0);
+    let without = run("posed1", 1.0);
+    for (name, r) in [("with fixes", &with_fixes), ("without", &without)] {
+        let est = process(r, "se3-estimator");
+        eprintln!(
+            "pose deadline, {name}: exit {}, estimator deadline misses {}, run deadline misses {}",
+            r.exit_code, est.deadline_misses, r.summary.deadline_misses
+        );
+    }
+    assert_eq!(with_fixes.exit_code, 0, "{:?}", with_fixes.summary.failures);
+    assert_eq!(process(&with_fixes, "se3-estimator").deadline_misses, 0);
+    assert_eq!(process(&without, "se3-estimator").deadline_misses, 1);
+}

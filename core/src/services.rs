@@ -25,7 +25,7 @@
 //! Buffers: a subscriber chooses its own queue up to the service's maximum
 //! ([`Qos::max_buffer_size`]). The recorder (launcher) asks for the maximum,
 //! 8192 samples = 16 s at 500 Hz, so it loses nothing while it sleeps between
-//! its 10 ms drains; in lockstep (tens of thousands of ticks per second) the
+//! its drains (every 50 ms in realtime, 10 ms in lockstep); in lockstep (tens of thousands of ticks per second) the
 //! plant also stays within [`msg::RECORDER_WINDOW_TICKS`] of the recorder's
 //! `Progress`, so a descheduled recorder slows the run instead of losing
 //! samples. The pipeline nodes ask for [`PIPELINE_BUFFER`] (they handle every

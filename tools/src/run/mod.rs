@@ -542,9 +542,14 @@ pub fn launch_with(
         let mut failsafe_seen_at: Option<Instant> = None;
         // The newest tick when a child was found dead: the failsafe it causes comes later.
         let mut died_at_tick = u64::MAX;
+        // Lockstep paces the plant on the recorder's `Progress`: drain often. In
+        // realtime nothing waits for the launcher, and its queues hold 16 s:
+        // draining every 50 ms keeps its wake-ups (and CPU) low.
+        let poll_period = Duration::from_millis(if lockstep { 10 } else { 50 });
         loop {
             rec.drain()?;
-            if let Some(c) = rec.contiguous()
+            if lockstep
+                && let Some(c) = rec.contiguous()
                 && progress_sent != Some(c)
             {
                 let msg = RunControl {
@@ -642,7 +647,7 @@ pub fn launch_with(
                     break;
                 }
             }
-            std::thread::sleep(Duration::from_millis(10));
+            std::thread::sleep(poll_period);
         }
         live.finish();
         for (kind, pid) in kids.pids() {

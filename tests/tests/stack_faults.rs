@@ -157,15 +157,43 @@ fn a_second_controller_is_refused_while_the_first_commands() {
     let launcher = child.id() as i32;
     stack::wait_for_stack(&mut child, tag, Duration::from_secs(20));
     let name = stack::unique(tag);
-    let second = std::process::Command::new(stack::bin_dir().join("se3-controller"))
+    // The controller's node exists a moment before its command publisher: wait
+    // for the publisher, or the second controller could take the topic first.
+    let cfg = se3_core::services::iceoryx_config(Some(&stack::prefix_of(&name))).expect("config");
+    let node = se3_core::services::create_node::<iceoryx2::prelude::ipc::Service>(
+        &cfg,
+        &name,
+        se3_core::msg::ProcessKind::Other,
+    )
+    .expect("node");
+    let commands = se3_core::services::open_channel::<
+        iceoryx2::prelude::ipc::Service,
+        se3_core::msg::ActuatorCommand,
+    >(&node, &name)
+    .expect("command channel");
+    stack::wait_for(Duration::from_secs(20), || {
+        (commands.publishers() >= 1).then_some(())
+    })
+    .expect("the first controller publishes commands");
+    let mut second = std::process::Command::new(stack::bin_dir().join("se3-controller"))
         .args([
             "--instance",
             &name,
             "--iceoryx-prefix",
             &stack::prefix_of(&name),
         ])
-        .output()
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
         .expect("run a second controller");
+    // A second controller that is not refused would wait for estimates forever.
+    let refused = stack::wait_for(Duration::from_secs(20), || second.try_wait().ok().flatten());
+    if refused.is_none() {
+        let _ = second.kill();
+    }
+    let second = second
+        .wait_with_output()
+        .expect("the second controller's output");
     let stderr = String::from_utf8_lossy(&second.stderr);
     eprintln!("second controller: {} / {stderr}", second.status);
     assert_eq!(second.status.code(), Some(3), "contract refusal exit code");

@@ -190,8 +190,9 @@ pub enum Placement {
     /// The OS places every process (default; what `se3 run` does in realtime).
     #[default]
     Os,
-    /// Every process, the launcher and the baselines on one CPU (the last
-    /// allowed): no wake-up inside the pipeline crosses CPUs.
+    /// Every stage and the baselines on one CPU (the last allowed): no wake-up
+    /// inside the pipeline crosses CPUs. The launcher, which polls its
+    /// recorder and wakes nobody, runs on the first, off the chain's CPU.
     OneCpu,
     /// The plant alone on the first allowed CPU, sensors, estimator,
     /// controller and the launcher on the last: two hops cross CPUs (truth,
@@ -229,7 +230,7 @@ impl Placement {
         let (first, last) = (*cpus.first()?, *cpus.last()?);
         match self {
             Placement::Os => None,
-            Placement::OneCpu => Some(last),
+            Placement::OneCpu => Some(if process == "launcher" { first } else { last }),
             Placement::Split => Some(if process == "plant" { first } else { last }),
             Placement::Alternate => Some(match process {
                 "sensors" | "controller" => cpus.get(1).copied().unwrap_or(first),
@@ -854,8 +855,11 @@ mod tests {
         let two = [0, 1];
         for p in ["plant", "sensors", "estimator", "controller", "launcher"] {
             assert_eq!(Placement::Os.cpu_of(p, &two), None);
+        }
+        for p in ["plant", "sensors", "estimator", "controller"] {
             assert_eq!(Placement::OneCpu.cpu_of(p, &two), Some(1));
         }
+        assert_eq!(Placement::OneCpu.cpu_of("launcher", &two), Some(0));
         let alt = |p| Placement::Alternate.cpu_of(p, &two);
         assert_eq!(
             [

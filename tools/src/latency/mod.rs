@@ -59,7 +59,7 @@ pub enum PlacementArg {
     Auto,
     /// The OS places every process.
     Os,
-    /// Every process, the launcher and the baselines on one CPU: no wake-up in the pipeline crosses CPUs.
+    /// Every stage and the baselines on one CPU, the launcher on another: no wake-up in the pipeline crosses CPUs.
     OneCpu,
     /// The plant alone on one CPU, the rest on another: truth and command cross CPUs.
     Split,
@@ -257,7 +257,7 @@ pub struct LatencyReport {
     pub command: String,
     pub host: Host,
     pub wait: String,
-    /// `--placement`, resolved (`os`, `one-cpu`, `alternate`).
+    /// `--placement`, resolved (`os`, `one-cpu`, `split`, `alternate`).
     pub placement: String,
     pub rt_requested: bool,
     pub load: bool,

@@ -841,13 +841,15 @@ mod tests {
 
     #[test]
     fn a_busy_thread_uses_cpu_time() {
-        let t0 = thread_cpu_seconds();
-        busy_wait_ns(20_000_000);
-        assert!(
-            thread_cpu_seconds() - t0 > 0.005,
-            "{}",
-            thread_cpu_seconds() - t0
-        );
+        // The best of 5 tries: the host may take the vCPU away during one of them.
+        let best = (0..5)
+            .map(|_| {
+                let t0 = thread_cpu_seconds();
+                busy_wait_ns(20_000_000);
+                thread_cpu_seconds() - t0
+            })
+            .fold(0.0, f64::max);
+        assert!(best > 0.01, "{best} s of CPU for 20 ms of busy waiting");
     }
 
     #[test]

@@ -20,14 +20,27 @@ pub enum TickVerdict {
 /// (a corrupt or hostile tick) would otherwise make every later, genuine sample
 /// look late; so a jump of more than [`MAX_TICK_JUMP`] ticks is accepted only
 /// when the following sample continues from it (a real restart of the stream),
-/// and is rejected otherwise.
+/// and is rejected otherwise. Two or more consecutive bad samples confirm a
+/// jump too; so after a jump, [`REVERT_AFTER`] samples that continue the *old*
+/// stream one after the other prove it bogus, and the gate goes back to it (a
+/// restarted stream's old publisher is gone and cannot do that).
 #[derive(Clone, Copy, Debug, Default)]
 pub struct TickGate {
     last: Option<u64>,
     held: Option<u64>,
-    /// Far-ahead ticks that the next sample did not confirm (rejected samples).
+    /// After an accepted jump: the old stream's newest tick, and how many of its
+    /// samples have continued it in a row since.
+    abandoned: Option<(u64, u32)>,
+    /// Far-ahead ticks that the next sample did not confirm, and confirmed jumps
+    /// that the old stream then disproved (rejected samples).
     pub rejected_jumps: u64,
+    /// The last `Accept` went back to the old stream: what the consumer built on
+    /// the bogus samples must be undone ([`Self::take_reverted`]).
+    reverted: bool,
 }
+
+/// Samples continuing the old stream in a row that undo a confirmed jump.
+pub const REVERT_AFTER: u32 = 2;
 
 impl TickGate {
     pub fn new() -> Self {
@@ -42,18 +55,40 @@ impl TickGate {
         };
         if let Some(held) = self.held.take() {
             if k == held.wrapping_add(1) {
-                // The jump is confirmed: the stream really continues from there.
+                // The jump is confirmed: the stream really continues from there
+                // (unless the old one goes on, see `abandoned`).
+                self.abandoned = Some((last, 0));
                 self.last = Some(k);
                 return TickVerdict::Accept;
             }
             self.rejected_jumps += 1;
         }
         if k <= last {
+            // The old stream going on: newer than its last tick, within a jump of it
+            // (the bad samples took the place of some of its ticks).
+            if let Some((old, n)) = self.abandoned
+                && k > old
+                && k <= old.saturating_add(MAX_TICK_JUMP)
+            {
+                if n + 1 >= REVERT_AFTER {
+                    // The old stream is alive: the jump was bogus.
+                    self.abandoned = None;
+                    self.rejected_jumps += 1;
+                    self.reverted = true;
+                    self.last = Some(k);
+                    return TickVerdict::Accept;
+                }
+                self.abandoned = Some((k, n + 1));
+            }
             return TickVerdict::Late;
         }
         if k > last.saturating_add(MAX_TICK_JUMP) {
             self.held = Some(k);
             return TickVerdict::Held;
+        }
+        // The new stream goes on: the old one's run of samples is broken.
+        if let Some((_, n)) = self.abandoned.as_mut() {
+            *n = 0;
         }
         self.last = Some(k);
         TickVerdict::Accept
@@ -61,6 +96,12 @@ impl TickGate {
 }
 
 impl TickGate {
+    /// Whether the gate went back to the old stream since the last call (then
+    /// state built on the samples of the bogus jump is wrong: reset it).
+    pub fn take_reverted(&mut self) -> bool {
+        std::mem::take(&mut self.reverted)
+    }
+
     /// [`TickGate::admit`] for a node loop: a late tick is counted in `late`,
     /// a held jump is logged; `true` means use the sample.
     pub fn accept(&mut self, k: u64, late: &mut u64) -> bool {
@@ -108,6 +149,53 @@ mod tests {
         assert_eq!(g.admit(1_000_000), TickVerdict::Held);
         assert_eq!(g.admit(11), TickVerdict::Late, "a repeat stays late");
         assert_eq!(g.rejected_jumps, 2);
+    }
+
+    #[test]
+    fn consecutive_bad_ticks_are_undone_when_the_old_stream_goes_on() {
+        let mut g = TickGate::new();
+        for k in 0..=10 {
+            assert_eq!(g.admit(k), TickVerdict::Accept);
+        }
+        // Two samples from a bad clock, one after the other, confirm a jump ...
+        assert_eq!(g.admit(90_000), TickVerdict::Held);
+        assert_eq!(g.admit(90_001), TickVerdict::Accept);
+        // ... until the genuine stream shows it is still there (the bad samples
+        // took the place of its ticks 11 and 12).
+        assert_eq!(g.admit(13), TickVerdict::Late);
+        assert!(!g.take_reverted());
+        assert_eq!(g.admit(14), TickVerdict::Accept, "back on the old stream");
+        assert!(g.take_reverted() && !g.take_reverted());
+        assert_eq!(g.admit(15), TickVerdict::Accept);
+        assert_eq!(g.rejected_jumps, 1);
+        // Interleaved bad samples do not keep it away either.
+        assert_eq!(g.admit(90_002), TickVerdict::Held);
+        assert_eq!(g.admit(16), TickVerdict::Accept);
+        assert_eq!(g.rejected_jumps, 2);
+    }
+
+    #[test]
+    fn a_stale_old_sample_does_not_undo_a_real_restart() {
+        let mut g = TickGate::new();
+        assert_eq!(g.admit(100), TickVerdict::Accept);
+        assert_eq!(g.admit(9_000), TickVerdict::Held);
+        assert_eq!(g.admit(9_001), TickVerdict::Accept);
+        // Stragglers of the old stream, each followed by the new stream going on.
+        assert_eq!(g.admit(101), TickVerdict::Late);
+        assert_eq!(g.admit(9_002), TickVerdict::Accept);
+        assert_eq!(g.admit(102), TickVerdict::Late);
+        assert_eq!(g.admit(9_003), TickVerdict::Accept);
+        assert_eq!(
+            g.admit(100),
+            TickVerdict::Late,
+            "not newer than the old stream"
+        );
+        assert_eq!(
+            g.admit(500),
+            TickVerdict::Late,
+            "too far from the old stream"
+        );
+        assert_eq!(g.rejected_jumps, 0);
     }
 
     #[test]

@@ -187,6 +187,16 @@ impl EstimatorCore {
         if !self.ticks.accept(k, &mut self.late) {
             return None;
         }
+        if self.ticks.take_reverted()
+            && let Some(f) = self.filter.as_mut()
+        {
+            // The filter integrated samples of a bogus jump (its clock ran ahead): start over.
+            tracing::warn!(
+                tick = k,
+                "the IMU stream went back from a bogus tick jump: the estimator restarts"
+            );
+            f.reset();
+        }
         // A fix stamped far ahead of the IMU stream would never fall due and would
         // hold a pending slot until evicted: drop it now and count it.
         let horizon = k.saturating_add(MAX_TICK_JUMP);

@@ -480,3 +480,46 @@ fn a_silent_pose_input_is_an_estimator_deadline_miss() {
     assert_eq!(process(&with_fixes, "se3-estimator").deadline_misses, 0);
     assert_eq!(process(&without, "se3-estimator").deadline_misses, 1);
 }
+
+/// Two IMU samples from the future one after the other confirm a jump at the
+/// estimator's tick gate; the genuine stream that goes on must undo it (the
+/// gate's `abandoned` stream), or every genuine sample after it would be late
+/// and the estimator would publish nothing for 10⁶ ticks.
+#[test]
+fn two_consecutive_imu_samples_from_the_future_do_not_stop_the_estimator() {
+    let _serial = stack::exclusive();
+    // A short lockstep timeout: were the estimator stopped, each tick would wait for it.
+    let fault = "[[faults.inject]]\ntopic = \"imu\"\nkind = \"future_time\"\nfrom_tick = 1000\ncount = 2\nstride = 1\n";
+    let fly = |tag: &str, extra: &str| {
+        let text = format!("[stack]\nlockstep_timeout_ms = 50\n{extra}");
+        let mut args = stack::run_args(&config_with(tag, &text), tag);
+        args.scenario.duration = Some(4.0);
+        stack::launch(&args)
+    };
+    let clean = fly("ftwo0", "");
+    let run = fly("ftwo", fault);
+    let s = &run.summary;
+    let est = process(&run, "se3-estimator");
+    eprintln!(
+        "two future imu samples: exit {}, ticks missing {}, estimator rejected {} late {}, \
+         estimator position rms {:.4} m, final error {:.4} m (without the fault {:.4} m)",
+        run.exit_code,
+        s.ticks_missing,
+        est.rejected,
+        est.late,
+        s.estimator_position_rms_m,
+        s.base.final_position_error_m,
+        clean.summary.base.final_position_error_m
+    );
+    assert_eq!(run.exit_code, 0, "{:?}", s.failures);
+    assert!(s.ticks_missing <= 10, "ticks missing: {}", s.ticks_missing);
+    assert_recording_is_clean(&run);
+    // The estimator restarted once and flies on: the vehicle ends where it would have.
+    let d = (s.base.final_position_error_m - clean.summary.base.final_position_error_m).abs();
+    assert!(d < 0.1, "final error {d} m off the run without the fault");
+    assert!(
+        est.rejected < 100,
+        "the estimator kept rejecting: {}",
+        est.rejected
+    );
+}

@@ -142,6 +142,15 @@ impl ControllerCore {
         if !self.ticks.accept(k, &mut self.late) {
             return None;
         }
+        if self.ticks.take_reverted() {
+            // The estimates of a bogus tick jump stepped the law with far-future
+            // references: start it over from this estimate.
+            tracing::warn!(
+                tick = k,
+                "the estimate stream went back from a bogus tick jump: the law restarts"
+            );
+            self.resume(true);
+        }
         // Accepted ticks increase; after a (confirmed) jump, step the integrators
         // by at most MAX_TICK_JUMP periods rather than by the whole gap.
         let steps = self
@@ -451,6 +460,23 @@ mod tests {
         assert!((cmd.thrust_n - 0.9 * 0.48 * 9.81).abs() < 1e-12);
         assert_eq!(cmd.estimate_seq, 41);
         assert_eq!(Vector3::from(cmd.torque_nm), Vector3::zeros());
+    }
+
+    #[test]
+    fn a_bogus_tick_jump_undone_by_the_estimate_stream_restarts_the_law() {
+        let flags = estimate_flags::PASSTHROUGH;
+        let mut c = core();
+        for k in 0..200 {
+            c.on_estimate(&estimate(k, flags)).expect("command");
+        }
+        // Two estimates from a bad clock confirm a jump and step the law ...
+        assert!(c.on_estimate(&estimate(900_000, flags)).is_none(), "held");
+        assert!(c.on_estimate(&estimate(900_001, flags)).is_some());
+        // ... until the genuine stream goes on: the law starts over, like a fresh one.
+        assert!(c.on_estimate(&estimate(202, flags)).is_none(), "late");
+        let after = c.on_estimate(&estimate(203, flags)).expect("command");
+        let fresh = core().on_estimate(&estimate(203, flags)).expect("command");
+        assert_eq!(after.wrench(), fresh.wrench());
     }
 
     #[test]

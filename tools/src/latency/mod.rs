@@ -171,10 +171,11 @@ impl LatencyArgs {
         }
     }
 
-    fn latency_config(&self, log_dir: &std::path::Path) -> LatencyConfig {
+    /// The `[latency]` table of these arguments; the baseline peers keep no log (`None`).
+    fn latency_config(&self, log_dir: Option<&std::path::Path>) -> LatencyConfig {
         LatencyConfig {
             wait: self.wait.into(),
-            log_dir: log_dir.display().to_string(),
+            log_dir: log_dir.map(|d| d.display().to_string()).unwrap_or_default(),
             realtime: self.rt,
             controller_delay_us: self.inject_delay_us,
             log_capacity: ((self.duration * 500.0 * 1.2) as u64 + 1000).max(2000),
@@ -363,7 +364,7 @@ pub fn measure(args: &LatencyArgs, shutdown: &AtomicBool) -> Result<Measurement>
     let log_dir = std::env::temp_dir().join(format!("se3-latency-{tag}"));
     std::fs::create_dir_all(&log_dir)
         .with_context(|| format!("cannot create {}", log_dir.display()))?;
-    let cfg = args.latency_config(&log_dir);
+    let cfg = args.latency_config(Some(&log_dir));
     let params = cfg.validate()?;
     let bin_dir = match &args.bin_dir {
         Some(d) => d.clone(),
@@ -705,14 +706,7 @@ pub fn render_table(r: &LatencyReport) -> String {
 pub fn main(args: LatencyArgs) -> Result<i32> {
     se3_core::services::quiet_iceoryx_logs();
     if let Some(role) = args.role {
-        let cfg = LatencyConfig {
-            wait: args.wait.into(),
-            realtime: args.rt,
-            placement: args.placement.resolve(args.wait),
-            cpus: args.cpus(),
-            ..Default::default()
-        };
-        let params = cfg.validate()?;
+        let params = args.latency_config(None).validate()?;
         let instance = args
             .instance
             .as_deref()

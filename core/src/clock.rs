@@ -463,7 +463,11 @@ pub fn busy_wait_ns(ns: u64) {
 /// if readable.
 pub fn wait_readable(fd: &iceoryx2::prelude::FileDescriptor, timeout_ns: u64) -> bool {
     // SAFETY: the descriptor stays owned by its listener; we only poll it.
-    let raw = unsafe { fd.native_handle() };
+    wait_readable_raw(unsafe { fd.native_handle() }, timeout_ns)
+}
+
+/// [`wait_readable`] for any open descriptor (e.g. a Unix socket's `as_raw_fd()`).
+pub fn wait_readable_raw(raw: i32, timeout_ns: u64) -> bool {
     let mut pfd = libc::pollfd {
         fd: raw,
         events: libc::POLLIN,

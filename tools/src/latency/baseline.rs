@@ -12,6 +12,7 @@
 //! One-way latencies are differences of `CLOCK_MONOTONIC` stamps taken in the
 //! two processes (one host, one clock).
 
+use std::os::fd::AsRawFd;
 use std::os::unix::net::UnixDatagram;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -376,22 +377,12 @@ fn uds_recv(
     };
     let block_until = |until: u64, buf: &mut [u8; UDS_LEN]| -> Result<Option<u64>> {
         let now = monotonic_ns();
-        if now >= until {
-            return poll_until(now, buf);
+        if now < until {
+            // `ppoll`, µs-exact, as the stack's inlets: the socket's own receive
+            // timeout (SO_RCVTIMEO) is rounded up to whole jiffies (4 ms at HZ=250).
+            clock::wait_readable_raw(sock.as_raw_fd(), until - now);
         }
-        sock.set_read_timeout(Some(Duration::from_nanos((until - now).max(1_000))))?;
-        match sock.recv(buf) {
-            Ok(_) => Ok(Some(monotonic_ns())),
-            Err(e)
-                if matches!(
-                    e.kind(),
-                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
-                ) =>
-            {
-                Ok(None)
-            }
-            Err(e) => Err(e.into()),
-        }
+        poll_until(monotonic_ns(), buf)
     };
     match strategy {
         WaitStrategy::Event => block_until(deadline_ns, buf),

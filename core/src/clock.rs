@@ -66,6 +66,16 @@ pub fn set_timer_slack_ns(slack_ns: u64) -> bool {
     unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, slack_ns as libc::c_ulong, 0, 0, 0) == 0 }
 }
 
+/// Moves the calling thread to `SCHED_IDLE`: it runs only when its CPU has
+/// nothing else to do, and any other thread that wakes there preempts it at
+/// once (for housekeeping that must never delay the pipeline). Any thread may
+/// lower itself so; returns false if the kernel refused.
+pub fn set_idle_priority() -> bool {
+    let param = libc::sched_param { sched_priority: 0 };
+    // SAFETY: `param` is a valid sched_param; pid 0 is the calling thread.
+    unsafe { libc::sched_setscheduler(0, libc::SCHED_IDLE, &param) == 0 }
+}
+
 /// What [`try_realtime`] managed to do.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct RealtimeSetup {
@@ -146,6 +156,38 @@ pub fn thread_cpu_seconds() -> f64 {
     }
     let s = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
     s(u.ru_utime) + s(u.ru_stime)
+}
+
+/// CPU time the whole process has used (all threads, user + system), s (`RUSAGE_SELF`).
+pub fn process_cpu_seconds() -> f64 {
+    // SAFETY: an all-zero rusage is valid; getrusage writes inside it.
+    let mut u: libc::rusage = unsafe { std::mem::zeroed() };
+    // SAFETY: `u` is a valid, writable rusage.
+    if unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut u) } != 0 {
+        return f64::NAN;
+    }
+    let s = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
+    s(u.ru_utime) + s(u.ru_stime)
+}
+
+/// CPU time another (running) thread of this process has used so far, s
+/// (`pthread_getcpuclockid`); NaN if the kernel refuses.
+pub fn other_thread_cpu_seconds<T>(thread: &std::thread::JoinHandle<T>) -> f64 {
+    use std::os::unix::thread::JoinHandleExt;
+    let mut clock: libc::clockid_t = 0;
+    // SAFETY: the pthread_t is that of a thread not yet joined; `clock` is writable.
+    if unsafe { libc::pthread_getcpuclockid(thread.as_pthread_t(), &mut clock) } != 0 {
+        return f64::NAN;
+    }
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid, writable timespec.
+    if unsafe { libc::clock_gettime(clock, &mut ts) } != 0 {
+        return f64::NAN;
+    }
+    ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
 }
 
 /// Asks the kernel to send `signal` to this process when its parent dies

@@ -193,7 +193,7 @@ impl PlantCore {
 }
 
 /// Ports and bookkeeping of the running node.
-struct Io<S: Service> {
+struct Io<S: Service + 'static> {
     truth_out: services::Outlet<S, VehicleTruth>,
     command_in: services::Inlet<S, ActuatorCommand>,
     status: StatusReporter<S>,
@@ -205,7 +205,7 @@ struct Io<S: Service> {
     future_commands: u64,
 }
 
-impl<S: Service> Io<S> {
+impl<S: Service + 'static> Io<S> {
     fn publish_truth(&mut self, core: &PlantCore) -> Result<(), NodeError> {
         let k = core.tick();
         let sent = self
@@ -268,7 +268,7 @@ impl<S: Service> Io<S> {
 }
 
 /// Runs the plant node until `shutdown` is set.
-pub fn run<S: Service>(ctx: &NodeContext, shutdown: &AtomicBool) -> Result<(), NodeError>
+pub fn run<S: Service + 'static>(ctx: &NodeContext, shutdown: &AtomicBool) -> Result<(), NodeError>
 where
     iceoryx2::port::listener::Listener<S>: FileDescriptorBased,
 {
@@ -334,7 +334,7 @@ where
     stop(&mut io)
 }
 
-fn stop<S: Service>(io: &mut Io<S>) -> Result<(), NodeError> {
+fn stop<S: Service + 'static>(io: &mut Io<S>) -> Result<(), NodeError> {
     io.status.publish_stopped()?;
     let s = io.status.status;
     tracing::info!(
@@ -351,7 +351,7 @@ fn stop<S: Service>(io: &mut Io<S>) -> Result<(), NodeError> {
 }
 
 /// Waits for `Start` on the control topic; false if stopped meanwhile.
-fn wait_for_start<S: Service>(
+fn wait_for_start<S: Service + 'static>(
     control_in: &services::Inlet<S, RunControl>,
     io: &mut Io<S>,
     node: &Node<S>,
@@ -371,7 +371,7 @@ fn wait_for_start<S: Service>(
     Ok(false)
 }
 
-fn run_realtime<S: Service>(
+fn run_realtime<S: Service + 'static>(
     ctx: &NodeContext,
     node: &Node<S>,
     core: &mut PlantCore,
@@ -494,7 +494,7 @@ where
 
 /// Drains the command queue: keeps the newest command not newer than tick `k`,
 /// and stamps the arrival of command `k` into the timing row.
-fn take_commands<S: Service>(
+fn take_commands<S: Service + 'static>(
     io: &mut Io<S>,
     k: u64,
     command: &mut Option<ActuatorCommand>,
@@ -524,7 +524,7 @@ fn take_commands<S: Service>(
 }
 
 #[allow(clippy::too_many_arguments)]
-fn run_lockstep<S: Service>(
+fn run_lockstep<S: Service + 'static>(
     ctx: &NodeContext,
     node: &Node<S>,
     core: &mut PlantCore,

@@ -390,3 +390,97 @@ fn a_killed_estimator_in_lockstep_is_restarted_and_the_run_recovers() {
 fn a_killed_controller_in_lockstep_is_restarted_and_the_run_recovers() {
     killed_in_lockstep_and_restarted(ProcessKind::Controller, "kc9");
 }
+
+/// The policy of a thread of this process named `name` (field 41 of its
+/// `/proc/self/task/<tid>/stat`), if such a thread exists.
+fn policy_of_thread_named(name: &str) -> Option<i32> {
+    std::fs::read_dir("/proc/self/task").ok()?.find_map(|t| {
+        let dir = t.ok()?.path();
+        let comm = std::fs::read_to_string(dir.join("comm")).ok()?;
+        (comm.trim() == name).then_some(())?;
+        let stat = std::fs::read_to_string(dir.join("stat")).ok()?;
+        let after_comm = &stat[stat.rfind(')')? + 2..];
+        // Fields from 3 on; the policy is field 41.
+        after_comm.split_whitespace().nth(41 - 3)?.parse().ok()
+    })
+}
+
+#[test]
+fn a_killed_peer_is_reported_and_cleaned_up_by_the_idle_peer_watch_thread() {
+    use iceoryx2::prelude::*;
+    use se3_core::services::{self, PeerEvent, PeerWatch};
+    let _serial = stack::exclusive();
+    stack::ensure_binaries();
+    let name = stack::unique("peerwatch");
+    let prefix = stack::prefix_of(&name);
+    let cfg = services::iceoryx_config(Some(&prefix)).expect("config");
+    let node =
+        services::create_node::<ipc::Service>(&cfg, &name, ProcessKind::Other).expect("node");
+    // A controller with no estimator: it creates its node and waits.
+    let mut peer = std::process::Command::new(stack::bin_dir().join("se3-controller"))
+        .args(["--instance", &name, "--iceoryx-prefix", &prefix])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("run a controller");
+    let pid = peer.id() as i32;
+    let mut peers = PeerWatch::new(&name, Duration::from_millis(100));
+    let mut events = Vec::new();
+    let seen = stack::wait_for(Duration::from_secs(20), || {
+        peers.poll(&node, 0, |e| events.push(e));
+        peers.is_alive(ProcessKind::Controller).then_some(())
+    });
+    assert!(
+        seen.is_some(),
+        "the background listing never saw the live controller"
+    );
+    assert!(events.is_empty(), "{events:?}");
+    assert_eq!(
+        policy_of_thread_named("se3-peer-watch"),
+        Some(libc::SCHED_IDLE),
+        "the listing runs in a SCHED_IDLE thread of its own"
+    );
+    stack::signal(pid, libc::SIGKILL);
+    let _ = peer.wait();
+    let killed = Instant::now();
+    let died = stack::wait_for(Duration::from_secs(5), || {
+        peers.poll(&node, 0, |e| events.push(e));
+        (!events.is_empty()).then_some(killed.elapsed())
+    })
+    .expect("the dead controller is reported within 5 s");
+    eprintln!("reported {died:?} after the kill: {events:?}");
+    assert_eq!(
+        events,
+        [PeerEvent::Died {
+            kind: ProcessKind::Controller,
+            node: services::node_name_string(&name, ProcessKind::Controller),
+            pid,
+        }]
+    );
+    assert!(!peers.is_alive(ProcessKind::Controller));
+    // Reported once, and its stale resources removed by the watcher.
+    let cleaned = stack::wait_for(Duration::from_secs(5), || {
+        let mut dead = 0;
+        Node::<ipc::Service>::list(&cfg, |s| {
+            if let NodeState::Dead(_) = s {
+                dead += 1;
+            }
+            CallbackProgression::Continue
+        })
+        .ok()?;
+        (dead == 0).then_some(())
+    });
+    assert!(
+        cleaned.is_some(),
+        "the dead node's resources were not removed"
+    );
+    std::thread::sleep(Duration::from_millis(300));
+    peers.poll(&node, 0, |e| events.push(e));
+    assert_eq!(events.len(), 1, "{events:?}");
+    drop(peers);
+    assert_eq!(
+        policy_of_thread_named("se3-peer-watch"),
+        None,
+        "dropping the watch stops its thread"
+    );
+}

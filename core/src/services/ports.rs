@@ -626,81 +626,173 @@ impl core::fmt::Display for PeerEvent {
     }
 }
 
-/// Dead-peer detection by name: lists the iceoryx2 nodes every `period` (the
-/// kernel releases a dead process's file lock at once, so a `kill -9` shows up
-/// on the next poll), reports the dead ones of this instance and cleans their
-/// stale resources up (which also emits `EVENT_PUBLISHER_DEAD` to listeners).
+/// Dead-peer detection by name. Listing the iceoryx2 nodes is not cheap (it
+/// opens every node's monitor and parses its details file, ≈ 0.1 ms a node
+/// here), and done in the loop it delayed every stage of the pipeline once per
+/// period: so after the first [`poll`](Self::poll) a background thread at
+/// `SCHED_IDLE` lists the nodes every `period` (the kernel releases a dead
+/// process's file lock at once, so a `kill -9` shows up on the next listing),
+/// removes the stale resources of this instance's dead nodes (which also emits
+/// `EVENT_PUBLISHER_DEAD` to listeners) and hands the result over; `poll` only
+/// takes it. [`poll_now`](Self::poll_now) lists in the calling thread.
 pub struct PeerWatch {
     instance: String,
-    period_ns: u64,
-    next_ns: u64,
+    period: std::time::Duration,
     alive: [bool; 8],
+    lister: Option<Lister>,
+}
+
+/// One listing: which kinds of this instance are alive, and the dead nodes
+/// not reported before.
+#[derive(Debug, Default)]
+struct Listing {
+    alive: [bool; 8],
+    died: Vec<PeerEvent>,
+}
+
+/// The background lister: its results, and the channel whose closing stops it.
+struct Lister {
+    listings: std::sync::mpsc::Receiver<Listing>,
+    stop: Option<std::sync::mpsc::Sender<()>>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Drop for Lister {
+    fn drop(&mut self) {
+        drop(self.stop.take());
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
 }
 
 impl PeerWatch {
     pub fn new(instance: &str, period: std::time::Duration) -> Self {
         Self {
             instance: instance.to_string(),
-            period_ns: period.as_nanos() as u64,
-            next_ns: 0,
+            period,
             alive: [false; 8],
+            lister: None,
         }
     }
 
-    /// Polls if the period has elapsed; calls `on_event` for each dead peer found.
-    pub fn poll<S: Service>(
+    /// Calls `on_event` for each dead peer the background lister found since
+    /// the last call (starting the lister on the first call). Never lists in
+    /// the calling thread; `_now_ns` is kept for the callers' symmetry with the
+    /// other periodic checks.
+    pub fn poll<S: Service + 'static>(
         &mut self,
         node: &Node<S>,
-        now_ns: u64,
-        on_event: impl FnMut(PeerEvent),
+        _now_ns: u64,
+        mut on_event: impl FnMut(PeerEvent),
     ) {
-        if now_ns < self.next_ns {
-            return;
+        if self.lister.is_none() {
+            match self.spawn_lister::<S>(node.config().clone()) {
+                Ok(l) => self.lister = Some(l),
+                Err(e) => {
+                    tracing::warn!("cannot start the peer-watch thread ({e}); listing in the loop");
+                    self.poll_now(node, on_event);
+                    return;
+                }
+            }
         }
-        self.next_ns = now_ns + self.period_ns;
-        self.poll_now(node, on_event);
+        let Some(lister) = &self.lister else {
+            return;
+        };
+        while let Ok(listing) = lister.listings.try_recv() {
+            self.alive = listing.alive;
+            listing.died.into_iter().for_each(&mut on_event);
+        }
     }
 
-    /// Lists the nodes now.
-    pub fn poll_now<S: Service>(&mut self, node: &Node<S>, mut on_event: impl FnMut(PeerEvent)) {
-        let mut dead_found = false;
-        let mut alive = [false; 8];
+    fn spawn_lister<S: Service + 'static>(&self, config: Config) -> std::io::Result<Lister> {
+        let (tx, listings) = std::sync::mpsc::channel();
+        let (stop, stopped) = std::sync::mpsc::channel::<()>();
         let instance = self.instance.clone();
-        let _ = Node::<S>::list(node.config(), |state| {
-            match &state {
-                NodeState::Alive(view) => {
-                    if let Some(d) = view.details()
-                        && let Some(kind) = super::kind_of_node(&instance, d.name().as_str())
-                    {
-                        alive[kind as usize % 8] = true;
+        let period = self.period;
+        let thread = std::thread::Builder::new()
+            .name("se3-peer-watch".into())
+            .spawn(move || {
+                crate::clock::set_idle_priority();
+                let mut reported: Vec<String> = Vec::new();
+                loop {
+                    let (listing, dead) = list_instance::<S>(&config, &instance, &reported, true);
+                    reported = dead;
+                    if tx.send(listing).is_err() {
+                        return;
+                    }
+                    match stopped.recv_timeout(period) {
+                        Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
+                        _ => return,
                     }
                 }
-                NodeState::Dead(view) => {
-                    if let Some(d) = view.details()
-                        && let Some(kind) = super::kind_of_node(&instance, d.name().as_str())
-                    {
-                        dead_found = true;
-                        on_event(PeerEvent::Died {
-                            kind,
-                            node: d.name().as_str().to_string(),
-                            pid: d.process_id().value(),
-                        });
-                    }
-                }
-                _ => {}
-            }
-            CallbackProgression::Continue
-        });
-        self.alive = alive;
-        if dead_found {
+            })?;
+        Ok(Lister {
+            listings,
+            stop: Some(stop),
+            thread: Some(thread),
+        })
+    }
+
+    /// Lists the nodes now, in the calling thread (reports every dead peer of the instance).
+    pub fn poll_now<S: Service>(&mut self, node: &Node<S>, on_event: impl FnMut(PeerEvent)) {
+        let (listing, dead) = list_instance::<S>(node.config(), &self.instance, &[], false);
+        self.alive = listing.alive;
+        listing.died.into_iter().for_each(on_event);
+        if !dead.is_empty() {
             let _ = node.try_cleanup_dead_nodes();
         }
     }
 
-    /// Whether a live node of `kind` was seen by the last poll.
+    /// Whether a live node of `kind` was seen by the last listing taken.
     pub fn is_alive(&self, kind: ProcessKind) -> bool {
         self.alive[kind as usize % 8]
     }
+}
+
+/// Lists the nodes of `instance`: the listing (dead nodes named in `reported`
+/// left out of `died`) and the names of all its dead nodes. With `remove`, the
+/// dead nodes' stale resources are removed as they are found.
+fn list_instance<S: Service>(
+    config: &Config,
+    instance: &str,
+    reported: &[String],
+    remove: bool,
+) -> (Listing, Vec<String>) {
+    let mut listing = Listing::default();
+    let mut dead = Vec::new();
+    let _ = Node::<S>::list(config, |state| {
+        match state {
+            NodeState::Alive(view) => {
+                if let Some(d) = view.details()
+                    && let Some(kind) = super::kind_of_node(instance, d.name().as_str())
+                {
+                    listing.alive[kind as usize % 8] = true;
+                }
+            }
+            NodeState::Dead(view) => {
+                if let Some(d) = view.details()
+                    && let Some(kind) = super::kind_of_node(instance, d.name().as_str())
+                {
+                    let name = d.name().as_str().to_string();
+                    if !reported.contains(&name) {
+                        listing.died.push(PeerEvent::Died {
+                            kind,
+                            node: name.clone(),
+                            pid: d.process_id().value(),
+                        });
+                    }
+                    dead.push(name);
+                    if remove {
+                        let _ = view.blocking_remove_stale_resources(std::time::Duration::ZERO);
+                    }
+                }
+            }
+            _ => {}
+        }
+        CallbackProgression::Continue
+    });
+    (listing, dead)
 }
 
 #[cfg(test)]

@@ -70,7 +70,7 @@ fn main() -> ExitCode {
     )
 }
 
-fn run<S: Service>(
+fn run<S: Service + 'static>(
     ctx: &NodeContext,
     shutdown: &AtomicBool,
     broken: Option<Break>,

@@ -121,6 +121,9 @@ pub struct LatencyArgs {
     /// Write latency histograms and a jitter-over-time PNG into this directory.
     #[arg(long, value_name = "DIR")]
     pub plots: Option<PathBuf>,
+    /// Keep every process's raw stamps (one CSV row per message, `CLOCK_MONOTONIC` ns) in this directory.
+    #[arg(long, value_name = "DIR")]
+    pub timing_logs: Option<PathBuf>,
     /// Length of each 500 Hz baseline, s (the hot ping-pongs run a fifth of it; 0: no baselines).
     #[arg(long, value_name = "S", default_value_t = 10.0)]
     pub baseline_duration: f64,
@@ -151,6 +154,7 @@ impl Default for LatencyArgs {
             load: false,
             json: None,
             plots: None,
+            timing_logs: None,
             baseline_duration: 10.0,
             inject_delay_us: 0.0,
             instance: None,
@@ -327,6 +331,14 @@ impl Load {
             .collect();
         Self { stop, threads }
     }
+
+    /// CPU time the hogs have used so far, s.
+    fn cpu_seconds(&self) -> f64 {
+        self.threads
+            .iter()
+            .map(clock::other_thread_cpu_seconds)
+            .sum()
+    }
 }
 
 impl Drop for Load {
@@ -361,7 +373,10 @@ pub fn measure(args: &LatencyArgs, shutdown: &AtomicBool) -> Result<Measurement>
     let n = RUN.fetch_add(1, Ordering::Relaxed);
     let tag = format!("lat{}x{n}", std::process::id());
     let instance = args.instance.clone().unwrap_or_else(|| tag.clone());
-    let log_dir = std::env::temp_dir().join(format!("se3-latency-{tag}"));
+    let log_dir = match &args.timing_logs {
+        Some(d) => d.clone(),
+        None => std::env::temp_dir().join(format!("se3-latency-{tag}")),
+    };
     std::fs::create_dir_all(&log_dir)
         .with_context(|| format!("cannot create {}", log_dir.display()))?;
     let cfg = args.latency_config(Some(&log_dir));
@@ -411,11 +426,14 @@ pub fn measure(args: &LatencyArgs, shutdown: &AtomicBool) -> Result<Measurement>
     {
         eprintln!("se3 latency: cannot pin the launcher to CPU {c}; it runs unpinned");
     }
-    let launcher_cpu0 = clock::thread_cpu_seconds();
+    // The launcher's CPU: this process's (its loop and its peer-watch thread), less the hogs'.
+    let launcher_cpu_s =
+        || clock::process_cpu_seconds() - load.as_ref().map_or(0.0, Load::cpu_seconds);
+    let launcher_cpu0 = launcher_cpu_s();
     let launched_at = std::time::Instant::now();
     let outcome = run::launch_with(&run_args, Some(&cfg), shutdown);
     let launcher_cpu_percent =
-        100.0 * (clock::thread_cpu_seconds() - launcher_cpu0) / launched_at.elapsed().as_secs_f64();
+        100.0 * (launcher_cpu_s() - launcher_cpu0) / launched_at.elapsed().as_secs_f64();
     if launcher_cpu.is_some() {
         clock::set_allowed_cpus(&allowed);
     }
@@ -434,7 +452,9 @@ pub fn measure(args: &LatencyArgs, shutdown: &AtomicBool) -> Result<Measurement>
         &log("controller")?,
         2_000_000,
     );
-    let _ = std::fs::remove_dir_all(&log_dir);
+    if args.timing_logs.is_none() {
+        let _ = std::fs::remove_dir_all(&log_dir);
+    }
     let baselines = if args.baseline_duration > 0.0 && !shutdown.load(Ordering::Relaxed) {
         let setup = BaselineSetup {
             exe: bin_dir.join("se3"),

@@ -101,6 +101,15 @@ impl LatencyHist {
         }
     }
 
+    /// How many recorded values exceed `ns` (within the histogram's 3 digits).
+    pub fn count_above_ns(&self, ns: u64) -> u64 {
+        let h = &self.hist;
+        if h.is_empty() || h.max() <= ns {
+            return 0;
+        }
+        h.count_between(h.highest_equivalent(ns) + 1, h.max())
+    }
+
     pub fn stats(&self) -> Stats {
         let h = &self.hist;
         let us = |v: u64| v as f64 * 1e-3;
@@ -349,6 +358,18 @@ pub fn analyse(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn values_above_a_bound_are_counted() {
+        let mut h = LatencyHist::default();
+        assert_eq!(h.count_above_ns(STALL_NS), 0);
+        for d in [10_000, 999_000, 1_000_000, 1_003_000, 4_000_000] {
+            h.add_ns(d);
+        }
+        assert_eq!(h.count_above_ns(STALL_NS), 2);
+        assert_eq!(h.count_above_ns(0), 5);
+        assert_eq!(h.count_above_ns(5_000_000), 0);
+    }
 
     const DT: u64 = 2_000_000;
 

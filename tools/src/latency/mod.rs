@@ -252,6 +252,9 @@ pub struct BaselineReport {
     pub uds_hop_500hz: Stats,
     pub uds_hop_hot: Stats,
     pub timer_lateness_500hz: Stats,
+    /// Ticks of the bare timer more than 1 ms late: the host's stall rate,
+    /// measured without the stack (compare with `stalls` / `ticks`).
+    pub timer_stalls: u64,
     pub iceoryx_peer_cpu_percent: Option<f64>,
     pub scheduling: String,
 }
@@ -589,6 +592,7 @@ fn build_report(
             uds_hop_500hz: b.uds_cadence.stats(),
             uds_hop_hot: b.uds_hot.stats(),
             timer_lateness_500hz: b.timer.stats(),
+            timer_stalls: b.timer.count_above_ns(analysis::STALL_NS),
             iceoryx_peer_cpu_percent: b.iceoryx_peer_cpu_percent,
             scheduling: b.scheduling.clone(),
         }),
@@ -685,13 +689,20 @@ pub fn render_table(r: &LatencyReport) -> String {
     }
     out += &format!(
         "\nticks {}  deadline misses {} ({:.2e}; {} in a tick with a stall > 1 ms, {} without)  \
-         host stalls > 1 ms {}\n",
+         host stalls > 1 ms {} ({:.2e} of the plant's ticks{})\n",
         r.ticks,
         r.deadline_misses,
         r.deadline_misses as f64 / r.ticks.max(1) as f64,
         r.misses_in_stalls,
         r.deadline_misses - r.misses_in_stalls,
-        r.stalls
+        r.stalls,
+        r.stalls as f64 / r.tick_lateness.count.max(1) as f64,
+        r.baselines.as_ref().map_or(String::new(), |b| format!(
+            "; bare timer {} of {}: {:.2e}",
+            b.timer_stalls,
+            b.timer_lateness_500hz.count,
+            b.timer_stalls as f64 / b.timer_lateness_500hz.count.max(1) as f64
+        ))
     );
     let faults: u64 = r
         .hops

@@ -266,10 +266,44 @@ fn a_run_after_kill_minus_9_of_the_whole_stack_starts_cleanly() {
     );
 }
 
+/// Whether a realtime run was stalled by the host: a plant tick ≥ 10 ms late, or
+/// ≥ 30 ticks > 500 µs late (clean 3–6 s runs here: 2–16, at most a few ms).
+fn stalled_by_the_host(json: &serde_json::Value) -> bool {
+    json["late_ticks"].as_u64().is_some_and(|n| n >= 30)
+        || json["tick_latency_max_us"]
+            .as_f64()
+            .is_some_and(|us| us >= 10_000.0)
+}
+
 #[test]
 fn a_killed_controller_is_restarted_and_the_plant_leaves_its_failsafe() {
     let _serial = stack::exclusive();
-    let tag = "rs";
+    // The one failsafe episode is the kill's; a host stall of > 20 ms before it adds
+    // episodes of its own (seen once in a full suite: 65 late ticks, 3 more
+    // episodes in the first second). Such a run is repeated, at most twice; a run
+    // with extra episodes and no stall fails at once.
+    for attempt in 1..=3 {
+        let json = killed_controller_restarted_in_realtime(&format!("rs{attempt}"));
+        let entries = json["failsafe_entries"].as_u64().expect("failsafe_entries");
+        if entries == 1 {
+            return;
+        }
+        assert!(
+            stalled_by_the_host(&json) && attempt < 3,
+            "one failsafe episode, ended by the restarted controller: {entries} episodes \
+             (attempt {attempt}): {json}"
+        );
+        eprintln!(
+            "attempt {attempt}: {entries} failsafe episodes in a run stalled by the host \
+             ({} late ticks, the latest {} µs late); again",
+            json["late_ticks"], json["tick_latency_max_us"]
+        );
+    }
+}
+
+/// A 6 s realtime run whose controller is killed after 2 s and restarted; checks
+/// everything but the failsafe count, and returns the summary.
+fn killed_controller_restarted_in_realtime(tag: &str) -> serde_json::Value {
     let mut child = stack::spawn_se3_run(
         tag,
         &[
@@ -293,8 +327,11 @@ fn a_killed_controller_is_restarted_and_the_plant_leaves_its_failsafe() {
     let (status, json) = stack::finish_se3_run(child);
     let json = json.expect("a summary");
     eprintln!(
-        "restart: status {status}, restarts {}, failsafe entries {}, final error {} m",
-        json["restarts"], json["failsafe_entries"], json["final_position_error_m"]
+        "restart: status {status}, restarts {}, failsafe entries {}, late ticks {}, final error {} m",
+        json["restarts"],
+        json["failsafe_entries"],
+        json["late_ticks"],
+        json["final_position_error_m"]
     );
     assert_eq!(status.code(), Some(0), "the run completes: {json}");
     assert_eq!(
@@ -302,10 +339,6 @@ fn a_killed_controller_is_restarted_and_the_plant_leaves_its_failsafe() {
         format!("se3-controller pid {controller}: killed by signal 9 (SIGKILL)")
     );
     assert_eq!(json["processes"]["se3-controller"]["restarts"], 1);
-    assert_eq!(
-        json["failsafe_entries"], 1,
-        "one failsafe episode, ended by the restarted controller"
-    );
     // No command exists for the ticks while the controller was down (about 20 ms + its start-up).
     let missing = json["ticks_missing"].as_u64().expect("ticks_missing");
     assert!(missing < 250, "{missing} ticks without a command");
@@ -315,6 +348,7 @@ fn a_killed_controller_is_restarted_and_the_plant_leaves_its_failsafe() {
             .is_some_and(|e| e < 0.5),
         "tracks again: {json}"
     );
+    json
 }
 
 /// `kill -9` of `victim` in the middle of a lockstep run with `--restart 1`:

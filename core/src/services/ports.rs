@@ -706,7 +706,11 @@ impl PeerWatch {
     }
 
     fn spawn_lister<S: Service + 'static>(&self, config: Config) -> std::io::Result<Lister> {
-        let (tx, listings) = std::sync::mpsc::channel();
+        // A bounded channel: its one slot is allocated here, so handing a listing
+        // over allocates nothing the loop would have to free (a `free` of memory
+        // from the lister's malloc arena could wait on that arena's lock while the
+        // idle-priority lister holds it).
+        let (tx, listings) = std::sync::mpsc::sync_channel(1);
         let (stop, stopped) = std::sync::mpsc::channel::<()>();
         let instance = self.instance.clone();
         let period = self.period;
@@ -715,10 +719,12 @@ impl PeerWatch {
             .spawn(move || {
                 crate::clock::set_idle_priority();
                 let mut reported: Vec<String> = Vec::new();
+                // A listing the loop has not taken yet: its deaths go with the next one.
+                let mut pending: Option<Listing> = None;
                 loop {
                     let (listing, dead) = list_instance::<S>(&config, &instance, &reported, true);
                     reported = dead;
-                    if tx.send(listing).is_err() {
+                    if !hand_over(&tx, &mut pending, listing) {
                         return;
                     }
                     match stopped.recv_timeout(period) {
@@ -747,6 +753,28 @@ impl PeerWatch {
     /// Whether a live node of `kind` was seen by the last listing taken.
     pub fn is_alive(&self, kind: ProcessKind) -> bool {
         self.alive[kind as usize % 8]
+    }
+}
+
+/// Hands `listing` to the loop: if the loop has not taken the previous one, it
+/// waits in `pending` and the next listing carries its deaths too. False once the
+/// loop's end is gone.
+fn hand_over(
+    tx: &std::sync::mpsc::SyncSender<Listing>,
+    pending: &mut Option<Listing>,
+    mut listing: Listing,
+) -> bool {
+    if let Some(mut old) = pending.take() {
+        old.died.append(&mut listing.died);
+        listing.died = old.died;
+    }
+    match tx.try_send(listing) {
+        Ok(()) => true,
+        Err(std::sync::mpsc::TrySendError::Full(l)) => {
+            *pending = Some(l);
+            true
+        }
+        Err(std::sync::mpsc::TrySendError::Disconnected(_)) => false,
     }
 }
 
@@ -798,6 +826,34 @@ fn list_instance<S: Service>(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn died(pid: i32) -> PeerEvent {
+        PeerEvent::Died {
+            kind: ProcessKind::Controller,
+            node: format!("n{pid}"),
+            pid,
+        }
+    }
+
+    #[test]
+    fn a_listing_the_loop_has_not_taken_keeps_its_deaths_for_the_next() {
+        let (tx, rx) = std::sync::mpsc::sync_channel(1);
+        let mut pending = None;
+        let listing = |pids: &[i32]| Listing {
+            alive: [false; 8],
+            died: pids.iter().copied().map(died).collect(),
+        };
+        assert!(hand_over(&tx, &mut pending, listing(&[1])));
+        // The loop has not taken it: the next two wait, their deaths in order.
+        assert!(hand_over(&tx, &mut pending, listing(&[2])));
+        assert!(hand_over(&tx, &mut pending, listing(&[3])));
+        assert_eq!(rx.try_recv().expect("the first").died, [died(1)]);
+        assert!(hand_over(&tx, &mut pending, listing(&[])));
+        assert_eq!(rx.try_recv().expect("the merged").died, [died(2), died(3)]);
+        assert!(pending.is_none());
+        drop(rx);
+        assert!(!hand_over(&tx, &mut pending, listing(&[])));
+    }
 
     #[test]
     fn rate_limit_lets_one_line_per_period_through() {

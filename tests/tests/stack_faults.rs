@@ -204,8 +204,17 @@ fn a_second_controller_is_refused_while_the_first_commands() {
     stack::signal(launcher, libc::SIGINT);
     let (status, json) = stack::finish_se3_run(child);
     assert_eq!(status.code(), Some(130));
-    // The first controller kept commanding: no failsafe.
-    assert_eq!(json.expect("summary")["failsafe_entries"], 0);
+    // The first controller kept commanding: no failsafe — unless the host stalled the
+    // whole pipeline for > 20 ms, which brings failsafe episodes of its own.
+    let json = json.expect("summary");
+    let entries = json["failsafe_entries"].as_u64().expect("failsafe_entries");
+    let allowed = if stalled_by_the_host(&json) { 3 } else { 0 };
+    assert!(
+        entries <= allowed,
+        "{entries} failsafe episodes (late ticks {}, the latest {} µs late)",
+        json["late_ticks"],
+        json["tick_latency_max_us"]
+    );
 }
 
 #[test]

@@ -344,7 +344,7 @@ where
         );
         s.published = command_out.published();
         status.maybe_publish(now)?;
-        peers.poll(&node, now, |e| tracing::warn!("peer lost: {e}"));
+        peers.poll(&node, |e| tracing::warn!("peer lost: {e}"));
     }
     status.publish_stopped()?;
     if let Err(e) = log.write() {

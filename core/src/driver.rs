@@ -835,7 +835,7 @@ impl<S: Service + 'static> DriverPorts<S> {
         let now = monotonic_ns();
         self.status.maybe_publish(now)?;
         self.peers
-            .poll(&self.node, now, |e| tracing::warn!("peer lost: {e}"));
+            .poll(&self.node, |e| tracing::warn!("peer lost: {e}"));
         Ok(())
     }
 

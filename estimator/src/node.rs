@@ -356,7 +356,7 @@ where
         s.published = imu_out.published() + pose_out.published();
         let now = monotonic_ns();
         status.maybe_publish(now)?;
-        peers.poll(&node, now, |e| tracing::warn!("peer lost: {e}"));
+        peers.poll(&node, |e| tracing::warn!("peer lost: {e}"));
     }
     status.publish_stopped()?;
     if let Err(e) = log.write() {
@@ -448,7 +448,7 @@ where
             s.published = estimate_out.published();
             let now = monotonic_ns();
             status.maybe_publish(now)?;
-            peers.poll(&node, now, |e| tracing::warn!("peer lost: {e}"));
+            peers.poll(&node, |e| tracing::warn!("peer lost: {e}"));
         }
     } else {
         let imu_in =
@@ -521,7 +521,7 @@ where
             s.published = estimate_out.published();
             let now = monotonic_ns();
             status.maybe_publish(now)?;
-            peers.poll(&node, now, |e| tracing::warn!("peer lost: {e}"));
+            peers.poll(&node, |e| tracing::warn!("peer lost: {e}"));
         }
     }
     status.publish_stopped()?;

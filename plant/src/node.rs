@@ -237,8 +237,7 @@ impl<S: Service + 'static> Io<S> {
         }
         let now = monotonic_ns();
         self.status.maybe_publish(now)?;
-        self.peers
-            .poll(node, now, |e| tracing::warn!("peer lost: {e}"));
+        self.peers.poll(node, |e| tracing::warn!("peer lost: {e}"));
         Ok(())
     }
 

@@ -470,7 +470,7 @@ fn a_killed_peer_is_reported_and_cleaned_up_by_the_idle_peer_watch_thread() {
     let mut peers = PeerWatch::new(&name, Duration::from_millis(100));
     let mut events = Vec::new();
     let seen = stack::wait_for(Duration::from_secs(20), || {
-        peers.poll(&node, 0, |e| events.push(e));
+        peers.poll(&node, |e| events.push(e));
         peers.is_alive(ProcessKind::Controller).then_some(())
     });
     assert!(
@@ -487,7 +487,7 @@ fn a_killed_peer_is_reported_and_cleaned_up_by_the_idle_peer_watch_thread() {
     let _ = peer.wait();
     let killed = Instant::now();
     let died = stack::wait_for(Duration::from_secs(5), || {
-        peers.poll(&node, 0, |e| events.push(e));
+        peers.poll(&node, |e| events.push(e));
         (!events.is_empty()).then_some(killed.elapsed())
     })
     .expect("the dead controller is reported within 5 s");
@@ -518,7 +518,7 @@ fn a_killed_peer_is_reported_and_cleaned_up_by_the_idle_peer_watch_thread() {
         "the dead node's resources were not removed"
     );
     std::thread::sleep(Duration::from_millis(300));
-    peers.poll(&node, 0, |e| events.push(e));
+    peers.poll(&node, |e| events.push(e));
     assert_eq!(events.len(), 1, "{events:?}");
     drop(peers);
     assert_eq!(

@@ -640,6 +640,9 @@ pub struct PeerWatch {
     period: std::time::Duration,
     alive: [bool; 8],
     lister: Option<Lister>,
+    /// Set when the lister thread could not be started: then `poll` lists in the
+    /// loop, once per period (the next time, ns).
+    in_loop_next_ns: Option<u64>,
 }
 
 /// One listing: which kinds of this instance are alive, and the dead nodes
@@ -673,35 +676,38 @@ impl PeerWatch {
             period,
             alive: [false; 8],
             lister: None,
+            in_loop_next_ns: None,
         }
     }
 
     /// Calls `on_event` for each dead peer the background lister found since
     /// the last call (starting the lister on the first call). Never lists in
-    /// the calling thread; `_now_ns` is kept for the callers' symmetry with the
-    /// other periodic checks.
+    /// the calling thread (unless the lister could not be started).
     pub fn poll<S: Service + 'static>(
         &mut self,
         node: &Node<S>,
-        _now_ns: u64,
         mut on_event: impl FnMut(PeerEvent),
     ) {
-        if self.lister.is_none() {
+        if self.lister.is_none() && self.in_loop_next_ns.is_none() {
             match self.spawn_lister::<S>(node.config().clone()) {
                 Ok(l) => self.lister = Some(l),
                 Err(e) => {
                     tracing::warn!("cannot start the peer-watch thread ({e}); listing in the loop");
-                    self.poll_now(node, on_event);
-                    return;
+                    self.in_loop_next_ns = Some(0);
                 }
             }
         }
-        let Some(lister) = &self.lister else {
-            return;
-        };
-        while let Ok(listing) = lister.listings.try_recv() {
-            self.alive = listing.alive;
-            listing.died.into_iter().for_each(&mut on_event);
+        if let Some(lister) = &self.lister {
+            while let Ok(listing) = lister.listings.try_recv() {
+                self.alive = listing.alive;
+                listing.died.into_iter().for_each(&mut on_event);
+            }
+        } else if let Some(next) = self.in_loop_next_ns {
+            let now = monotonic_ns();
+            if now >= next {
+                self.in_loop_next_ns = Some(now + self.period.as_nanos() as u64);
+                self.poll_now(node, on_event);
+            }
         }
     }
 

@@ -624,7 +624,7 @@ pub fn launch_with(
             heartbeat.check(&rec, stack, |k| {
                 unexpected.contains_key(&k) || pending.contains(&k)
             });
-            peers.poll(&node, monotonic_ns(), |e| tracing::warn!("peer lost: {e}"));
+            peers.poll(&node, |e| tracing::warn!("peer lost: {e}"));
             if stop_at.is_some()
                 && rec
                     .last_failsafe_entry

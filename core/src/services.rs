@@ -29,7 +29,9 @@
 //! plant also stays within [`msg::RECORDER_WINDOW_TICKS`] of the recorder's
 //! `Progress`, so a descheduled recorder slows the run instead of losing
 //! samples. The pipeline nodes ask for [`PIPELINE_BUFFER`] (they handle every
-//! sample as it comes). The
+//! sample as it comes), except se3-sensors in lockstep, which asks for the
+//! maximum on `truth`: with a `passthrough` estimator it is outside the loop
+//! and nothing paces the plant for it. The
 //! queues use safe overflow (the oldest sample is overwritten), so a stalled
 //! subscriber never blocks a publisher; what it misses shows up as a
 //! sequence gap, counted as lost. `command` admits exactly one publisher: a

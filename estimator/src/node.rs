@@ -23,8 +23,8 @@ use std::time::Duration;
 use iceoryx2::prelude::*;
 use se3_core::clock::{self, TimeBase, monotonic_ns};
 use se3_core::msg::{
-    ImuSample, Mode, PoseFix, ProcessKind, Quaternion, StateEstimate, Status, Vec3, VehicleTruth,
-    estimate_flags, imu_flags,
+    ClockMode, ImuSample, Mode, PoseFix, ProcessKind, Quaternion, StateEstimate, Status, Vec3,
+    VehicleTruth, estimate_flags, imu_flags,
 };
 use se3_core::services::{
     self, NodeContext, NodeError, PIPELINE_BUFFER, PeerWatch, SilenceWatch, StatusReporter,
@@ -292,8 +292,16 @@ where
     let mut core = SensorsCore::new(&cfg, ctx.run.seed, ctx.time)?;
     let instance = ctx.instance();
     let node = services::create_node::<S>(&ctx.iceoryx, instance, ProcessKind::Sensors)?;
+    // In lockstep the sensors may be outside the loop (a `passthrough` estimator reads
+    // the truth itself, and the plant waits only for the command): nothing then holds
+    // the plant back for them, so they queue as much truth as the topic allows
+    // (8192 ticks, ≈ 0.2 s of a lockstep run) instead of losing it after 64.
+    let truth_buffer = match ctx.clock {
+        ClockMode::Lockstep => services::Topic::Truth.qos().max_buffer_size,
+        _ => PIPELINE_BUFFER,
+    };
     let truth_in =
-        services::open_channel::<S, VehicleTruth>(&node, instance)?.inlet(PIPELINE_BUFFER)?;
+        services::open_channel::<S, VehicleTruth>(&node, instance)?.inlet(truth_buffer)?;
     let mut imu_out = services::open_channel::<S, ImuSample>(&node, instance)?
         .outlet()?
         .with_faults(&ctx.faults);

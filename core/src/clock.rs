@@ -148,10 +148,15 @@ pub fn set_allowed_cpus(cpus: &[usize]) -> bool {
 
 /// CPU time the calling thread has used (user + system), s (`RUSAGE_THREAD`).
 pub fn thread_cpu_seconds() -> f64 {
+    rusage_cpu_seconds(libc::RUSAGE_THREAD)
+}
+
+/// User + system time of `getrusage(who)`, s (NaN if it fails).
+fn rusage_cpu_seconds(who: libc::c_int) -> f64 {
     // SAFETY: an all-zero rusage is valid; getrusage writes inside it.
     let mut u: libc::rusage = unsafe { std::mem::zeroed() };
     // SAFETY: `u` is a valid, writable rusage.
-    if unsafe { libc::getrusage(libc::RUSAGE_THREAD, &mut u) } != 0 {
+    if unsafe { libc::getrusage(who, &mut u) } != 0 {
         return f64::NAN;
     }
     let s = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
@@ -160,14 +165,7 @@ pub fn thread_cpu_seconds() -> f64 {
 
 /// CPU time the whole process has used (all threads, user + system), s (`RUSAGE_SELF`).
 pub fn process_cpu_seconds() -> f64 {
-    // SAFETY: an all-zero rusage is valid; getrusage writes inside it.
-    let mut u: libc::rusage = unsafe { std::mem::zeroed() };
-    // SAFETY: `u` is a valid, writable rusage.
-    if unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut u) } != 0 {
-        return f64::NAN;
-    }
-    let s = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
-    s(u.ru_utime) + s(u.ru_stime)
+    rusage_cpu_seconds(libc::RUSAGE_SELF)
 }
 
 /// CPU time another (running) thread of this process has used so far, s

@@ -639,10 +639,19 @@ pub struct PeerWatch {
     instance: String,
     period: std::time::Duration,
     alive: [bool; 8],
-    lister: Option<Lister>,
-    /// Set when the lister thread could not be started: then `poll` lists in the
-    /// loop, once per period (the next time, ns).
-    in_loop_next_ns: Option<u64>,
+    listing: Source,
+}
+
+/// Where [`PeerWatch::poll`] gets its listings.
+enum Source {
+    /// Before the first `poll`.
+    NotStarted,
+    Thread(Lister),
+    /// The lister thread could not be started: `poll` lists in the loop, once
+    /// per period (the next time, ns).
+    InLoop {
+        next_ns: u64,
+    },
 }
 
 /// One listing: which kinds of this instance are alive, and the dead nodes
@@ -675,8 +684,7 @@ impl PeerWatch {
             instance: instance.to_string(),
             period,
             alive: [false; 8],
-            lister: None,
-            in_loop_next_ns: None,
+            listing: Source::NotStarted,
         }
     }
 
@@ -688,26 +696,30 @@ impl PeerWatch {
         node: &Node<S>,
         mut on_event: impl FnMut(PeerEvent),
     ) {
-        if self.lister.is_none() && self.in_loop_next_ns.is_none() {
-            match self.spawn_lister::<S>(node.config().clone()) {
-                Ok(l) => self.lister = Some(l),
+        if let Source::NotStarted = self.listing {
+            self.listing = match self.spawn_lister::<S>(node.config().clone()) {
+                Ok(l) => Source::Thread(l),
                 Err(e) => {
                     tracing::warn!("cannot start the peer-watch thread ({e}); listing in the loop");
-                    self.in_loop_next_ns = Some(0);
+                    Source::InLoop { next_ns: 0 }
+                }
+            };
+        }
+        match &mut self.listing {
+            Source::Thread(lister) => {
+                while let Ok(listing) = lister.listings.try_recv() {
+                    self.alive = listing.alive;
+                    listing.died.into_iter().for_each(&mut on_event);
                 }
             }
-        }
-        if let Some(lister) = &self.lister {
-            while let Ok(listing) = lister.listings.try_recv() {
-                self.alive = listing.alive;
-                listing.died.into_iter().for_each(&mut on_event);
+            Source::InLoop { next_ns } => {
+                let now = monotonic_ns();
+                if now >= *next_ns {
+                    *next_ns = now + self.period.as_nanos() as u64;
+                    self.poll_now(node, on_event);
+                }
             }
-        } else if let Some(next) = self.in_loop_next_ns {
-            let now = monotonic_ns();
-            if now >= next {
-                self.in_loop_next_ns = Some(now + self.period.as_nanos() as u64);
-                self.poll_now(node, on_event);
-            }
+            Source::NotStarted => {}
         }
     }
 

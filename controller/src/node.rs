@@ -190,7 +190,7 @@ impl ControllerCore {
 }
 
 /// Runs the controller node until `shutdown` is set.
-pub fn run<S: Service + 'static>(ctx: &NodeContext, shutdown: &AtomicBool) -> Result<(), NodeError>
+pub fn run<S: Service>(ctx: &NodeContext, shutdown: &AtomicBool) -> Result<(), NodeError>
 where
     iceoryx2::port::listener::Listener<S>: FileDescriptorBased,
 {
@@ -363,7 +363,7 @@ where
 
 /// Logs a ladder transition, counts an entry (and a deadline miss, unless the
 /// silence was already reported) and reports the rung as the status mode.
-fn ladder_step<S: Service + 'static>(
+fn ladder_step<S: Service>(
     t: &Transition,
     status: &mut StatusReporter<S>,
     tick: u64,

@@ -478,7 +478,7 @@ pub struct DriverPorts<S: Service> {
     command_missed: bool,
 }
 
-impl<S: Service + 'static> DriverPorts<S> {
+impl<S: Service> DriverPorts<S> {
     /// Opens node `driver` of the instance and its ports. `publish_truth`: the
     /// driver also publishes `truth` (a simulator's ground truth, recorded by
     /// the launcher); a vehicle has none. `hover_thrust_n` (`m g`) is what the

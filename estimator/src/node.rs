@@ -281,10 +281,7 @@ impl EstimatorCore {
 }
 
 /// Runs the sensor node until `shutdown` is set.
-pub fn run_sensors<S: Service + 'static>(
-    ctx: &NodeContext,
-    shutdown: &AtomicBool,
-) -> Result<(), NodeError>
+pub fn run_sensors<S: Service>(ctx: &NodeContext, shutdown: &AtomicBool) -> Result<(), NodeError>
 where
     iceoryx2::port::listener::Listener<S>: FileDescriptorBased,
 {
@@ -379,10 +376,7 @@ where
 }
 
 /// Runs the estimator node until `shutdown` is set.
-pub fn run_estimator<S: Service + 'static>(
-    ctx: &NodeContext,
-    shutdown: &AtomicBool,
-) -> Result<(), NodeError>
+pub fn run_estimator<S: Service>(ctx: &NodeContext, shutdown: &AtomicBool) -> Result<(), NodeError>
 where
     iceoryx2::port::listener::Listener<S>: FileDescriptorBased,
 {

@@ -56,7 +56,7 @@ fn hover_thrust(ctx: &NodeContext) -> Result<f64, NodeError> {
     Ok(v.mass() * v.gravity())
 }
 
-struct Driver<S: Service + 'static> {
+struct Driver<S: Service> {
     ports: DriverPorts<S>,
     core: LinkCore,
     motors: MotorModel,
@@ -101,7 +101,7 @@ fn resume(core: &mut LinkCore, file: &mut EpochFile, args: &DriverArgs) -> Resul
 }
 
 /// Runs the driver until `shutdown` is set (`args`: its own command line).
-pub fn run<S: Service + 'static>(
+pub fn run<S: Service>(
     ctx: &NodeContext,
     args: &DriverArgs,
     shutdown: &AtomicBool,
@@ -166,7 +166,7 @@ pub fn run<S: Service + 'static>(
     result
 }
 
-impl<S: Service + 'static> Driver<S> {
+impl<S: Service> Driver<S> {
     /// Connects (retrying) until connected; `None` if stopped first.
     fn connect(&mut self, shutdown: &AtomicBool) -> Result<Option<Link>, NodeError> {
         let mut next_log = 0u64;

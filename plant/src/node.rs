@@ -193,7 +193,7 @@ impl PlantCore {
 }
 
 /// Ports and bookkeeping of the running node.
-struct Io<S: Service + 'static> {
+struct Io<S: Service> {
     truth_out: services::Outlet<S, VehicleTruth>,
     command_in: services::Inlet<S, ActuatorCommand>,
     status: StatusReporter<S>,
@@ -205,7 +205,7 @@ struct Io<S: Service + 'static> {
     future_commands: u64,
 }
 
-impl<S: Service + 'static> Io<S> {
+impl<S: Service> Io<S> {
     fn publish_truth(&mut self, core: &PlantCore) -> Result<(), NodeError> {
         let k = core.tick();
         let sent = self
@@ -267,7 +267,7 @@ impl<S: Service + 'static> Io<S> {
 }
 
 /// Runs the plant node until `shutdown` is set.
-pub fn run<S: Service + 'static>(ctx: &NodeContext, shutdown: &AtomicBool) -> Result<(), NodeError>
+pub fn run<S: Service>(ctx: &NodeContext, shutdown: &AtomicBool) -> Result<(), NodeError>
 where
     iceoryx2::port::listener::Listener<S>: FileDescriptorBased,
 {
@@ -333,7 +333,7 @@ where
     stop(&mut io)
 }
 
-fn stop<S: Service + 'static>(io: &mut Io<S>) -> Result<(), NodeError> {
+fn stop<S: Service>(io: &mut Io<S>) -> Result<(), NodeError> {
     io.status.publish_stopped()?;
     let s = io.status.status;
     tracing::info!(
@@ -350,7 +350,7 @@ fn stop<S: Service + 'static>(io: &mut Io<S>) -> Result<(), NodeError> {
 }
 
 /// Waits for `Start` on the control topic; false if stopped meanwhile.
-fn wait_for_start<S: Service + 'static>(
+fn wait_for_start<S: Service>(
     control_in: &services::Inlet<S, RunControl>,
     io: &mut Io<S>,
     node: &Node<S>,
@@ -370,7 +370,7 @@ fn wait_for_start<S: Service + 'static>(
     Ok(false)
 }
 
-fn run_realtime<S: Service + 'static>(
+fn run_realtime<S: Service>(
     ctx: &NodeContext,
     node: &Node<S>,
     core: &mut PlantCore,
@@ -493,7 +493,7 @@ where
 
 /// Drains the command queue: keeps the newest command not newer than tick `k`,
 /// and stamps the arrival of command `k` into the timing row.
-fn take_commands<S: Service + 'static>(
+fn take_commands<S: Service>(
     io: &mut Io<S>,
     k: u64,
     command: &mut Option<ActuatorCommand>,
@@ -523,7 +523,7 @@ fn take_commands<S: Service + 'static>(
 }
 
 #[allow(clippy::too_many_arguments)]
-fn run_lockstep<S: Service + 'static>(
+fn run_lockstep<S: Service>(
     ctx: &NodeContext,
     node: &Node<S>,
     core: &mut PlantCore,

@@ -691,11 +691,7 @@ impl PeerWatch {
     /// Calls `on_event` for each dead peer the background lister found since
     /// the last call (starting the lister on the first call). Never lists in
     /// the calling thread (unless the lister could not be started).
-    pub fn poll<S: Service + 'static>(
-        &mut self,
-        node: &Node<S>,
-        mut on_event: impl FnMut(PeerEvent),
-    ) {
+    pub fn poll<S: Service>(&mut self, node: &Node<S>, mut on_event: impl FnMut(PeerEvent)) {
         if let Source::NotStarted = self.listing {
             self.listing = match self.spawn_lister::<S>(node.config().clone()) {
                 Ok(l) => Source::Thread(l),
@@ -723,7 +719,7 @@ impl PeerWatch {
         }
     }
 
-    fn spawn_lister<S: Service + 'static>(&self, config: Config) -> std::io::Result<Lister> {
+    fn spawn_lister<S: Service>(&self, config: Config) -> std::io::Result<Lister> {
         // A bounded channel: its one slot is allocated here, so handing a listing
         // over allocates nothing the loop would have to free (a `free` of memory
         // from the lister's malloc arena could wait on that arena's lock while the
@@ -732,6 +728,8 @@ impl PeerWatch {
         let (stop, stopped) = std::sync::mpsc::channel::<()>();
         let instance = self.instance.clone();
         let period = self.period;
+        // As a fn pointer the lister's closure does not name `S` (no `S: 'static`).
+        let list: ListFn = list_instance::<S>;
         let thread = std::thread::Builder::new()
             .name("se3-peer-watch".into())
             .spawn(move || {
@@ -740,7 +738,7 @@ impl PeerWatch {
                 // A listing the loop has not taken yet: its deaths go with the next one.
                 let mut pending: Option<Listing> = None;
                 loop {
-                    let (listing, dead) = list_instance::<S>(&config, &instance, &reported, true);
+                    let (listing, dead) = list(&config, &instance, &reported, true);
                     reported = dead;
                     if !hand_over(&tx, &mut pending, listing) {
                         return;
@@ -795,6 +793,8 @@ fn hand_over(
         Err(std::sync::mpsc::TrySendError::Disconnected(_)) => false,
     }
 }
+
+type ListFn = fn(&Config, &str, &[String], bool) -> (Listing, Vec<String>);
 
 /// Lists the nodes of `instance`: the listing (dead nodes named in `reported`
 /// left out of `died`) and the names of all its dead nodes. With `remove`, the

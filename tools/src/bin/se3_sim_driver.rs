@@ -70,7 +70,7 @@ fn main() -> ExitCode {
     )
 }
 
-fn run<S: Service + 'static>(
+fn run<S: Service>(
     ctx: &NodeContext,
     shutdown: &AtomicBool,
     broken: Option<Break>,

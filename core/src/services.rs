@@ -199,6 +199,17 @@ pub enum ContractError {
     Node { name: String, detail: String },
 }
 
+impl ContractError {
+    /// `what` failed on the port of `service`; iceoryx2's error `e` is the detail.
+    fn port(service: &str, what: &'static str, e: impl core::fmt::Debug) -> Self {
+        ContractError::Port {
+            service: service.to_string(),
+            what,
+            detail: format!("{e:?}"),
+        }
+    }
+}
+
 /// Checks an instance name (it becomes part of service and node names).
 pub fn validate_instance(instance: &str) -> Result<(), ContractError> {
     let ok = !instance.is_empty()
@@ -431,11 +442,7 @@ impl<S: Service, M: Message> Channel<S, M> {
             .notifier_builder()
             .default_event_id(EventId::new(EVENT_DATA))
             .create()
-            .map_err(|e| ContractError::Port {
-                service: self.service.clone(),
-                what: "creating the notifier",
-                detail: format!("{e:?}"),
-            })?;
+            .map_err(|e| ContractError::port(&self.service, "creating the notifier", e))?;
         Ok(Outlet::new(self.service.clone(), publisher, notifier))
     }
 
@@ -447,11 +454,7 @@ impl<S: Service, M: Message> Channel<S, M> {
             .event
             .listener_builder()
             .create()
-            .map_err(|e| ContractError::Port {
-                service: self.service.clone(),
-                what: "creating the listener",
-                detail: format!("{e:?}"),
-            })?;
+            .map_err(|e| ContractError::port(&self.service, "creating the listener", e))?;
         Ok(Inlet::new(self.service.clone(), subscriber, Some(listener)))
     }
 

@@ -140,17 +140,11 @@ impl<S: Service, M: Message> Outlet<S, M> {
         self.seq += 1;
         self.publisher
             .send_copy(msg)
-            .map_err(|e| ContractError::Port {
-                service: self.service.clone(),
-                what: "sending",
-                detail: format!("{e:?}"),
-            })?;
+            .map_err(|e| ContractError::port(&self.service, "sending", e))?;
         self.published += 1;
-        self.notifier.notify().map_err(|e| ContractError::Port {
-            service: self.service.clone(),
-            what: "notifying",
-            detail: format!("{e:?}"),
-        })?;
+        self.notifier
+            .notify()
+            .map_err(|e| ContractError::port(&self.service, "notifying", e))?;
         Ok(header)
     }
 
@@ -257,11 +251,7 @@ impl<S: Service, M: Message> Inlet<S, M> {
         match result {
             Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
             Err(e) => {
-                return Err(ContractError::Port {
-                    service: self.service.clone(),
-                    what: "waiting",
-                    detail: format!("{e:?}"),
-                });
+                return Err(ContractError::port(&self.service, "waiting", e));
             }
         }
         if dead {
@@ -291,11 +281,7 @@ impl<S: Service, M: Message> Inlet<S, M> {
             // A signal (e.g. the SIGINT that stops the node) ends the wait early: not an error.
             Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
             Err(e) => {
-                return Err(ContractError::Port {
-                    service: self.service.clone(),
-                    what: "waiting",
-                    detail: format!("{e:?}"),
-                });
+                return Err(ContractError::port(&self.service, "waiting", e));
             }
         }
         if dead {
@@ -308,11 +294,7 @@ impl<S: Service, M: Message> Inlet<S, M> {
     pub fn has_data(&self) -> Result<bool, ContractError> {
         self.subscriber
             .has_samples()
-            .map_err(|e| ContractError::Port {
-                service: self.service.clone(),
-                what: "polling",
-                detail: format!("{e:?}"),
-            })
+            .map_err(|e| ContractError::port(&self.service, "polling", e))
     }
 
     /// Sleeps until a wake-up arrives or `timeout` passes, with a precise
@@ -400,11 +382,10 @@ impl<S: Service, M: Message> Inlet<S, M> {
     /// messages are counted, logged (at most once a second) and skipped.
     pub fn take(&self) -> Result<Option<M>, ContractError> {
         loop {
-            let sample = self.subscriber.receive().map_err(|e| ContractError::Port {
-                service: self.service.clone(),
-                what: "receiving",
-                detail: format!("{e:?}"),
-            })?;
+            let sample = self
+                .subscriber
+                .receive()
+                .map_err(|e| ContractError::port(&self.service, "receiving", e))?;
             let Some(sample) = sample else {
                 return Ok(None);
             };

@@ -146,11 +146,6 @@ pub fn set_allowed_cpus(cpus: &[usize]) -> bool {
         && unsafe { libc::sched_setaffinity(0, size_of::<libc::cpu_set_t>(), &set) == 0 }
 }
 
-/// CPU time the calling thread has used (user + system), s (`RUSAGE_THREAD`).
-pub fn thread_cpu_seconds() -> f64 {
-    rusage_cpu_seconds(libc::RUSAGE_THREAD)
-}
-
 /// User + system time of `getrusage(who)`, s (NaN if it fails).
 fn rusage_cpu_seconds(who: libc::c_int) -> f64 {
     // SAFETY: an all-zero rusage is valid; getrusage writes inside it.
@@ -888,12 +883,32 @@ mod tests {
         // The best of 5 tries: the host may take the vCPU away during one of them.
         let best = (0..5)
             .map(|_| {
-                let t0 = thread_cpu_seconds();
+                let t0 = process_cpu_seconds();
                 busy_wait_ns(20_000_000);
-                thread_cpu_seconds() - t0
+                process_cpu_seconds() - t0
             })
             .fold(0.0, f64::max);
         assert!(best > 0.01, "{best} s of CPU for 20 ms of busy waiting");
+    }
+
+    #[test]
+    fn another_threads_cpu_time_is_read_while_it_runs() {
+        let (spun, spun_rx) = std::sync::mpsc::channel::<()>();
+        let (done, done_rx) = std::sync::mpsc::channel::<()>();
+        let worker = std::thread::spawn(move || {
+            busy_wait_ns(100_000_000);
+            let _ = spun.send(());
+            let _ = done_rx.recv();
+        });
+        spun_rx.recv().expect("the worker spun");
+        let cpu = other_thread_cpu_seconds(&worker);
+        done.send(()).expect("the worker waits");
+        worker.join().expect("worker");
+        // 100 ms of spinning; the bound leaves room for a host stall of 80 ms.
+        assert!(
+            cpu > 0.02 && cpu < 1.0,
+            "{cpu} s of CPU for 100 ms of busy waiting"
+        );
     }
 
     #[test]

@@ -1,4 +1,4 @@
-//! Issue 4: the latency tool attributes a known, injected delay to the right
+//! The latency tool attributes a known, injected delay to the right
 //! hop. The controller busy-waits 500 µs per estimate; compared with a run
 //! without it, the estimate → command hop and the end-to-end p50 grow by
 //! 500 µs (± 150 µs) and no other hop moves by more than 150 µs. No absolute

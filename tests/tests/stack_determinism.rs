@@ -1,4 +1,4 @@
-//! Issue test 3: two lockstep runs of the noisy stack with the same seed
+//! Two lockstep runs of the noisy stack with the same seed
 //! write byte-identical CSVs; another seed writes a different one.
 
 use se3_tests::stack;

@@ -1,4 +1,4 @@
-//! The driver path of issue 5: a driver written with the kit
+//! The driver path: a driver written with the kit
 //! (`se3-sim-driver`: the plant and sensor models in one process) flies the
 //! stack through `se3 run --plant PATH` exactly as the simulator pair does,
 //! and `se3 driver-check` passes it and names each rule it is made to break.

@@ -1,4 +1,4 @@
-//! Issue test 1: with ideal sensors (no noise, no delay, estimator
+//! With ideal sensors (no noise, no delay, estimator
 //! pass-through), `se3 run --lockstep` reproduces `se3 sim` of the same
 //! scenario: position and thrust time series agree to 1e-9.
 

@@ -1,4 +1,4 @@
-//! Issue test 5: shutdown and faults, on the real binaries (`kill -9` needs
+//! Shutdown and faults, on the real binaries (`kill -9` needs
 //! processes): SIGINT to the launcher ends every child and leaves no stale
 //! iceoryx2 resources; `kill -9` of the controller makes the plant enter its
 //! failsafe within the command timeout and the launcher report the dead

@@ -1,4 +1,4 @@
-//! Issue 5, fault injection on the real processes (the `[faults]` table makes
+//! Fault injection on the real processes (the `[faults]` table makes
 //! the publishing process corrupt its own messages, see `se3_core::faults`),
 //! and stalled processes (SIGSTOP/SIGCONT) in realtime:
 //!

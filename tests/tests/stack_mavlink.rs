@@ -1,4 +1,4 @@
-//! Issue 5, part 2: the paper's scenario (config/mavlink.toml, 10 s) flown
+//! The paper's scenario (config/mavlink.toml, 10 s) flown
 //! through the MAVLink HIL link — `se3 run --plant mavlink --lockstep`
 //! (estimator, controller, `se3-mavlink`) against `se3-hil-sim` (the plant
 //! behind the PX4 simulator interface on a free TCP port) — compared with the
@@ -17,7 +17,7 @@
 //! - A wrong motor order (rotors 1 and 2 swapped: roll and pitch reversed)
 //!   or mirrored spin directions in the DRIVER's table only must not track:
 //!   measured final errors of 100–800 m; bound: > 1 m (native: 2 cm).
-//! - Restart (issue 5, fault injection): `kill -9` of `se3-mavlink` a third
+//! - Restart (fault injection): `kill -9` of `se3-mavlink` a third
 //!   into a 30 s lockstep run with `[supervisor.per_process] driver =
 //!   "on_failure"`. The launcher restarts it with `--resume`, it takes the
 //!   dead one's tick grid from the epoch file, `se3-hil-sim` accepts it and

@@ -1,6 +1,6 @@
 //! Node-level tests: the real node loops (`se3_*::node::run`) in threads of
 //! this test, each test on its own iceoryx2 prefix, with the test playing the
-//! peers. Issue test 5: a message with NaN is rejected, counted and never applied.
+//! peers. A message with NaN is rejected, counted and never applied.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};

@@ -1,4 +1,4 @@
-//! Issue test 2: the paper's scenario with noise and delay (config/stack.toml:
+//! The paper's scenario with noise and delay (config/stack.toml:
 //! 5 % mass error, position fixes at 100 Hz delayed 0.1 s with 1 cm noise, IMU
 //! noise and biases, AR.Drone-like rotor limits), lockstep, 30 s.
 //!

@@ -1,4 +1,4 @@
-//! Issue test 4: a 10 s realtime run of the noisy stack sustains 500 Hz
+//! A 10 s realtime run of the noisy stack sustains 500 Hz
 //! (ticks counted, late ticks and wake-up latency reported) and the
 //! event-waiting processes use little CPU.
 //!

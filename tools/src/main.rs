@@ -24,7 +24,7 @@ enum Command {
     Montecarlo(MonteCarloArgs),
     /// The multi-process stack over iceoryx2 (plant, sensors, estimator, controller).
     Run(se3_tools::run::RunArgs),
-    /// Closed-loop latency and jitter of the stack, with its baselines (issue 4).
+    /// Closed-loop latency and jitter of the stack, with its baselines.
     Latency(se3_tools::latency::LatencyArgs),
     /// Runs a driver process against a stand-in stack and reports which rule of the
     /// driver contract it breaks (bench use: the vehicle gets thrust commands).

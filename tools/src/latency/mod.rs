@@ -1,5 +1,5 @@
 //! `se3 latency`: the closed-loop latency and jitter of the real stack, with
-//! its own yardsticks measured in the same run (issue 4).
+//! its own yardsticks measured in the same run.
 //!
 //! 1. Runs the stack in realtime for `--duration` (the launcher of `se3 run`,
 //!    progress line included) with a `[latency]` table in the resolved file:

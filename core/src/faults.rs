@@ -8,7 +8,7 @@
 //! ```toml
 //! [[faults.inject]]
 //! topic = "imu"          # truth | imu | pose | estimate | command | status | control
-//! kind = "future_time"   # nan | garbage | future_time | past_time
+//! kind = "future_time"   # nan | garbage | future_time | past_time | saturated_accel
 //! from_tick = 1500       # first header tick eligible (default 0)
 //! count = 3              # messages corrupted (default 1)
 //! stride = 50            # corrupt one message, pass stride − 1 (default 1: consecutive)
@@ -22,6 +22,7 @@
 //! | `garbage`     | every payload field gets random bits (seeded, reproducible), flags and enums an undefined bit, so `validate()` always refuses it |
 //! | `future_time` | `tick` and `sample_time_ns` move `shift_ticks` ahead, and with them the message's own measurement times (`pose.measured_time_ns`, `imu.attitude_time_ns` when valid), so the message stays self-consistent: only tick order can catch it |
 //! | `past_time`   | the same, backwards (saturating at 0): a sample from the far past |
+//! | `saturated_accel` | `imu` only: every accelerometer axis at the contract's full scale, `+limits::SPECIFIC_FORCE_M_S2` (160 m/s²), as a 16 g accelerometer that clips; the message stays valid, so only the estimator's own consistency checks can catch it |
 //!
 //! [`NodeContext::new`](crate::services::NodeContext::new) reads the table,
 //! keeps the entries for its process kind and logs every one at `warn`
@@ -51,6 +52,8 @@ pub enum FaultKind {
     FutureTime,
     /// Stamps moved into the far past.
     PastTime,
+    /// `imu` only: the accelerometer clipped at full scale on every axis (valid data).
+    SaturatedAccel,
 }
 
 impl FaultKind {
@@ -60,6 +63,7 @@ impl FaultKind {
             FaultKind::Garbage => "garbage",
             FaultKind::FutureTime => "future_time",
             FaultKind::PastTime => "past_time",
+            FaultKind::SaturatedAccel => "saturated_accel",
         }
     }
 }
@@ -160,6 +164,15 @@ impl FaultsConfig {
                     field("kind"),
                     format!(
                         "nan has no field to act on in {} (no floats); use garbage",
+                        s.topic
+                    ),
+                ));
+            }
+            if s.kind == FaultKind::SaturatedAccel && topic != Topic::Imu {
+                return Err(invalid(
+                    field("kind"),
+                    format!(
+                        "saturated_accel acts on the accelerometer of imu only, got topic {}",
                         s.topic
                     ),
                 ));
@@ -401,6 +414,12 @@ fn corrupt<M: Message>(
     match f.kind {
         FaultKind::Nan => nan(any),
         FaultKind::Garbage => garbage(any, rng),
+        FaultKind::SaturatedAccel => {
+            if let Some(i) = any.downcast_mut::<ImuSample>() {
+                let full_scale = crate::msg::limits::SPECIFIC_FORCE_M_S2;
+                i.accel_m_s2 = Vec3::new(full_scale, full_scale, full_scale);
+            }
+        }
         FaultKind::FutureTime | FaultKind::PastTime => {
             let shift_ns = f.shift_ticks.saturating_mul(dt_ns);
             let future = f.kind == FaultKind::FutureTime;
@@ -647,6 +666,40 @@ mod tests {
         );
         fix.header.sample_time_ns = t;
         assert_eq!(fix.validate(), Ok(()));
+    }
+
+    #[test]
+    fn saturated_accel_clips_the_accelerometer_of_count_samples_and_keeps_them_valid() {
+        let p = plan(concat!(
+            "[[faults.inject]]\ntopic = \"imu\"\nkind = \"saturated_accel\"\n",
+            "from_tick = 3\ncount = 4\n"
+        ))
+        .expect("valid");
+        let mut inj = p.injector(Topic::Imu).expect("imu");
+        let full_scale = crate::msg::limits::SPECIFIC_FORCE_M_S2;
+        for k in 0..10u64 {
+            let mut m = good_imu(k);
+            let (mut tick, mut t_ns) = (k, k * 2_000_000);
+            let hit = inj.apply(&mut m, &mut tick, &mut t_ns);
+            assert_eq!(hit, (3..7).contains(&k), "tick {k}");
+            let expected = if hit {
+                Vec3::new(full_scale, full_scale, full_scale)
+            } else {
+                good_imu(k).accel_m_s2
+            };
+            assert_eq!(m.accel_m_s2, expected, "tick {k}");
+            assert_eq!((tick, t_ns), (k, k * 2_000_000), "stamps untouched");
+            m.header.sample_time_ns = t_ns;
+            assert_eq!(m.validate(), Ok(()), "still a valid sample at tick {k}");
+            assert_eq!(m.gyro_rad_s, good_imu(k).gyro_rad_s);
+        }
+        assert_eq!(inj.corrupted(), 4);
+        let err = plan("[[faults.inject]]\ntopic = \"pose\"\nkind = \"saturated_accel\"\n")
+            .expect_err("not on pose");
+        assert!(
+            err.to_string().starts_with("faults.inject[0].kind"),
+            "{err}"
+        );
     }
 
     #[test]

@@ -40,7 +40,7 @@ use crate::services::Topic;
 use crate::state::{RigidBodyState, Wrench};
 
 /// Version of this contract; part of every type name and a service attribute.
-pub const CONTRACT_VERSION: u32 = 2;
+pub const CONTRACT_VERSION: u32 = 3;
 
 /// Physical ranges outside of which a message is rejected.
 pub mod limits {
@@ -128,7 +128,7 @@ fn check_range(field: &'static str, value: f64, min: f64, max: f64) -> Result<()
 /// A 3-vector of `f64` (units and frame given by the field that holds it).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::Vec3/2")]
+#[type_name("se3::Vec3/3")]
 pub struct Vec3 {
     pub x: f64,
     pub y: f64,
@@ -174,7 +174,7 @@ impl From<Vec3> for Vector3<f64> {
 /// A unit quaternion `w + x i + y j + z k` (Hamilton), rotating body (FRD) to world (NED).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
-#[type_name("se3::Quaternion/2")]
+#[type_name("se3::Quaternion/3")]
 pub struct Quaternion {
     pub w: f64,
     pub x: f64,
@@ -246,7 +246,7 @@ impl From<UnitQuaternion<f64>> for Quaternion {
 /// The first field of every message.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, ZeroCopySend)]
-#[type_name("se3::Header/2")]
+#[type_name("se3::Header/3")]
 pub struct Header {
     /// Per-publisher sequence number, +1 per message; a gap is a lost message.
     pub seq: u64,
@@ -313,7 +313,7 @@ pub mod truth_flags {
 /// describe the rotors' initial state (hover thrust `m g / 4` each).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::VehicleTruth/2")]
+#[type_name("se3::VehicleTruth/3")]
 pub struct VehicleTruth {
     pub header: Header,
     /// Position ρ, NED, m.
@@ -428,7 +428,7 @@ pub mod imu_flags {
 /// onboard AHRS attitude when one is due (its own, lower rate).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::ImuSample/2")]
+#[type_name("se3::ImuSample/3")]
 pub struct ImuSample {
     pub header: Header,
     /// Measured body angular rate, FRD, rad/s.
@@ -478,7 +478,7 @@ impl_message!(ImuSample, Topic::Imu);
 /// at `measured_time_ns` (0.1 s before in the paper's scenario), 100 Hz.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::PoseFix/2")]
+#[type_name("se3::PoseFix/3")]
 pub struct PoseFix {
     pub header: Header,
     /// When the position was measured (run time base), ns; `≤ header.sample_time_ns`.
@@ -526,7 +526,7 @@ pub mod estimate_flags {
 /// `estimate`: the full state the controller needs, at tick `header.tick`, 500 Hz.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::StateEstimate/2")]
+#[type_name("se3::StateEstimate/3")]
 pub struct StateEstimate {
     pub header: Header,
     /// Position ρ̂, NED, m.
@@ -623,7 +623,7 @@ pub mod command_flags {
 /// per estimate (500 Hz). Exactly one publisher (the controller).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::ActuatorCommand/2")]
+#[type_name("se3::ActuatorCommand/3")]
 pub struct ActuatorCommand {
     pub header: Header,
     /// Collective thrust f ≥ 0, N, along body −z.
@@ -773,6 +773,10 @@ u32_enum!(
         Descend = 8 => "descend",
         /// Controller failsafe ladder, step 3 (and a driver's own failsafe end): motors off.
         MotorsOff = 9 => "motors_off",
+        /// Estimator: the position/velocity estimate is not confirmed by the fixes (declared
+        /// diverged, re-initialised from the fixes, or the accelerometer clipped); estimates
+        /// are still published.
+        Degraded = 10 => "degraded",
     }
 );
 
@@ -791,7 +795,7 @@ u32_enum!(
 /// since start.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::Status/2")]
+#[type_name("se3::Status/3")]
 pub struct Status {
     /// `tick` = the last tick the process handled.
     pub header: Header,
@@ -828,6 +832,17 @@ pub struct Status {
     /// 50 periods (100 ms at 500 Hz) behind, e.g. while the host stalled the VM;
     /// the schedule is then re-anchored instead of running the missed ticks back to back.
     pub skipped_deadlines: u64,
+    /// Estimator: accelerometer samples at full scale (clipped), taken with raised process noise.
+    pub saturated_imu_samples: u64,
+    /// Estimator: times the estimate was declared diverged (consecutive fixes failing the
+    /// innovation gate).
+    pub estimator_divergences: u64,
+    /// Estimator: divergences that ended with the fixes confirming the estimate again;
+    /// `estimator_divergences > estimator_recoveries` means it is diverged now.
+    pub estimator_recoveries: u64,
+    /// Estimator: re-initialisations of position and velocity from the fixes, plus position
+    /// resets to a fix after `estimator.position_reset_timeout_s` of gated fixes.
+    pub estimator_resets: u64,
 }
 
 impl Status {
@@ -866,7 +881,7 @@ pub const RECORDER_WINDOW_TICKS: u64 = 4096;
 /// `control`: launcher to plant: `Start`, then `Progress`; shutdown is by signal.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::RunControl/2")]
+#[type_name("se3::RunControl/3")]
 pub struct RunControl {
     pub header: Header,
     /// [`ControlCommand`].

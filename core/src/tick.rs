@@ -1,6 +1,9 @@
 //! Tick order at a node's input: every stream carries the truth tick it
 //! derives from, and a node handles each tick once, in increasing order.
 
+use crate::clock::monotonic_ns;
+use crate::services::RateLimit;
+
 /// A forward jump of more than this many ticks (0.2 s at 500 Hz) is believed
 /// only when the next sample continues from it.
 pub const MAX_TICK_JUMP: u64 = 100;
@@ -24,7 +27,7 @@ pub enum TickVerdict {
 /// jump too; so after a jump, [`REVERT_AFTER`] samples that continue the *old*
 /// stream one after the other prove it bogus, and the gate goes back to it (a
 /// restarted stream's old publisher is gone and cannot do that).
-#[derive(Clone, Copy, Debug, Default)]
+#[derive(Clone, Copy, Debug)]
 pub struct TickGate {
     last: Option<u64>,
     held: Option<u64>,
@@ -37,6 +40,25 @@ pub struct TickGate {
     /// The last `Accept` went back to the old stream: what the consumer built on
     /// the bogus samples must be undone ([`Self::take_reverted`]).
     reverted: bool,
+    /// The "jumped far ahead" warning of [`Self::accept`]: at most one line a
+    /// second, with the count of the ones it suppressed.
+    held_log: RateLimit,
+}
+
+/// Wall time between two "jumped far ahead" warnings of one gate, ns.
+pub const HELD_WARNING_PERIOD_NS: u64 = 1_000_000_000;
+
+impl Default for TickGate {
+    fn default() -> Self {
+        Self {
+            last: None,
+            held: None,
+            abandoned: None,
+            rejected_jumps: 0,
+            reverted: false,
+            held_log: RateLimit::new(HELD_WARNING_PERIOD_NS),
+        }
+    }
 }
 
 /// Samples continuing the old stream in a row that undo a confirmed jump.
@@ -103,8 +125,14 @@ impl TickGate {
     }
 
     /// [`TickGate::admit`] for a node loop: a late tick is counted in `late`,
-    /// a held jump is logged; `true` means use the sample.
+    /// a held jump is logged (at most once a second, with the number of
+    /// suppressed repeats); `true` means use the sample.
     pub fn accept(&mut self, k: u64, late: &mut u64) -> bool {
+        self.accept_at(k, late, monotonic_ns())
+    }
+
+    /// [`TickGate::accept`] at wall time `now_ns` (what the log's rate limit uses).
+    pub fn accept_at(&mut self, k: u64, late: &mut u64, now_ns: u64) -> bool {
         match self.admit(k) {
             TickVerdict::Accept => true,
             TickVerdict::Late => {
@@ -112,10 +140,13 @@ impl TickGate {
                 false
             }
             TickVerdict::Held => {
-                tracing::warn!(
-                    tick = k,
-                    "an input jumped far ahead of the stream: held until the next sample confirms it"
-                );
+                if let Some(suppressed) = self.held_log.allow(now_ns) {
+                    tracing::warn!(
+                        tick = k,
+                        suppressed,
+                        "an input jumped far ahead of the stream: held until the next sample confirms it"
+                    );
+                }
                 false
             }
         }
@@ -125,6 +156,81 @@ impl TickGate {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::io::Write;
+    use std::sync::{Arc, Mutex};
+
+    /// Collects what a `tracing` subscriber writes.
+    #[derive(Clone, Default)]
+    struct Captured(Arc<Mutex<Vec<u8>>>);
+
+    impl Write for Captured {
+        fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+            self.0
+                .lock()
+                .map_err(|_| std::io::Error::other("poisoned"))?
+                .extend_from_slice(buf);
+            Ok(buf.len())
+        }
+        fn flush(&mut self) -> std::io::Result<()> {
+            Ok(())
+        }
+    }
+
+    impl Captured {
+        fn lines(&self) -> Vec<String> {
+            let bytes = self.0.lock().map(|b| b.clone()).unwrap_or_default();
+            String::from_utf8_lossy(&bytes)
+                .lines()
+                .map(str::to_owned)
+                .collect()
+        }
+    }
+
+    #[test]
+    fn the_far_ahead_warning_is_rate_limited_with_a_count_of_the_suppressed_ones() {
+        let out = Captured::default();
+        let writer = out.clone();
+        let subscriber = tracing_subscriber::fmt()
+            .with_writer(move || writer.clone())
+            .with_ansi(false)
+            .finish();
+        let mut late = 0;
+        tracing::subscriber::with_default(subscriber, || {
+            let mut g = TickGate::new();
+            // A 100 kHz stream whose every other sample jumps far ahead, for 2.5 s of wall time:
+            // 125 000 held samples.
+            let mut k = 0u64;
+            for i in 0..250_000u64 {
+                let now_ns = 1_000 + i * 10_000;
+                if i % 2 == 1 {
+                    assert!(!g.accept_at(k + 1_000_000, &mut late, now_ns));
+                } else {
+                    k += 1;
+                    assert!(g.accept_at(k, &mut late, now_ns));
+                }
+            }
+            assert_eq!(
+                g.rejected_jumps, 124_999,
+                "every held jump is still counted"
+            );
+        });
+        let lines: Vec<String> = out
+            .lines()
+            .into_iter()
+            .filter(|l| l.contains("jumped far ahead"))
+            .collect();
+        assert_eq!(
+            lines.len(),
+            3,
+            "one line per second of wall time: {lines:#?}"
+        );
+        assert!(lines[0].contains("suppressed=0"), "{}", lines[0]);
+        // The lines at 1 s and 2 s each count the 49 999 held samples in between.
+        for l in &lines[1..] {
+            assert!(l.contains("suppressed=49999"), "{l}");
+        }
+        assert_eq!(late, 0);
+    }
 
     #[test]
     fn ticks_in_order_are_accepted_and_repeats_are_late() {

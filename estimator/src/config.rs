@@ -45,6 +45,13 @@ pub enum ConfigError {
         field: &'static str,
         reason: &'static str,
     },
+    #[error("{field} must be 0 (off) or between {min} and {max}, got {value}")]
+    CountOutOfRange {
+        field: &'static str,
+        value: u32,
+        min: u32,
+        max: u32,
+    },
     #[error(
         "estimator.buffer_length_s covers {buffer_s} s of IMU history, which must exceed the \
          position delay (sensors.position.delay_ms = {delay_ms}) plus one IMU period: raise it"
@@ -357,7 +364,36 @@ pub struct EstimatorConfig {
     /// logged and counted as a deadline miss, once per silence, s. Default 0.5 (25 periods
     /// of the default 50 Hz fixes, 5 of their 0.1 s delay).
     pub pose_deadline_s: f64,
+    /// An accelerometer reading at or beyond this on any axis is taken as clipped (the
+    /// sensor's full scale), m/s². In (0, 160]; default 160, the contract's full scale
+    /// (`limits::SPECIFIC_FORCE_M_S2`, where `se3-mavlink` clamps). A clipped sample is
+    /// integrated as read, but its step's process noise is raised to
+    /// `saturated_accel_noise_std_m_s2`, and the estimator is `degraded` until the fixes
+    /// confirm it again.
+    pub accel_saturation_m_s2: f64,
+    /// Accelerometer error assumed for a clipped sample, m/s² (the true specific force may
+    /// be anywhere beyond full scale, or the reading a spike). It is taken as one unknown
+    /// offset over a run of consecutive clipped steps, not as white noise: after `n` of them
+    /// the velocity standard deviation has grown by `n · this · dt`. Default 160.
+    pub saturated_accel_noise_std_m_s2: f64,
+    /// Divergence detection: this many consecutive position fixes failing the innovation
+    /// gate declare the estimate diverged (status mode `degraded`, counted, logged); the
+    /// position and velocity are then re-initialised from those fixes (a line fit of their
+    /// innovations against the dead-reckoned history, placed at the newest fix's
+    /// measurement time and replayed to now), covariance reset to the fit's. 0 disables it
+    /// (then only `position_reset_timeout_s` resets the position). 0 or 3 to 32; default
+    /// 10 (0.1 s of 100 Hz fixes).
+    pub divergence_gated_fixes: u32,
+    /// The re-initialisation uses the gated fixes only if the RMS residual of their line
+    /// fit is below this many `position_noise_std_m` (fixes that disagree with each other
+    /// are outliers, not a diverged estimate). Positive; default 4.
+    pub divergence_max_residual_sigma: f64,
 }
+
+/// Most consecutive gated fixes [`EstimatorConfig::divergence_gated_fixes`] may ask for.
+pub const MAX_DIVERGENCE_FIXES: u32 = 32;
+/// Fewest: a line fit needs three fixes to have a residual.
+pub const MIN_DIVERGENCE_FIXES: u32 = 3;
 
 impl Default for EstimatorConfig {
     fn default() -> Self {
@@ -378,6 +414,10 @@ impl Default for EstimatorConfig {
             initial_accel_bias_std_m_s2: 0.2,
             max_imu_gap_s: 0.1,
             pose_deadline_s: 0.5,
+            accel_saturation_m_s2: 160.0,
+            saturated_accel_noise_std_m_s2: 160.0,
+            divergence_gated_fixes: 10,
+            divergence_max_residual_sigma: 4.0,
         }
     }
 }
@@ -403,6 +443,11 @@ pub struct EstimatorParams {
     pub initial_accel_bias_std_m_s2: f64,
     pub max_imu_gap_s: f64,
     pub pose_deadline_s: f64,
+    pub accel_saturation_m_s2: f64,
+    pub saturated_accel_noise_std_m_s2: f64,
+    /// 0: divergence detection off.
+    pub divergence_gated_fixes: u32,
+    pub divergence_max_residual_sigma: f64,
 }
 
 impl EstimatorParams {
@@ -485,6 +530,40 @@ impl EstimatorConfig {
             )?,
             max_imu_gap_s: positive("estimator.max_imu_gap_s", self.max_imu_gap_s)?,
             pose_deadline_s: positive("estimator.pose_deadline_s", self.pose_deadline_s)?,
+            accel_saturation_m_s2: {
+                let v = in_range(
+                    "estimator.accel_saturation_m_s2",
+                    self.accel_saturation_m_s2,
+                    0.0,
+                    crate::filter::MAX_ACCEL_M_S2,
+                )?;
+                if v == 0.0 {
+                    return Err(ConfigError::NotPositive {
+                        field: "estimator.accel_saturation_m_s2",
+                        value: v,
+                    });
+                }
+                v
+            },
+            saturated_accel_noise_std_m_s2: positive(
+                "estimator.saturated_accel_noise_std_m_s2",
+                self.saturated_accel_noise_std_m_s2,
+            )?,
+            divergence_gated_fixes: match self.divergence_gated_fixes {
+                n @ (0 | MIN_DIVERGENCE_FIXES..=MAX_DIVERGENCE_FIXES) => n,
+                n => {
+                    return Err(ConfigError::CountOutOfRange {
+                        field: "estimator.divergence_gated_fixes",
+                        value: n,
+                        min: MIN_DIVERGENCE_FIXES,
+                        max: MAX_DIVERGENCE_FIXES,
+                    });
+                }
+            },
+            divergence_max_residual_sigma: positive(
+                "estimator.divergence_max_residual_sigma",
+                self.divergence_max_residual_sigma,
+            )?,
         })
     }
 }
@@ -694,5 +773,61 @@ mod tests {
             ..d()
         });
         assert_eq!(msg, "estimator.max_imu_gap_s must be positive, got -0.1");
+    }
+
+    #[test]
+    fn bad_divergence_and_saturation_values_are_refused_with_the_field_named() {
+        let d = EstimatorConfig::default;
+        let error = |c: EstimatorConfig| c.validate().expect_err("must be refused").to_string();
+        assert_eq!(
+            error(EstimatorConfig {
+                accel_saturation_m_s2: 200.0,
+                ..d()
+            }),
+            "estimator.accel_saturation_m_s2 must be between 0 and 160, got 200"
+        );
+        assert_eq!(
+            error(EstimatorConfig {
+                accel_saturation_m_s2: 0.0,
+                ..d()
+            }),
+            "estimator.accel_saturation_m_s2 must be positive, got 0"
+        );
+        assert_eq!(
+            error(EstimatorConfig {
+                saturated_accel_noise_std_m_s2: f64::INFINITY,
+                ..d()
+            }),
+            "estimator.saturated_accel_noise_std_m_s2 must be a finite number, got inf"
+        );
+        for n in [1, 2, 33, u32::MAX] {
+            assert_eq!(
+                error(EstimatorConfig {
+                    divergence_gated_fixes: n,
+                    ..d()
+                }),
+                format!(
+                    "estimator.divergence_gated_fixes must be 0 (off) or between 3 and 32, got {n}"
+                )
+            );
+        }
+        for n in [0, 3, 32] {
+            let p = EstimatorConfig {
+                divergence_gated_fixes: n,
+                ..d()
+            }
+            .validate()
+            .expect("valid");
+            assert_eq!(p.divergence_gated_fixes, n);
+        }
+        assert_eq!(
+            error(EstimatorConfig {
+                divergence_max_residual_sigma: 0.0,
+                ..d()
+            }),
+            "estimator.divergence_max_residual_sigma must be positive, got 0"
+        );
+        let e = parse("[estimator]\ndivergence_gated_fixes = -1\n").expect_err("negative count");
+        assert!(e.to_string().contains("divergence_gated_fixes"), "{e}");
     }
 }

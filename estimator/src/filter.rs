@@ -16,10 +16,29 @@
 //!
 //! Inputs with a non-finite value or an absurd magnitude (|gyro| > 35 rad/s or |accel| >
 //! 160 m/s² on an axis, |position| > 100 km) are rejected, not applied, and counted.
+//!
+//! Divergence ([`Health`]): a filter that integrated a wrong acceleration rejects every later
+//! fix by its innovation gate and would dead-reckon away for good. Two defences:
+//! - A clipped accelerometer sample (an axis at `accel_saturation_m_s2`, the full scale) is
+//!   integrated as read, but the process noise of its step is raised to
+//!   `saturated_accel_noise_std_m_s2`, fully correlated over a run of clipped steps (the
+//!   velocity standard deviation grows by `n · σ_sat · dt` after `n` of them), so the KF's
+//!   covariance says what it no longer knows and the next fixes pass the gate and pull the
+//!   state back. Counted; the filter is [`Health::Recovering`] until fixes confirm it.
+//! - `divergence_gated_fixes` (N) consecutive fixes failing the gate declare the estimate
+//!   [`Health::Diverged`]. The innovations `ν_j = z_j − H x̂⁻(t_j)` of those fixes against the
+//!   buffered, dead-reckoned priors are fitted with a line `a + b (t − t_N)`; if the fixes
+//!   agree with each other (RMS residual below `divergence_max_residual_sigma · σ_fix`), the
+//!   position and velocity at the newest fix's instant become `ρ̂ + a − δ b`, `v̂ + b` with the
+//!   fit's covariance (the bias and its covariance are kept), stored in that instant's slot
+//!   like a fix and replayed to now: the 0.1 s delay is undone exactly as for a fix. Counted
+//!   ([`Estimator::reinit_count`]); the filter is then `Recovering` until N consecutive fixes
+//!   pass the gate, and back to [`Health::Converged`] (a recovery, counted).
+//!
 //! No allocation after [`Estimator::new`]; no panics.
 
 use crate::attitude;
-use crate::config::EstimatorParams;
+use crate::config::{EstimatorParams, MAX_DIVERGENCE_FIXES};
 use crate::position::{self, BIAS, Covariance, POS, ProcessNoise, StateVector, StepInput, VEL};
 use crate::ring::Ring;
 use crate::sensors::{AttitudeReading, ImuReading, PositionReading};
@@ -112,6 +131,67 @@ impl RejectionCounts {
     }
 }
 
+/// How far the position/velocity estimate can be trusted (see the module doc).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Health {
+    /// The fixes agree with the estimate.
+    #[default]
+    Converged,
+    /// `divergence_gated_fixes` consecutive fixes failed the gate and have not (yet) allowed
+    /// a re-initialisation (they disagree with each other, or too few are in the buffer).
+    Diverged,
+    /// Re-initialised from the fixes, reset to a fix after the timeout, or the accelerometer
+    /// clipped: until `divergence_gated_fixes` consecutive fixes pass the gate.
+    Recovering,
+}
+
+impl Health {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Health::Converged => "converged",
+            Health::Diverged => "diverged",
+            Health::Recovering => "recovering",
+        }
+    }
+}
+
+/// The newest fixes that failed the gate in a row: `(t_measured, z)`, oldest first.
+#[derive(Clone, Copy, Debug)]
+struct GatedFixes {
+    buf: [(f64, Vector3<f64>); MAX_DIVERGENCE_FIXES as usize],
+    /// Index of the next write.
+    next: usize,
+    len: usize,
+}
+
+impl GatedFixes {
+    fn new() -> Self {
+        Self {
+            buf: [(0.0, Vector3::zeros()); MAX_DIVERGENCE_FIXES as usize],
+            next: 0,
+            len: 0,
+        }
+    }
+
+    fn push(&mut self, t: f64, z: Vector3<f64>) {
+        let n = self.buf.len();
+        self.buf[self.next] = (t, z);
+        self.next = (self.next + 1) % n;
+        self.len = (self.len + 1).min(n);
+    }
+
+    fn clear(&mut self) {
+        self.len = 0;
+    }
+
+    /// The newest `count` (or fewer), oldest first.
+    fn newest(&self, count: usize) -> impl Iterator<Item = (f64, Vector3<f64>)> + '_ {
+        let n = self.buf.len();
+        let take = count.min(self.len);
+        (0..take).map(move |j| self.buf[(self.next + n - take + j) % n])
+    }
+}
+
 /// The estimator's output.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Estimate {
@@ -134,7 +214,24 @@ pub struct Estimate {
 struct StoredFix {
     z: Vector3<f64>,
     delta: f64,
-    reset: bool,
+    kind: FixKind,
+}
+
+/// How a stored fix acts on the KF at its instant.
+#[derive(Clone, Copy, Debug)]
+enum FixKind {
+    /// The KF update.
+    Update,
+    /// The position is reset to the fix (after `position_reset_timeout_s` of gated fixes).
+    Reset,
+    /// Position `z` and velocity `v` re-initialised from a line fit of gated fixes, with the
+    /// fit's per-axis variances.
+    Reinit {
+        v: Vector3<f64>,
+        var_p: f64,
+        var_v: f64,
+        cov_pv: f64,
+    },
 }
 
 /// One buffered IMU instant: the step that ended there, the attitude then, the KF prior there
@@ -147,6 +244,8 @@ struct Slot {
     x_prior: StateVector,
     p_prior: Covariance,
     fix: Option<StoredFix>,
+    /// The process noise of the step that ended here (raised for a clipped accelerometer).
+    noise: ProcessNoise,
 }
 
 /// The attitude + position/velocity/accel-bias estimator with delayed-fix fusion.
@@ -171,6 +270,19 @@ pub struct Estimator {
     rejections: RejectionCounts,
     imu_gaps: u64,
     position_resets: u64,
+    // Divergence.
+    health: Health,
+    gated: GatedFixes,
+    /// Fixes accepted in a row since the last gated fix or clipped sample.
+    accepted_in_a_row: u32,
+    /// Clipped steps in a row (0: the last step was clean).
+    clipped_run: u32,
+    /// Whether the latest IMU sample was clipped.
+    last_clipped: bool,
+    saturated_samples: u64,
+    divergences: u64,
+    recoveries: u64,
+    reinits: u64,
 }
 
 impl Estimator {
@@ -195,6 +307,15 @@ impl Estimator {
             rejections: RejectionCounts::default(),
             imu_gaps: 0,
             position_resets: 0,
+            health: Health::Converged,
+            gated: GatedFixes::new(),
+            accepted_in_a_row: 0,
+            clipped_run: 0,
+            last_clipped: false,
+            saturated_samples: 0,
+            divergences: 0,
+            recoveries: 0,
+            reinits: 0,
         };
         e.restart_position(false);
         e
@@ -238,6 +359,15 @@ impl Estimator {
         self.position_initialized = false;
         self.t_last_fix_accepted = f64::NEG_INFINITY;
         self.history.clear();
+        // A restart forgets what it distrusted; an open divergence episode ends with it.
+        if self.health == Health::Diverged {
+            self.recoveries = self.recoveries.saturating_add(1);
+        }
+        self.health = Health::Converged;
+        self.gated.clear();
+        self.accepted_in_a_row = 0;
+        self.clipped_run = 0;
+        self.last_clipped = false;
     }
 
     /// Attitude and at least one position fix have been received: the estimate means something.
@@ -265,6 +395,32 @@ impl Estimator {
         self.position_resets
     }
 
+    /// How far the position/velocity estimate can be trusted now.
+    pub fn health(&self) -> Health {
+        self.health
+    }
+
+    /// Accelerometer samples at or beyond `accel_saturation_m_s2` on an axis (accepted).
+    pub fn saturated_sample_count(&self) -> u64 {
+        self.saturated_samples
+    }
+
+    /// Times the estimate was declared diverged (`divergence_gated_fixes` gated fixes in a row).
+    pub fn divergence_count(&self) -> u64 {
+        self.divergences
+    }
+
+    /// Divergences that ended: the fixes confirmed the estimate again (or a restart).
+    /// `divergence_count() > recovery_count()` means the estimate is diverged now.
+    pub fn recovery_count(&self) -> u64 {
+        self.recoveries
+    }
+
+    /// Re-initialisations of position and velocity from a line fit of gated fixes.
+    pub fn reinit_count(&self) -> u64 {
+        self.reinits
+    }
+
     /// Time span covered by the replay buffer now, s (`[oldest, latest]` IMU instants).
     pub fn buffer_span(&self) -> Option<(f64, f64)> {
         Some((self.history.front()?.t, self.history.back()?.t))
@@ -289,6 +445,7 @@ impl Estimator {
         if imu.gyro.amax() > MAX_GYRO_RAD_S || imu.accel.amax() > MAX_ACCEL_M_S2 {
             return self.reject(Rejection::OutOfRange);
         }
+        let clipped = imu.accel.amax() >= self.params.accel_saturation_m_s2;
         let prev = match self.last_imu {
             Some(prev) if imu.t <= prev.t => return self.reject(Rejection::TimeNotIncreasing),
             Some(prev) if imu.t - prev.t > self.params.max_imu_gap_s => {
@@ -299,6 +456,21 @@ impl Estimator {
             other => other,
         };
         self.last_imu = Some(*imu);
+        if clipped {
+            self.saturated_samples = self.saturated_samples.saturating_add(1);
+            self.accepted_in_a_row = 0;
+            if self.health == Health::Converged && self.position_initialized {
+                self.health = Health::Recovering;
+            }
+        }
+        // The trapezoidal step uses both ends: it is clipped if either is.
+        let step_clipped = clipped || (self.last_clipped && prev.is_some());
+        self.last_clipped = clipped;
+        self.clipped_run = if step_clipped {
+            self.clipped_run.saturating_add(1)
+        } else {
+            0
+        };
         if !self.attitude_initialized {
             return Ok(());
         }
@@ -311,6 +483,7 @@ impl Estimator {
                     a_nav: Vector3::zeros(),
                     m: Matrix3::zeros(),
                 },
+                self.noise,
             );
             return Ok(());
         };
@@ -319,12 +492,29 @@ impl Estimator {
         let r_prev = self.r_hat;
         self.r_hat = attitude::propagate(&r_prev, &omega_mean, dt);
         let input = StepInput::trapezoid(dt, &r_prev, &prev.accel, &self.r_hat, &imu.accel);
-        (self.x, self.p) = position::predict(&self.x, &self.p, &input, &self.noise);
-        self.push_slot(imu.t, input);
+        let noise = self.step_noise();
+        (self.x, self.p) = position::predict(&self.x, &self.p, &input, &noise);
+        self.push_slot(imu.t, input, noise);
         Ok(())
     }
 
-    fn push_slot(&mut self, t: f64, input: StepInput) {
+    /// The process noise of the step just taken: the configured one, or for the `n`-th clipped
+    /// step in a row `σ² = σ_a² + (2n − 1) σ_sat²`, so that `n` clipped steps add the variance
+    /// of one unknown offset `n σ_sat dt` to the velocity (`Σ (2k − 1) = n²`).
+    fn step_noise(&self) -> ProcessNoise {
+        if self.clipped_run == 0 {
+            return self.noise;
+        }
+        let n = f64::from(self.clipped_run);
+        let sat = self.params.saturated_accel_noise_std_m_s2;
+        ProcessNoise {
+            accel_std_m_s2: (self.noise.accel_std_m_s2.powi(2) + (2.0 * n - 1.0) * sat * sat)
+                .sqrt(),
+            ..self.noise
+        }
+    }
+
+    fn push_slot(&mut self, t: f64, input: StepInput, noise: ProcessNoise) {
         self.history.push(Slot {
             t,
             input,
@@ -332,6 +522,7 @@ impl Estimator {
             x_prior: self.x,
             p_prior: self.p,
             fix: None,
+            noise,
         });
     }
 
@@ -392,6 +583,7 @@ impl Estimator {
                         a_nav: Vector3::zeros(),
                         m: Matrix3::zeros(),
                     },
+                    self.noise,
                 );
             }
             return Ok(());
@@ -455,13 +647,29 @@ impl Estimator {
             if fix.t_measured - self.t_last_fix_accepted > pr.position_reset_timeout_s {
                 reset = true;
             } else {
+                self.gated.push(fix.t_measured, fix.position);
+                self.accepted_in_a_row = 0;
+                let n = pr.divergence_gated_fixes as usize;
+                if n > 0 && self.gated.len >= n {
+                    if self.health != Health::Diverged {
+                        self.health = Health::Diverged;
+                        self.divergences = self.divergences.saturating_add(1);
+                    }
+                    if self.reinitialize_from_gated() {
+                        return Ok(());
+                    }
+                }
                 return self.reject(Rejection::InnovationGate);
             }
         }
         let stored = StoredFix {
             z: fix.position,
             delta,
-            reset,
+            kind: if reset {
+                FixKind::Reset
+            } else {
+                FixKind::Update
+            },
         };
         if apply_fix(
             &slot.x_prior,
@@ -477,12 +685,105 @@ impl Estimator {
             s.fix = Some(stored);
         }
         self.replay_from(i);
+        self.gated.clear();
         if reset {
             self.position_resets = self.position_resets.saturating_add(1);
+            self.accepted_in_a_row = 0;
+            if self.health == Health::Converged {
+                self.health = Health::Recovering;
+            }
+        } else if self.position_initialized {
+            self.accepted_in_a_row = self.accepted_in_a_row.saturating_add(1);
+            if self.health == Health::Diverged {
+                self.health = Health::Recovering;
+            }
+            if self.health == Health::Recovering
+                && self.accepted_in_a_row >= self.params.divergence_gated_fixes.max(1)
+                && self.clipped_run == 0
+            {
+                self.end_degraded();
+            }
         }
         self.position_initialized = true;
         self.t_last_fix_accepted = self.t_last_fix_accepted.max(fix.t_measured);
         Ok(())
+    }
+
+    /// Back to [`Health::Converged`]; a divergence episode (one that re-initialised or was
+    /// declared) is counted as recovered.
+    fn end_degraded(&mut self) {
+        if self.divergences > self.recoveries {
+            self.recoveries = self.recoveries.saturating_add(1);
+        }
+        self.health = Health::Converged;
+    }
+
+    /// Re-initialises position and velocity from the gated fixes still inside the buffer
+    /// (see the module doc); false if they are too few or disagree with each other.
+    fn reinitialize_from_gated(&mut self) -> bool {
+        let pr = &self.params;
+        let sigma = pr.position_noise_std_m;
+        let n = pr.divergence_gated_fixes as usize;
+        // (t_j, ν_j) against the dead-reckoned prior at each fix's instant.
+        let mut points = [(0.0, Vector3::zeros()); MAX_DIVERGENCE_FIXES as usize];
+        let mut m = 0;
+        let mut newest: Option<(usize, f64, f64)> = None;
+        for (t, z) in self.gated.newest(n) {
+            let Ok((i, delta)) = self.match_instant(t) else {
+                continue;
+            };
+            let Some(slot) = self.history.get(i) else {
+                continue;
+            };
+            let (nu, _) = position::innovation(&slot.x_prior, &slot.p_prior, &z, delta, sigma);
+            points[m] = (t, nu);
+            m += 1;
+            if newest.is_none_or(|(_, _, tn)| t > tn) {
+                newest = Some((i, delta, t));
+            }
+        }
+        let Some((i, delta, t_n)) = newest else {
+            return false;
+        };
+        let Some(fit) = position::fit_line(&points[..m], t_n, sigma) else {
+            return false;
+        };
+        if !(fit.rms <= pr.divergence_max_residual_sigma * sigma) {
+            return false;
+        }
+        let Some(slot) = self.history.get(i).copied() else {
+            return false;
+        };
+        // ρ(t_i) = ρ̂ + a − δ b, v = v̂ + b, from ν = z − ρ̂ − δ v̂ fitted at t_N = t_i + δ.
+        let rho_hat = slot.x_prior.fixed_rows::<3>(POS).into_owned();
+        let v_hat = slot.x_prior.fixed_rows::<3>(VEL).into_owned();
+        let rho = rho_hat + fit.a - fit.b * delta;
+        let v = v_hat + fit.b;
+        let var_p = fit.var_a - 2.0 * delta * fit.cov_ab + delta * delta * fit.var_b;
+        let cov_pv = fit.cov_ab - delta * fit.var_b;
+        let stored = StoredFix {
+            z: rho,
+            delta: 0.0,
+            kind: FixKind::Reinit {
+                v,
+                var_p,
+                var_v: fit.var_b,
+                cov_pv,
+            },
+        };
+        if !(rho.iter().chain(v.iter()).all(|c| c.is_finite()) && var_p > 0.0) {
+            return false;
+        }
+        if let Some(s) = self.history.get_mut(i) {
+            s.fix = Some(stored);
+        }
+        self.replay_from(i);
+        self.gated.clear();
+        self.reinits = self.reinits.saturating_add(1);
+        self.health = Health::Recovering;
+        self.accepted_in_a_row = 0;
+        self.t_last_fix_accepted = self.t_last_fix_accepted.max(t_n);
+        true
     }
 
     /// Recomputes the KF from instant `i` to now through the buffered inputs and fixes.
@@ -496,7 +797,7 @@ impl Estimator {
             let Some(slot) = self.history.get_mut(j) else {
                 break;
             };
-            (x, p) = position::predict(&x, &p, &slot.input, &self.noise);
+            (x, p) = position::predict(&x, &p, &slot.input, &slot.noise);
             slot.x_prior = x;
             slot.p_prior = p;
             (x, p) = posterior(slot, sigma);
@@ -560,10 +861,17 @@ fn apply_fix(
     fix: &StoredFix,
     sigma: f64,
 ) -> Option<(StateVector, Covariance)> {
-    if fix.reset {
-        Some(position::reset_position(x, p, &fix.z, fix.delta, sigma))
-    } else {
-        position::update(x, p, &fix.z, fix.delta, sigma)
+    match fix.kind {
+        FixKind::Update => position::update(x, p, &fix.z, fix.delta, sigma),
+        FixKind::Reset => Some(position::reset_position(x, p, &fix.z, fix.delta, sigma)),
+        FixKind::Reinit {
+            v,
+            var_p,
+            var_v,
+            cov_pv,
+        } => Some(position::reinitialize(
+            x, p, &fix.z, &v, var_p, var_v, cov_pv,
+        )),
     }
 }
 
@@ -1196,9 +1504,16 @@ mod tests {
     }
 
     #[test]
-    fn the_gate_rejects_a_jump_until_the_timeout_then_resets_to_it() {
+    fn without_detection_the_gate_rejects_a_jump_until_the_timeout_then_resets_to_it() {
         let mut model = sensors(&SensorConfig::default(), 4);
-        let mut est = estimator();
+        let mut est = Estimator::new(
+            &EstimatorConfig {
+                divergence_gated_fixes: 0,
+                ..EstimatorConfig::default()
+            }
+            .validate()
+            .expect("valid"),
+        );
         let offset = Vector3::new(0.0, 2.0, 0.0); // the motion-capture origin moves by 2 m at 5 s
         let mut first_reset = None;
         for k in 0..5000 {
@@ -1224,6 +1539,334 @@ mod tests {
             est.rejections().innovation_gate,
             100,
             "1 s of 100 Hz fixes rejected"
+        );
+    }
+
+    #[test]
+    fn a_jump_of_the_fixes_is_taken_after_divergence_gated_fixes_in_a_row() {
+        let mut model = sensors(&SensorConfig::default(), 4);
+        let mut est = estimator();
+        let offset = Vector3::new(0.0, 2.0, 0.0); // the motion-capture origin moves by 2 m at 5 s
+        let mut taken_at = None;
+        for k in 0..5000 {
+            let (t, truth, out) = sample(&mut model, k);
+            feed(&mut est, &out);
+            if let Some(mut f) = out.position {
+                if f.t_measured >= 5.0 {
+                    f.position += offset;
+                }
+                let result = est.on_position(&f);
+                if f.t_measured >= 5.0 && result.is_ok() && taken_at.is_none() {
+                    taken_at = Some(f.t_measured);
+                    assert_eq!(est.reinit_count(), 1);
+                    assert_eq!(est.health(), Health::Recovering);
+                }
+            }
+            if t > 6.0 {
+                assert!((est.estimate().state.rho - truth.rho - offset).norm() < 0.05);
+            }
+        }
+        let t_taken = taken_at.expect("the fixes were taken");
+        assert!((t_taken - 5.09).abs() < 0.005, "taken at {t_taken}");
+        assert_eq!(
+            est.rejections().innovation_gate,
+            9,
+            "the first 9 of the 10 in a row"
+        );
+        assert_eq!((est.divergence_count(), est.recovery_count()), (1, 1));
+        assert_eq!(est.position_reset_count(), 0);
+        assert_eq!(est.health(), Health::Converged);
+    }
+
+    /// A vehicle at rest at `(0, 0, −1)` (NED) with the default sensors for 4 s, whose
+    /// accelerometer reads `spike` for `samples` samples from 2 s on (ticks 1000..).
+    struct SpikeAtRest {
+        est: Estimator,
+        /// Fixes released from the first spiked sample up to the last tick at which the
+        /// position error exceeded `POSITION_BOUND_M` or the velocity error
+        /// `VELOCITY_BOUND_M_S` (0: never).
+        fixes_to_recover: usize,
+        /// Largest errors after the recovery, and before the spike.
+        max_after: (f64, f64),
+        max_before: (f64, f64),
+        /// Health at each released fix after the spike (in order, repeats collapsed).
+        health_path: Vec<Health>,
+    }
+
+    const SPIKE_TICK: usize = 1000;
+    /// What counts as back to normal at rest with 1 cm fixes (the run before the spike stays
+    /// below a third of these).
+    const POSITION_BOUND_M: f64 = 0.03;
+    const VELOCITY_BOUND_M_S: f64 = 0.1;
+
+    fn spike_at_rest(cfg: &EstimatorConfig, spike: Vector3<f64>, samples: usize) -> SpikeAtRest {
+        let mut model = sensors(&SensorConfig::default(), 11);
+        let mut est = Estimator::new(&cfg.validate().expect("estimator config"));
+        let at_rest = RigidBodyState {
+            rho: Vector3::new(0.0, 0.0, -1.0),
+            ..RigidBodyState::at_rest()
+        };
+        let f_sp = -e3::<f64>() * STANDARD_GRAVITY;
+        let mut errors = Vec::new();
+        let mut fix_ticks = Vec::new();
+        let mut health_path: Vec<Health> = Vec::new();
+        for k in 0..2000 {
+            let t = k as f64 * TICK_S;
+            let mut out = model.sample(t, &at_rest, &f_sp);
+            if (SPIKE_TICK..SPIKE_TICK + samples).contains(&k) {
+                out.imu.accel = spike;
+            }
+            feed(&mut est, &out);
+            if let Some(f) = out.position {
+                let _ = est.on_position(&f);
+                if k >= SPIKE_TICK {
+                    fix_ticks.push(k);
+                    if health_path.last() != Some(&est.health()) {
+                        health_path.push(est.health());
+                    }
+                }
+            }
+            let e = est.estimate();
+            if est.initialized() && k > 500 {
+                errors.push((k, (e.state.rho - at_rest.rho).norm(), est.velocity().norm()));
+            }
+        }
+        let last_bad = errors
+            .iter()
+            .filter(|(k, p, v)| {
+                *k >= SPIKE_TICK && (*p > POSITION_BOUND_M || *v > VELOCITY_BOUND_M_S)
+            })
+            .map(|(k, _, _)| *k)
+            .last();
+        let fixes_to_recover =
+            last_bad.map_or(0, |kb| fix_ticks.iter().filter(|&&k| k <= kb).count());
+        let max = |range: &dyn Fn(usize) -> bool| {
+            errors
+                .iter()
+                .filter(|(k, _, _)| range(*k))
+                .fold((0.0f64, 0.0f64), |(mp, mv), (_, p, v)| {
+                    (mp.max(*p), mv.max(*v))
+                })
+        };
+        let max_before = max(&|k| k < SPIKE_TICK);
+        let max_after = max(&|k| last_bad.is_none_or(|kb| k > kb));
+        SpikeAtRest {
+            est,
+            fixes_to_recover,
+            max_after,
+            max_before,
+            health_path,
+        }
+    }
+
+    fn full_scale() -> Vector3<f64> {
+        Vector3::repeat(MAX_ACCEL_M_S2)
+    }
+
+    #[test]
+    fn ten_clipped_accelerometer_samples_at_rest_are_recovered_from_within_a_few_fixes() {
+        let r = spike_at_rest(&EstimatorConfig::default(), full_scale(), 10);
+        println!(
+            "10 clipped samples: back within {} fixes, max error after {:.4} m / {:.4} m/s \
+             (before {:.4} / {:.4}), gated {}, health {:?}",
+            r.fixes_to_recover,
+            r.max_after.0,
+            r.max_after.1,
+            r.max_before.0,
+            r.max_before.1,
+            r.est.rejections().innovation_gate,
+            r.health_path
+        );
+        assert!(
+            r.max_before.0 < POSITION_BOUND_M / 2.0 && r.max_before.1 < VELOCITY_BOUND_M_S / 2.0
+        );
+        assert_eq!(r.est.saturated_sample_count(), 10);
+        // The first fix measured after the spike comes 0.1 s (10 fixes) after it began.
+        assert!(
+            r.fixes_to_recover <= 25,
+            "recovered after {} fixes",
+            r.fixes_to_recover
+        );
+        assert!(r.max_after.0 < POSITION_BOUND_M && r.max_after.1 < VELOCITY_BOUND_M_S);
+        assert_eq!(r.est.health(), Health::Converged);
+        assert_eq!(
+            r.est.divergence_count(),
+            r.est.recovery_count(),
+            "no divergence left open"
+        );
+        assert!(
+            r.est.rejections().innovation_gate < 20,
+            "{} fixes gated",
+            r.est.rejections().innovation_gate
+        );
+        // Both defences off is the filter before them: the clipped samples taken as truth, the
+        // fixes gated for good (position resets every second, the velocity error stays).
+        let old = EstimatorConfig {
+            saturated_accel_noise_std_m_s2: 1e-9,
+            divergence_gated_fixes: 0,
+            ..EstimatorConfig::default()
+        };
+        let r = spike_at_rest(&old, full_scale(), 10);
+        println!(
+            "10 clipped samples, both defences off: {} fixes gated, {} position resets, final \
+             velocity error {:.2} m/s",
+            r.est.rejections().innovation_gate,
+            r.est.position_reset_count(),
+            r.est.velocity().norm()
+        );
+        assert!(r.est.rejections().innovation_gate > 80);
+        assert!(r.est.velocity().norm() > 1.0);
+    }
+
+    #[test]
+    fn half_a_second_of_clipped_accelerometer_at_rest_is_recovered_from() {
+        let r = spike_at_rest(&EstimatorConfig::default(), full_scale(), 250);
+        println!(
+            "250 clipped samples: back within {} fixes after the spike began, max error after \
+             {:.4} m / {:.4} m/s, divergences {}, re-inits {}, health {:?}",
+            r.fixes_to_recover,
+            r.max_after.0,
+            r.max_after.1,
+            r.est.divergence_count(),
+            r.est.reinit_count(),
+            r.health_path
+        );
+        assert_eq!(r.est.saturated_sample_count(), 250);
+        // 50 fixes are released during the 0.5 s spike; then the delay and the recovery.
+        assert!(
+            r.fixes_to_recover <= 50 + 10 + 25,
+            "recovered after {} fixes",
+            r.fixes_to_recover
+        );
+        assert!(r.max_after.0 < POSITION_BOUND_M && r.max_after.1 < VELOCITY_BOUND_M_S);
+        assert_eq!(r.est.health(), Health::Converged);
+    }
+
+    #[test]
+    fn a_spike_below_full_scale_is_detected_as_a_divergence_and_re_initialised_from_the_fixes() {
+        // 150 m/s² is not clipped: the covariance does not know, and the gate locks the fixes
+        // out until N of them in a row declare the divergence.
+        let r = spike_at_rest(&EstimatorConfig::default(), Vector3::repeat(150.0), 10);
+        println!(
+            "10 samples at 150 m/s²: back within {} fixes, max error after {:.4} m / {:.4} m/s, \
+             gated {}, health {:?}",
+            r.fixes_to_recover,
+            r.max_after.0,
+            r.max_after.1,
+            r.est.rejections().innovation_gate,
+            r.health_path
+        );
+        assert_eq!(r.est.saturated_sample_count(), 0);
+        assert_eq!(r.est.divergence_count(), 1);
+        assert_eq!(r.est.reinit_count(), 1);
+        assert_eq!(r.est.recovery_count(), 1);
+        // Declared and re-initialised at the same fix: `diverged` lasts no longer than that.
+        assert_eq!(
+            r.health_path,
+            [Health::Converged, Health::Recovering, Health::Converged]
+        );
+        // The delay (10 fixes), the fixes the gate still took, N = 10 gated ones, then
+        // N accepted to confirm.
+        assert!(
+            r.fixes_to_recover <= 10 + 5 + 10,
+            "recovered after {} fixes",
+            r.fixes_to_recover
+        );
+        assert!(r.max_after.0 < POSITION_BOUND_M && r.max_after.1 < VELOCITY_BOUND_M_S);
+        assert_eq!(r.est.health(), Health::Converged);
+        assert_eq!(
+            r.est.position_reset_count(),
+            0,
+            "the 1 s timeout never came"
+        );
+    }
+
+    #[test]
+    fn without_divergence_detection_the_spike_locks_the_estimator_out() {
+        // What the detection is for: the same spike with it turned off leaves the gate
+        // rejecting fixes until the 1 s timeout, and the velocity error stays.
+        let cfg = EstimatorConfig {
+            divergence_gated_fixes: 0,
+            ..EstimatorConfig::default()
+        };
+        let r = spike_at_rest(&cfg, Vector3::repeat(150.0), 10);
+        assert!(
+            r.est.rejections().innovation_gate > 50,
+            "{}",
+            r.est.rejections().innovation_gate
+        );
+        assert!(r.fixes_to_recover > 60, "{}", r.fixes_to_recover);
+        assert_eq!(r.est.divergence_count(), 0);
+    }
+
+    #[test]
+    fn a_normal_flight_declares_no_divergence_and_clips_nothing() {
+        for seed in [1, 2, 3] {
+            let mut model = sensors(&SensorConfig::default(), seed);
+            let mut est = estimator();
+            for k in 0..15_000 {
+                let (_, _, out) = sample(&mut model, k);
+                feed(&mut est, &out);
+                if let Some(f) = out.position {
+                    est.on_position(&f).expect("fix accepted");
+                }
+                assert_eq!(est.health(), Health::Converged, "seed {seed} tick {k}");
+            }
+            assert_eq!(
+                (
+                    est.divergence_count(),
+                    est.reinit_count(),
+                    est.saturated_sample_count()
+                ),
+                (0, 0, 0)
+            );
+        }
+    }
+
+    #[test]
+    fn outlier_fixes_that_disagree_with_each_other_do_not_re_initialise_the_estimate() {
+        let mut model = sensors(&SensorConfig::default(), 5);
+        let mut est = estimator();
+        let mut rng = 0x1234_5678u64;
+        let mut noise = || {
+            rng = rng
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((rng >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 4.0
+        };
+        let mut max_error_during = 0.0f64;
+        for k in 0..3000 {
+            let (t, truth, out) = sample(&mut model, k);
+            feed(&mut est, &out);
+            if let Some(mut f) = out.position {
+                let outlier = (3.0..3.3).contains(&f.t_measured);
+                if outlier {
+                    // 0.3 s of fixes scattered ±2 m at random (a reflection in the motion capture).
+                    f.position += Vector3::new(noise(), noise(), noise());
+                }
+                let _ = est.on_position(&f);
+            }
+            if (3.0..3.5).contains(&t) {
+                max_error_during =
+                    max_error_during.max((est.estimate().state.rho - truth.rho).norm());
+            }
+            if t > 4.0 {
+                assert!(
+                    (est.estimate().state.rho - truth.rho).norm() < 0.05,
+                    "t {t}"
+                );
+            }
+        }
+        assert!(
+            est.divergence_count() >= 1,
+            "so many gated fixes are declared"
+        );
+        assert_eq!(est.reinit_count(), 0, "scattered fixes fit no line");
+        assert_eq!(est.recovery_count(), est.divergence_count());
+        assert_eq!(est.health(), Health::Converged);
+        assert!(
+            max_error_during < 0.1,
+            "dead-reckoned meanwhile: {max_error_during}"
         );
     }
 

@@ -16,6 +16,13 @@
 //!
 //! Both are deterministic functions of their input sequence (the order is
 //! fixed by ticks, not by arrival), so lockstep runs are reproducible.
+//!
+//! The filter's [`Health`] is reported after every IMU sample
+//! ([`EstimatorCore::report_health`]): status mode `degraded` while it is not
+//! `converged`, the counters `saturated_imu_samples`, `estimator_divergences`,
+//! `estimator_recoveries`, `estimator_resets` in the status, and a log line per
+//! clipped-accelerometer episode, divergence, re-initialisation and recovery,
+//! each kind at most once a second with the number it suppressed.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
@@ -33,8 +40,9 @@ use se3_core::tick::{MAX_TICK_JUMP, TickGate};
 
 use crate::config::{EstimatorConfig, EstimatorKind, SensorConfig};
 use crate::deadline::{PoseDeadline, PoseEvent};
-use crate::filter::Estimator;
+use crate::filter::{Estimator, Health};
 use crate::sensors::{AttitudeReading, ImuReading, PositionReading, SensorModel};
+use se3_core::services::RateLimit;
 
 /// The sensor process's per-tick logic.
 pub struct SensorsCore {
@@ -117,7 +125,26 @@ pub struct EstimatorCore {
     pub future_fixes: u64,
     /// The deadline on the `pose` input (`estimator.pose_deadline_s`).
     pub pose_deadline: PoseDeadline,
+    /// What [`Self::report_health`] last reported, and its log limits.
+    reported: HealthCounters,
+    reported_health: Health,
+    /// Sample time at which the filter left `converged`, ns.
+    degraded_since_ns: u64,
+    health_logs: [RateLimit; 4],
 }
+
+/// The filter's health counters (see [`se3_core::msg::Status`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct HealthCounters {
+    pub saturated_imu_samples: u64,
+    pub divergences: u64,
+    pub recoveries: u64,
+    /// Re-initialisations from the fixes plus position resets after the timeout.
+    pub resets: u64,
+}
+
+/// Wall time between two log lines of one kind about the filter's health, ns.
+const HEALTH_LOG_PERIOD_NS: u64 = 1_000_000_000;
 
 impl EstimatorCore {
     /// Samples whose far-ahead tick the next sample did not confirm (rejected).
@@ -139,7 +166,109 @@ impl EstimatorCore {
             pending_overflow: 0,
             future_fixes: 0,
             pose_deadline: PoseDeadline::new(params.pose_deadline_s),
+            reported: HealthCounters::default(),
+            reported_health: Health::Converged,
+            degraded_since_ns: 0,
+            health_logs: [RateLimit::new(HEALTH_LOG_PERIOD_NS); 4],
         })
+    }
+
+    /// The filter's health counters now (zero in passthrough).
+    pub fn health_counters(&self) -> HealthCounters {
+        self.filter
+            .as_ref()
+            .map_or(HealthCounters::default(), |f| HealthCounters {
+                saturated_imu_samples: f.saturated_sample_count(),
+                divergences: f.divergence_count(),
+                recoveries: f.recovery_count(),
+                resets: f.reinit_count().saturating_add(f.position_reset_count()),
+            })
+    }
+
+    /// The filter's health now (`Converged` in passthrough).
+    pub fn health(&self) -> Health {
+        self.filter
+            .as_ref()
+            .map_or(Health::Converged, Estimator::health)
+    }
+
+    /// The status mode the estimator should report while it runs.
+    pub fn running_mode(&self) -> Mode {
+        if self.health() == Health::Converged {
+            Mode::Running
+        } else {
+            Mode::Degraded
+        }
+    }
+
+    /// Logs what changed in the filter's health since the last call (after the IMU
+    /// sample of tick `tick`, sample time `sample_time_ns`; `now_ns` is the wall time the
+    /// log limits use) and returns the number of log lines written.
+    pub fn report_health(&mut self, tick: u64, sample_time_ns: u64, now_ns: u64) -> usize {
+        let now = self.health_counters();
+        let before = std::mem::replace(&mut self.reported, now);
+        let health = self.health();
+        let was = std::mem::replace(&mut self.reported_health, health);
+        if was == Health::Converged && health != Health::Converged {
+            self.degraded_since_ns = sample_time_ns;
+        }
+        let gate_fixes = self
+            .filter
+            .as_ref()
+            .map_or(0, |f| f.params().divergence_gated_fixes);
+        let mut lines = 0;
+        let [clip_log, diverge_log, reset_log, back_log] = &mut self.health_logs;
+        if now.saturated_imu_samples > before.saturated_imu_samples
+            && let Some(suppressed) = clip_log.allow(now_ns)
+        {
+            lines += 1;
+            tracing::warn!(
+                tick,
+                total = now.saturated_imu_samples,
+                suppressed,
+                "the accelerometer reads full scale (clipped): integrated with raised process \
+                 noise (estimator.saturated_accel_noise_std_m_s2); the estimate is degraded \
+                 until the position fixes confirm it"
+            );
+        }
+        if now.divergences > before.divergences
+            && let Some(suppressed) = diverge_log.allow(now_ns)
+        {
+            lines += 1;
+            tracing::warn!(
+                tick,
+                total = now.divergences,
+                suppressed,
+                "the estimate diverged: {gate_fixes} position fixes in a row failed the \
+                 innovation gate (estimator.divergence_gated_fixes)"
+            );
+        }
+        if now.resets > before.resets
+            && let Some(suppressed) = reset_log.allow(now_ns)
+        {
+            lines += 1;
+            tracing::warn!(
+                tick,
+                total = now.resets,
+                suppressed,
+                "position and velocity re-initialised from the position fixes"
+            );
+        }
+        if was != Health::Converged
+            && health == Health::Converged
+            && let Some(suppressed) = back_log.allow(now_ns)
+        {
+            lines += 1;
+            tracing::info!(
+                tick,
+                suppressed,
+                divergences = now.divergences,
+                recoveries = now.recoveries,
+                "the estimate is confirmed by the position fixes again after {:.0} ms degraded",
+                sample_time_ns.saturating_sub(self.degraded_since_ns) as f64 * 1e-6
+            );
+        }
+        lines
     }
 
     pub fn is_passthrough(&self) -> bool {
@@ -476,8 +605,8 @@ where
             }
             while let Some(imu) = imu_in.take()? {
                 let received_ns = imu_in.last_receive_ns();
-                if status.mode() != Mode::Running {
-                    status.set_mode(Mode::Running)?;
+                if status.mode() != core.running_mode() {
+                    status.set_mode(core.running_mode())?;
                 }
                 while let Some(fix) = pose_in.take()? {
                     pose_back(core.pose_deadline.on_fix(fix.header.sample_time_ns));
@@ -495,6 +624,10 @@ where
                     );
                 }
                 if let Some(e) = core.on_imu(&imu) {
+                    core.report_health(imu.header.tick, imu.header.sample_time_ns, monotonic_ns());
+                    if status.mode() != core.running_mode() {
+                        status.set_mode(core.running_mode())?;
+                    }
                     let sent =
                         estimate_out.publish(e, imu.header.tick, imu.header.sample_time_ns)?;
                     log.record([
@@ -521,6 +654,18 @@ where
             s.lost = ci.lost + cp.lost + core.pending_overflow;
             s.late = core.late;
             s.published = estimate_out.published();
+            let h = core.health_counters();
+            (
+                s.saturated_imu_samples,
+                s.estimator_divergences,
+                s.estimator_recoveries,
+                s.estimator_resets,
+            ) = (
+                h.saturated_imu_samples,
+                h.divergences,
+                h.recoveries,
+                h.resets,
+            );
             let now = monotonic_ns();
             status.maybe_publish(now)?;
             peers.poll(&node, |e| tracing::warn!("peer lost: {e}"));
@@ -629,6 +774,69 @@ mod tests {
             "nothing left waiting"
         );
         assert_eq!(e.pending_overflow, 0);
+    }
+
+    /// Runs the sensors and the estimator at rest for 4 s with the accelerometer reading
+    /// `spike` on every axis for `samples` ticks from tick 1000; the estimator's modes (repeats
+    /// collapsed) and the log lines of `report_health`, called at wall time `now(k)`.
+    fn spiked(
+        spike: f64,
+        samples: u64,
+        now: impl Fn(u64) -> u64,
+    ) -> (EstimatorCore, Vec<Mode>, usize) {
+        let tb = TimeBase::from_rate_hz(500.0);
+        let mut s = SensorsCore::new(&SensorConfig::default(), 7, tb).expect("defaults");
+        let mut e = EstimatorCore::new(&EstimatorConfig::default(), tb).expect("defaults");
+        let mut modes = Vec::new();
+        let mut lines = 0;
+        for k in 0..2000 {
+            let (pose, mut imu) = s.on_truth(&truth(k)).expect("tick");
+            if let Some(mut p) = pose {
+                p.header.tick = k;
+                e.on_pose(p);
+            }
+            imu.header.tick = k;
+            if (1000..1000 + samples).contains(&k) {
+                imu.accel_m_s2 = Vec3::new(spike, spike, spike);
+            }
+            e.on_imu(&imu).expect("estimate");
+            lines += e.report_health(k, tb.time_ns(k), now(k));
+            if modes.last() != Some(&e.running_mode()) {
+                modes.push(e.running_mode());
+            }
+        }
+        (e, modes, lines)
+    }
+
+    #[test]
+    fn a_divergence_its_re_initialisation_and_its_recovery_are_logged_and_shown_as_degraded() {
+        // 150 m/s²: below full scale, so only the gated fixes reveal it.
+        let (e, modes, lines) = spiked(150.0, 10, |k| k * 2_000_000);
+        assert_eq!(modes, [Mode::Running, Mode::Degraded, Mode::Running]);
+        let h = e.health_counters();
+        assert_eq!(
+            (
+                h.saturated_imu_samples,
+                h.divergences,
+                h.recoveries,
+                h.resets
+            ),
+            (0, 1, 1, 1)
+        );
+        assert_eq!(lines, 3, "diverged, re-initialised, confirmed again");
+    }
+
+    #[test]
+    fn clipped_samples_are_counted_and_logged_at_most_once_a_second() {
+        // 100 clipped samples within 0.2 s of wall time: one line for them, one for the recovery.
+        let (e, modes, lines) = spiked(se3_core::msg::limits::SPECIFIC_FORCE_M_S2, 100, |k| {
+            k * 2_000_000
+        });
+        assert_eq!(modes, [Mode::Running, Mode::Degraded, Mode::Running]);
+        let h = e.health_counters();
+        assert_eq!(h.saturated_imu_samples, 100);
+        assert_eq!(h.divergences, h.recoveries);
+        assert_eq!(lines, 2 + 2 * h.divergences as usize, "{h:?}");
     }
 
     #[test]

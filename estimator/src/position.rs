@@ -191,6 +191,99 @@ pub fn reset_position(
     (x_new, p_new)
 }
 
+/// A straight line fitted to innovations `ν_j` at times `t_j` (per NED axis, the same
+/// weights): `ν(t) ≈ a + b (t − t_ref)`, with the covariance of `(a, b)` for fixes of
+/// standard deviation `σ_eff = max(σ, rms)`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct LineFit {
+    /// Offset at `t_ref`, m.
+    pub a: Vector3<f64>,
+    /// Slope, m/s.
+    pub b: Vector3<f64>,
+    /// Variance of each axis of `a`, m².
+    pub var_a: f64,
+    /// Variance of each axis of `b`, (m/s)².
+    pub var_b: f64,
+    /// Covariance of `a` and `b` on an axis, m²/s.
+    pub cov_ab: f64,
+    /// RMS residual over the axes and fixes, m (with `m − 2` degrees of freedom per axis).
+    pub rms: f64,
+}
+
+/// Least-squares line through `(t_j, ν_j)` (the normal equations of `[1, t − t_ref]`);
+/// `None` with fewer than three points or when the times do not span an interval.
+pub fn fit_line(points: &[(f64, Vector3<f64>)], t_ref: f64, sigma: f64) -> Option<LineFit> {
+    let m = points.len();
+    if m < 3 {
+        return None;
+    }
+    let (mut s0, mut s1, mut s2) = (0.0, 0.0, 0.0);
+    let (mut sy, mut suy) = (Vector3::zeros(), Vector3::zeros());
+    for (t, nu) in points {
+        let u = t - t_ref;
+        s0 += 1.0;
+        s1 += u;
+        s2 += u * u;
+        sy += nu;
+        suy += nu * u;
+    }
+    let det = s0 * s2 - s1 * s1;
+    if !(det > 1e-12 * s0 * s2.max(f64::MIN_POSITIVE)) {
+        return None;
+    }
+    let a = (sy * s2 - suy * s1) / det;
+    let b = (suy * s0 - sy * s1) / det;
+    let sse: f64 = points
+        .iter()
+        .map(|(t, nu)| (nu - a - b * (t - t_ref)).norm_squared())
+        .sum();
+    let rms = (sse / (3.0 * (m as f64 - 2.0))).sqrt();
+    let var = sigma.max(rms).powi(2);
+    Some(LineFit {
+        a,
+        b,
+        var_a: var * s2 / det,
+        var_b: var * s0 / det,
+        cov_ab: -var * s1 / det,
+        rms,
+    })
+}
+
+/// Re-initialises position and velocity: `ρ = rho`, `v = v`, each axis with variances
+/// `var_p`, `var_v` and covariance `cov_pv`, uncorrelated with the bias, whose estimate and
+/// covariance are kept.
+pub fn reinitialize(
+    x: &StateVector,
+    p: &Covariance,
+    rho: &Vector3<f64>,
+    v: &Vector3<f64>,
+    var_p: f64,
+    var_v: f64,
+    cov_pv: f64,
+) -> (StateVector, Covariance) {
+    let mut x_new = *x;
+    x_new.fixed_rows_mut::<3>(POS).copy_from(rho);
+    x_new.fixed_rows_mut::<3>(VEL).copy_from(v);
+    let mut p_new = Covariance::zeros();
+    p_new
+        .fixed_view_mut::<3, 3>(BIAS, BIAS)
+        .copy_from(&p.fixed_view::<3, 3>(BIAS, BIAS));
+    let i = Matrix3::identity();
+    p_new
+        .fixed_view_mut::<3, 3>(POS, POS)
+        .copy_from(&(i * var_p));
+    p_new
+        .fixed_view_mut::<3, 3>(VEL, VEL)
+        .copy_from(&(i * var_v));
+    p_new
+        .fixed_view_mut::<3, 3>(POS, VEL)
+        .copy_from(&(i * cov_pv));
+    p_new
+        .fixed_view_mut::<3, 3>(VEL, POS)
+        .copy_from(&(i * cov_pv));
+    (x_new, p_new)
+}
+
 /// `(P + Pᵀ) / 2`.
 fn symmetrize(p: &Covariance) -> Covariance {
     (p + p.transpose()) * 0.5
@@ -278,6 +371,82 @@ mod tests {
         assert!(!fails_gate(&nu, &s, 5.0));
         assert!(fails_gate(&(nu * 20.0), &s, 5.0));
         assert!(!fails_gate(&(nu * 20.0), &s, 0.0));
+    }
+
+    #[test]
+    fn the_line_fit_recovers_offset_and_slope_with_the_textbook_variances() {
+        let (a, b) = (Vector3::new(0.3, -1.0, 2.0), Vector3::new(3.0, 0.5, -80.0));
+        let t_ref = 1.0;
+        let points: Vec<(f64, Vector3<f64>)> = (0..10)
+            .map(|j| {
+                let t = t_ref - 0.01 * j as f64;
+                (t, a + b * (t - t_ref))
+            })
+            .collect();
+        let fit = fit_line(&points, t_ref, 0.01).expect("ten points");
+        assert_relative_eq!(fit.a, a, epsilon = 1e-9);
+        assert_relative_eq!(fit.b, b, epsilon = 1e-7);
+        assert!(fit.rms < 1e-9);
+        // Ten equally spaced points T = 0.01 s apart: var(b) = σ² / (T² Σ (j − j̄)²) = σ² / (T² · 82.5).
+        assert_relative_eq!(fit.var_b, 1e-4 / (1e-4 * 82.5), epsilon = 1e-9);
+        // At the newest point, var(a) = σ² (1/m + j̄² / Σ (j − j̄)²) = σ² (0.1 + 20.25 / 82.5).
+        assert_relative_eq!(fit.var_a, 1e-4 * (0.1 + 20.25 / 82.5), epsilon = 1e-12);
+        assert!(fit.cov_ab > 0.0, "the older points lie before t_ref");
+        // Residuals raise the variance: σ_eff = max(σ, rms).
+        let noisy: Vec<(f64, Vector3<f64>)> = points
+            .iter()
+            .enumerate()
+            .map(|(j, (t, nu))| {
+                (
+                    *t,
+                    nu + Vector3::repeat(if j % 2 == 0 { 0.1 } else { -0.1 }),
+                )
+            })
+            .collect();
+        let clean = fit_line(&points, t_ref, 0.01).expect("ten points");
+        let fit = fit_line(&noisy, t_ref, 0.01).expect("ten points");
+        assert!(fit.rms > 0.09, "{fit:?}");
+        assert_relative_eq!(
+            fit.var_b / clean.var_b,
+            (fit.rms / 0.01).powi(2),
+            epsilon = 1e-9
+        );
+        assert!(fit_line(&points[..2], t_ref, 0.01).is_none());
+        let same_time = vec![(t_ref, a); 4];
+        assert!(fit_line(&same_time, t_ref, 0.01).is_none());
+    }
+
+    #[test]
+    fn reinitialize_sets_position_velocity_and_keeps_the_bias() {
+        let mut x = StateVector::from_fn(|i, _| i as f64);
+        x[BIAS] = 0.05;
+        let p = Covariance::identity() * 7.0;
+        let (xr, pr) = reinitialize(
+            &x,
+            &p,
+            &Vector3::new(1.0, 2.0, 3.0),
+            &Vector3::new(-1.0, 0.0, 1.0),
+            1e-4,
+            0.01,
+            1e-5,
+        );
+        assert_eq!(
+            xr.fixed_rows::<3>(POS).into_owned(),
+            Vector3::new(1.0, 2.0, 3.0)
+        );
+        assert_eq!(
+            xr.fixed_rows::<3>(VEL).into_owned(),
+            Vector3::new(-1.0, 0.0, 1.0)
+        );
+        assert_eq!(xr.fixed_rows::<3>(BIAS), x.fixed_rows::<3>(BIAS));
+        assert_eq!(
+            (pr[(0, 0)], pr[(4, 4)], pr[(2, 5)], pr[(5, 2)]),
+            (1e-4, 0.01, 1e-5, 1e-5)
+        );
+        assert_eq!(
+            (pr[(0, 4)], pr[(6, 6)], pr[(0, 6)], pr[(3, 7)]),
+            (0.0, 7.0, 0.0, 0.0)
+        );
     }
 
     #[test]

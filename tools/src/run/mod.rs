@@ -36,7 +36,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result};
 use iceoryx2::prelude::ipc;
 use se3_core::clock::monotonic_ns;
-use se3_core::msg::{ControlCommand, Mode, ProcessKind, RunControl};
+use se3_core::msg::{ControlCommand, Mode, ProcessKind, RunControl, Status};
 use se3_core::services::{self, PeerWatch, PlantChoice};
 use serde::Serialize;
 
@@ -149,6 +149,14 @@ pub struct RunSummary {
     pub rejected_messages: u64,
     /// RMS of `|ρ̂ − ρ|` over the ticks with an initialized estimate, m.
     pub estimator_position_rms_m: f64,
+    /// The estimator's health (its last status): accelerometer samples at full scale, times
+    /// its estimate was declared diverged and recovered, and its re-initialisations from
+    /// the fixes (with position resets). More divergences than recoveries at the end is a
+    /// line in `failures`.
+    pub saturated_imu_samples: u64,
+    pub estimator_divergences: u64,
+    pub estimator_recoveries: u64,
+    pub estimator_resets: u64,
     /// What the tracking figures are measured on: `vehicle` (the plant's or a
     /// simulator driver's truth) or `estimate` (a driver without ground truth).
     pub truth_source: &'static str,
@@ -736,6 +744,13 @@ pub fn launch_with(
     if !connected && failures.is_empty() {
         failures.push("the stack did not start".to_string());
     }
+    let estimator = rec
+        .status(ProcessKind::Estimator)
+        .copied()
+        .unwrap_or_default();
+    if let Some(line) = estimator_failure(&estimator) {
+        failures.push(line);
+    }
     let summary = RunSummary {
         base,
         preflight: lp.preflight.clone(),
@@ -750,6 +765,10 @@ pub fn launch_with(
         } else {
             built.estimator_position_rms_m
         },
+        saturated_imu_samples: estimator.saturated_imu_samples,
+        estimator_divergences: estimator.estimator_divergences,
+        estimator_recoveries: estimator.estimator_recoveries,
+        estimator_resets: estimator.estimator_resets,
         truth_source: if truth_from_estimate {
             "estimate"
         } else {
@@ -785,6 +804,18 @@ pub fn launch_with(
         extra: built.extra,
         exit_code,
         preflight_warning,
+    })
+}
+
+/// The `failures` line of an estimator whose estimate diverged and had not recovered by
+/// the end of the run (from its last status).
+fn estimator_failure(s: &Status) -> Option<String> {
+    (s.estimator_divergences > s.estimator_recoveries).then(|| {
+        format!(
+            "the state estimate diverged and had not recovered by the end of the run \
+             (se3-estimator: {} divergence(s), {} recovered, {} re-initialisation(s) from the fixes)",
+            s.estimator_divergences, s.estimator_recoveries, s.estimator_resets
+        )
     })
 }
 
@@ -892,5 +923,32 @@ impl Connections {
             && self.command.publishers() == 1
             && self.command.subscribers() >= 2
             && self.control.subscribers() >= 1
+    }
+}
+
+#[cfg(test)]
+mod estimator_health_tests {
+    use super::*;
+
+    #[test]
+    fn an_estimate_diverged_at_the_end_is_a_failure_and_a_recovered_one_is_not() {
+        let recovered = Status {
+            estimator_divergences: 2,
+            estimator_recoveries: 2,
+            estimator_resets: 2,
+            ..Default::default()
+        };
+        assert_eq!(estimator_failure(&recovered), None);
+        assert_eq!(estimator_failure(&Status::default()), None);
+        let open = Status {
+            estimator_recoveries: 1,
+            ..recovered
+        };
+        let line = estimator_failure(&open).expect("a failure line");
+        assert!(
+            line.starts_with("the state estimate diverged and had not recovered"),
+            "{line}"
+        );
+        assert!(line.contains("2 divergence(s), 1 recovered"), "{line}");
     }
 }

@@ -9,7 +9,10 @@
 //!   is sent: an invalid value is counted and returned as an error, never
 //!   published.
 //! - [`DeviceClock`]: maps the device's own time stamps to the run's time base
-//!   (first sample = tick 0), refusing time that runs backwards or leaps ahead.
+//!   (first sample = tick 0), refusing time that runs backwards or leaps ahead;
+//!   a stream that goes on consistently after a leap (a stalled device that
+//!   resumes) is re-anchored on a new epoch, the gap counted as missing ticks
+//!   ([`Reanchor`]).
 //!   Its [`TickEpoch`] (the device time of one tick) is what a restarted
 //!   driver needs to map the device's time to the same ticks again
 //!   ([`DeviceClock::resume`]); [`EpochFile`] keeps it on disk.
@@ -79,9 +82,77 @@ pub enum ClockFault {
     #[error("two samples in tick {tick} (the device runs faster than the control rate)")]
     SameTick { tick: u64 },
     #[error(
-        "device time leapt {ticks} ticks ahead of tick {last} (more than {MAX_TICK_JUMP}); call reset() after a device restart"
+        "device time leapt {ticks} ticks ahead of tick {last} (more than {MAX_TICK_JUMP}); \
+         {REANCHOR_CONFIRM} consecutive samples that go on from it re-anchor the clock"
     )]
     Leap { last: u64, ticks: u64 },
+}
+
+/// How many consecutive refused samples (backwards or leapt), each at least
+/// one tick and at most [`MAX_TICK_JUMP`] ticks after the one before, confirm
+/// a new epoch ([`DeviceClock::map`]). The last of them is the first sample
+/// published on the new epoch; the others are lost with the gap. At 500 Hz:
+/// 8 ms.
+pub const REANCHOR_CONFIRM: u32 = 5;
+
+/// The longest forward gap of device time that a re-anchor counts as a stall
+/// (its ticks missing). A longer one is taken as the device's clock jumping
+/// (e.g. from time since boot to UNIX time), as is a clock that went back:
+/// the ticks then continue right after the last one.
+pub const MAX_STALL_NS: u64 = 60_000_000_000;
+
+/// A new epoch of a [`DeviceClock`]: the device's time stamps stopped fitting
+/// the old grid (a stall longer than [`MAX_TICK_JUMP`] ticks, a clock that
+/// jumped) and [`REANCHOR_CONFIRM`] consecutive samples went on consistently.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Reanchor {
+    /// The last tick mapped on the old epoch.
+    pub last_tick: u64,
+    /// The tick of the sample that confirmed the new epoch (the first one
+    /// mapped on it).
+    pub tick: u64,
+    /// Ticks between the two that no sample was mapped to: the gap and the
+    /// confirming samples before the last one (`tick − last_tick − 1`).
+    pub missing_ticks: u64,
+    /// Device time from the last sample on the old epoch to the first sample
+    /// of the new one, ns; `None` if the device's clock went back or jumped
+    /// further than [`MAX_STALL_NS`] (then the gap is not known, and the new
+    /// ticks follow right after the old ones).
+    pub stall_ns: Option<u64>,
+    /// The new grid.
+    pub epoch: TickEpoch,
+}
+
+impl std::fmt::Display for Reanchor {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self.stall_ns {
+            Some(ns) => write!(
+                f,
+                "device time resumed {:.1} ms after tick {}: re-anchored at tick {}, {} ticks missing",
+                ns as f64 * 1e-6,
+                self.last_tick,
+                self.tick,
+                self.missing_ticks
+            ),
+            None => write!(
+                f,
+                "device clock jumped after tick {}: re-anchored at tick {}, {} ticks missing",
+                self.last_tick, self.tick, self.missing_ticks
+            ),
+        }
+    }
+}
+
+/// Samples refused by a [`DeviceClock`] that go on from each other: a new
+/// epoch in the making.
+#[derive(Clone, Copy, Debug)]
+struct Candidate {
+    /// Device time of the first of them.
+    first_ns: u64,
+    /// Device time and tick (counted from the first, 0) of the newest.
+    last_ns: u64,
+    last_k: u64,
+    count: u32,
 }
 
 /// Where a device clock's tick grid lies: the device time stamp of one tick
@@ -112,7 +183,8 @@ pub enum EpochError {
 
 /// The device's clock in the run's time base: the first sample mapped is tick
 /// 0 (or the tick given to [`DeviceClock::restart_at`], or the saved epoch's
-/// grid after [`DeviceClock::resume`]).
+/// grid after [`DeviceClock::resume`]). A stream that stops fitting the grid
+/// and goes on consistently is re-anchored ([`DeviceClock::map`], [`Reanchor`]).
 #[derive(Clone, Copy, Debug)]
 pub struct DeviceClock {
     time: TimeBase,
@@ -122,6 +194,12 @@ pub struct DeviceClock {
     first_tick: u64,
     /// `(tick, device_ns)` of the last sample mapped.
     last: Option<(u64, u64)>,
+    /// Refused samples that may become the next epoch.
+    candidate: Option<Candidate>,
+    /// The newest re-anchor, until [`DeviceClock::take_reanchor`].
+    reanchored: Option<Reanchor>,
+    reanchors: u64,
+    missing_ticks: u64,
 }
 
 impl DeviceClock {
@@ -131,6 +209,10 @@ impl DeviceClock {
             anchor: None,
             first_tick: 0,
             last: None,
+            candidate: None,
+            reanchored: None,
+            reanchors: 0,
+            missing_ticks: 0,
         }
     }
 
@@ -145,10 +227,9 @@ impl DeviceClock {
             });
         }
         Ok(Self {
-            time,
             anchor: Some((epoch.device_ns, epoch.tick)),
             first_tick: epoch.tick,
-            last: None,
+            ..Self::new(time)
         })
     }
 
@@ -177,20 +258,125 @@ impl DeviceClock {
         self.anchor = None;
         self.first_tick = tick;
         self.last = None;
+        self.candidate = None;
+    }
+
+    /// The re-anchor the last [`Self::map`] made, once (`None` if it made none
+    /// since the last call).
+    pub fn take_reanchor(&mut self) -> Option<Reanchor> {
+        self.reanchored.take()
+    }
+
+    /// Re-anchors so far.
+    pub fn reanchors(&self) -> u64 {
+        self.reanchors
+    }
+
+    /// Ticks skipped by re-anchors so far (the sum of their `missing_ticks`).
+    pub fn missing_ticks(&self) -> u64 {
+        self.missing_ticks
+    }
+
+    /// Whole ticks in `ns`, rounded to the nearest.
+    fn ticks(&self, ns: u64) -> u64 {
+        let dt = self.time.dt_ns;
+        ns.saturating_add(dt / 2) / dt
     }
 
     /// The tick of a sample the device stamped `device_ns`, and the sample time
     /// of that tick in the run's time base: `k = k₀ + round((t − t₀) / dt)`.
-    /// Ticks must increase by at least one and at most [`MAX_TICK_JUMP`] per sample.
+    /// Ticks must increase by at least one and at most [`MAX_TICK_JUMP`] per
+    /// sample; a sample that breaks this is refused without moving the clock.
+    ///
+    /// Re-anchoring: when [`REANCHOR_CONFIRM`] consecutive samples are refused
+    /// as `Backwards` or `Leap` and each is at least one tick and at most
+    /// [`MAX_TICK_JUMP`] ticks after the one before (the device stalled and
+    /// resumed, or its clock jumped), the last of them is accepted on a new
+    /// epoch anchored at the first: after a forward gap of at most
+    /// [`MAX_STALL_NS`] at the tick the old grid gives it (the gap counts as
+    /// missing ticks), otherwise right after the last tick. Once a sample
+    /// fits the old grid again the candidates are forgotten, so an isolated
+    /// bogus stamp never moves the epoch. [`Self::take_reanchor`] reports it.
     pub fn map(&mut self, device_ns: u64) -> Result<(u64, u64), ClockFault> {
+        let fault = match self.check(device_ns) {
+            Ok(tick) => {
+                self.candidate = None;
+                self.last = Some((tick, device_ns));
+                return Ok((tick, self.time.time_ns(tick)));
+            }
+            Err(f) => f,
+        };
+        let Some((last_tick, last_ns)) = self.last else {
+            // Nothing mapped on this epoch yet (a resumed clock): no stream to go on from.
+            return Err(fault);
+        };
+        if matches!(fault, ClockFault::SameTick { .. }) {
+            return Err(fault);
+        }
+        let next = match self.candidate {
+            Some(c)
+                if device_ns > c.last_ns
+                    && (1..=MAX_TICK_JUMP)
+                        .contains(&self.ticks(device_ns - c.first_ns).saturating_sub(c.last_k)) =>
+            {
+                Candidate {
+                    last_ns: device_ns,
+                    last_k: self.ticks(device_ns - c.first_ns),
+                    count: c.count + 1,
+                    ..c
+                }
+            }
+            _ => Candidate {
+                first_ns: device_ns,
+                last_ns: device_ns,
+                last_k: 0,
+                count: 1,
+            },
+        };
+        if next.count < REANCHOR_CONFIRM {
+            self.candidate = Some(next);
+            return Err(fault);
+        }
+        // A new epoch, anchored at the first of the confirming samples.
+        let stall_ns = next
+            .first_ns
+            .checked_sub(last_ns)
+            .filter(|&gap| gap <= MAX_STALL_NS);
+        let base = match stall_ns {
+            Some(gap) => last_tick.saturating_add(self.ticks(gap).max(1)),
+            None => last_tick.saturating_add(1),
+        };
+        let tick = base.saturating_add(next.last_k);
+        let epoch = TickEpoch {
+            device_ns: next.first_ns,
+            tick: base,
+            dt_ns: self.time.dt_ns,
+        };
+        let missing_ticks = tick - last_tick - 1;
+        self.anchor = Some((epoch.device_ns, epoch.tick));
+        self.candidate = None;
+        self.last = Some((tick, device_ns));
+        self.reanchors += 1;
+        self.missing_ticks = self.missing_ticks.saturating_add(missing_ticks);
+        self.reanchored = Some(Reanchor {
+            last_tick,
+            tick,
+            missing_ticks,
+            stall_ns,
+            epoch,
+        });
+        Ok((tick, self.time.time_ns(tick)))
+    }
+
+    /// The tick of `device_ns` on the current grid, if it follows the last sample.
+    fn check(&mut self, device_ns: u64) -> Result<u64, ClockFault> {
         let (anchor_ns, anchor_tick) = *self.anchor.get_or_insert((device_ns, self.first_tick));
         let Some(since) = device_ns.checked_sub(anchor_ns) else {
             return Err(ClockFault::Backwards {
                 by_ns: anchor_ns - device_ns,
             });
         };
-        let dt = self.time.dt_ns;
-        let tick = anchor_tick.saturating_add(since.saturating_add(dt / 2) / dt);
+        let tick = anchor_tick.saturating_add(self.ticks(since));
         if let Some((last_tick, last_ns)) = self.last {
             if device_ns < last_ns {
                 return Err(ClockFault::Backwards {
@@ -207,8 +393,7 @@ impl DeviceClock {
                 });
             }
         }
-        self.last = Some((tick, device_ns));
-        Ok((tick, self.time.time_ns(tick)))
+        Ok(tick)
     }
 
     /// A device time (e.g. when a position was measured) in the run's time
@@ -476,6 +661,11 @@ pub struct DriverPorts<S: Service> {
     /// Resumed, and the first tick's command was missed: the failsafe now,
     /// not the first command's grace.
     command_missed: bool,
+    /// Device messages the driver refused ([`Self::device_input_rejected`]).
+    device_rejected: u64,
+    /// Re-anchors of the device clock ([`Self::reanchored`]).
+    reanchors: u64,
+    reanchor_log: RateLimit,
 }
 
 impl<S: Service> DriverPorts<S> {
@@ -551,6 +741,9 @@ impl<S: Service> DriverPorts<S> {
             recorded_before: None,
             truth_not_repeated: 0,
             command_missed: false,
+            device_rejected: 0,
+            reanchors: 0,
+            reanchor_log: RateLimit::new(1_000_000_000),
         };
         ports.status.publish_now()?;
         Ok(ports)
@@ -631,6 +824,44 @@ impl<S: Service> DriverPorts<S> {
     /// Truths not published again after a resume (the launcher had them).
     pub fn truth_not_repeated(&self) -> u64 {
         self.truth_not_repeated
+    }
+
+    /// The driver refused a message of its device (a sensor message it
+    /// could not convert or map to a tick, a malformed state): counted in the
+    /// status's `rejected`, beside the refused commands, so that the launcher
+    /// sees it. Logging it is the driver's (rate-limited).
+    pub fn device_input_rejected(&mut self) {
+        self.device_rejected += 1;
+    }
+
+    /// Device messages refused so far ([`Self::device_input_rejected`]).
+    pub fn device_rejected(&self) -> u64 {
+        self.device_rejected
+    }
+
+    /// The device clock re-anchored ([`DeviceClock::take_reanchor`]): logged
+    /// (at most once a second, with the number of re-anchors not logged), counted
+    /// for the stop summary, and its missing ticks added to the status's
+    /// `skipped_deadlines` (ticks the vehicle skipped after a stall, as the
+    /// plant's re-anchored schedule counts them).
+    pub fn reanchored(&mut self, r: &Reanchor) {
+        self.reanchors += 1;
+        let s = &mut self.status.status;
+        s.skipped_deadlines = s.skipped_deadlines.saturating_add(r.missing_ticks);
+        if let Some(suppressed) = self.reanchor_log.allow(monotonic_ns()) {
+            tracing::warn!(
+                suppressed,
+                reanchors = self.reanchors,
+                epoch_device_ns = r.epoch.device_ns,
+                epoch_tick = r.epoch.tick,
+                "{r} (a new tick epoch)"
+            );
+        }
+    }
+
+    /// Re-anchors of the device clock so far ([`Self::reanchored`]).
+    pub fn reanchors(&self) -> u64 {
+        self.reanchors
     }
 
     /// Stamps `tick` and its sample time into the header (the outlet sets the
@@ -830,7 +1061,11 @@ impl<S: Service> DriverPorts<S> {
         }
         let c = self.command_in.counters();
         let s = &mut self.status.status;
-        (s.received, s.rejected, s.lost) = (c.received, c.rejected, c.lost);
+        (s.received, s.rejected, s.lost) = (
+            c.received,
+            c.rejected.saturating_add(self.device_rejected),
+            c.lost,
+        );
         s.published = self.imu_out.published();
         let now = monotonic_ns();
         self.status.maybe_publish(now)?;
@@ -867,6 +1102,9 @@ impl<S: Service> DriverPorts<S> {
             outgoing_rejected = self.outgoing_rejected,
             failsafe_entries = s.failsafe_entries,
             truth_not_repeated = self.truth_not_repeated,
+            device_rejected = self.device_rejected,
+            reanchors = self.reanchors,
+            ticks_skipped = s.skipped_deadlines,
             "driver stopped"
         );
         Ok(())
@@ -915,6 +1153,165 @@ mod tests {
         assert_eq!(c.map(t0 + 4_000_000), Ok((2, 4_000_000)));
         c.reset();
         assert_eq!(c.map(5), Ok((0, 0)));
+    }
+
+    const DT: u64 = 2_000_000;
+
+    /// Device time of tick `k` of a stream that started at `t0`, with a
+    /// little jitter (±0.4 ms, never enough to round to another tick).
+    fn stamp(t0: u64, k: u64) -> u64 {
+        let jitter = [0, 300_000, 0, 400_000, 100_000][(k % 5) as usize];
+        t0 + k * DT + jitter
+    }
+
+    #[test]
+    fn a_stream_that_resumes_after_a_stall_is_re_anchored_with_the_gap_as_missing_ticks() {
+        let mut c = clock();
+        let t0 = 1_700_000_000_000_000_000u64;
+        for k in 0..=500 {
+            assert_eq!(c.map(stamp(t0, k)).map(|(t, _)| t), Ok(k));
+        }
+        let old = c.epoch();
+        // 250 ms without a sample, then the stream goes on on the device's
+        // clock: the next sample is device tick 625, 125 ticks after the last.
+        for k in 625..625 + u64::from(REANCHOR_CONFIRM) - 1 {
+            assert!(
+                matches!(c.map(stamp(t0, k)), Err(ClockFault::Leap { last: 500, .. })),
+                "sample {k} is refused until the new epoch is confirmed"
+            );
+            assert_eq!(c.epoch(), old, "a candidate does not move the epoch");
+        }
+        assert_eq!(c.take_reanchor(), None);
+        // The fifth consecutive one confirms it: the tick the old grid gives it.
+        let k = 625 + u64::from(REANCHOR_CONFIRM) - 1;
+        assert_eq!(c.map(stamp(t0, k)), Ok((629, 629 * DT)));
+        let r = c.take_reanchor().expect("a re-anchor");
+        assert_eq!(
+            (r.last_tick, r.tick, r.missing_ticks),
+            (500, 629, 128),
+            "{r}"
+        );
+        assert_eq!(r.stall_ns, Some(stamp(t0, 625) - stamp(t0, 500)));
+        assert_eq!(
+            r.epoch,
+            TickEpoch {
+                device_ns: stamp(t0, 625),
+                tick: 625,
+                dt_ns: DT
+            }
+        );
+        assert_eq!(c.epoch(), Some(r.epoch));
+        assert_eq!(c.take_reanchor(), None, "reported once");
+        assert_eq!((c.reanchors(), c.missing_ticks()), (1, 128));
+        assert!(r.to_string().contains("128 ticks missing"), "{r}");
+        // The stream goes on on the new epoch, and measurement times follow it.
+        for k in 630..700 {
+            assert_eq!(c.map(stamp(t0, k)).map(|(t, _)| t), Ok(k));
+        }
+        assert_eq!(
+            c.run_time_ns(stamp(t0, 625) + 1_000),
+            Some(625 * DT + 1_000)
+        );
+        // A driver restarted from the saved (new) epoch maps the same ticks.
+        let mut resumed =
+            DeviceClock::resume(TimeBase::from_rate_hz(500.0), r.epoch).expect("resume");
+        assert_eq!(resumed.map(stamp(t0, 700)).map(|(t, _)| t), Ok(700));
+    }
+
+    #[test]
+    fn a_single_bogus_stamp_amid_a_healthy_stream_is_refused_and_does_not_move_the_epoch() {
+        let mut c = clock();
+        let t0 = 40_000_000_000u64;
+        let mut k = 0;
+        let mut healthy = |c: &mut DeviceClock, n: u64| {
+            for _ in 0..n {
+                assert_eq!(c.map(stamp(t0, k)).map(|(t, _)| t), Ok(k));
+                k += 1;
+            }
+        };
+        healthy(&mut c, 100);
+        let epoch = c.epoch();
+        for bogus in [u64::MAX, 0, t0 + 3_600 * 1_000_000_000, t0 + 1_000 * DT] {
+            assert!(c.map(bogus).is_err(), "{bogus}");
+            healthy(&mut c, 3);
+        }
+        // One sample short of a confirmation, then the old grid again.
+        let later = t0 + 10_000 * DT;
+        for i in 0..u64::from(REANCHOR_CONFIRM) - 1 {
+            assert!(c.map(later + i * DT).is_err());
+        }
+        healthy(&mut c, 3);
+        // A stuck stamp (time_usec = 0 for half a second) never forms an epoch.
+        for _ in 0..250 {
+            assert!(c.map(0).is_err());
+        }
+        healthy(&mut c, 3);
+        assert_eq!(c.epoch(), epoch);
+        assert_eq!((c.reanchors(), c.missing_ticks()), (0, 0));
+        assert_eq!(c.take_reanchor(), None);
+    }
+
+    #[test]
+    fn refused_samples_that_do_not_go_on_from_each_other_start_the_count_again() {
+        let mut c = clock();
+        for k in 0..10 {
+            c.map(k * DT).expect("healthy");
+        }
+        // Leapt samples 300 ticks apart from each other: never consistent.
+        for i in 1..=20 {
+            assert!(c.map(i * 300 * DT).is_err(), "{i}");
+        }
+        assert_eq!(c.reanchors(), 0);
+        // Then a consistent run: confirmed at its fifth sample.
+        let base = 10_000 * DT;
+        for i in 0..u64::from(REANCHOR_CONFIRM) - 1 {
+            assert!(c.map(base + i * DT).is_err());
+        }
+        let confirm = u64::from(REANCHOR_CONFIRM) - 1;
+        assert_eq!(
+            c.map(base + confirm * DT).map(|(t, _)| t),
+            Ok(10_000 + confirm)
+        );
+    }
+
+    #[test]
+    fn a_device_clock_that_jumps_back_or_far_ahead_continues_right_after_the_last_tick() {
+        let t0 = 1_000_000_000u64;
+        let confirm = u64::from(REANCHOR_CONFIRM);
+        // The device restarted its clock at 0 and streams on.
+        let mut back = clock();
+        for k in 0..50 {
+            back.map(t0 + k * DT).expect("healthy");
+        }
+        for i in 0..confirm - 1 {
+            assert!(matches!(
+                back.map(i * DT),
+                Err(ClockFault::Backwards { .. })
+            ));
+        }
+        assert_eq!(
+            back.map((confirm - 1) * DT).map(|(t, _)| t),
+            Ok(49 + confirm)
+        );
+        let r = back.take_reanchor().expect("re-anchored");
+        assert_eq!((r.stall_ns, r.missing_ticks), (None, confirm - 1));
+        assert_eq!(r.epoch.device_ns, 0);
+        assert!(r.to_string().contains("jumped"), "{r}");
+        // From time since boot to UNIX time: far beyond any stall.
+        let mut ahead = clock();
+        for k in 0..50 {
+            ahead.map(t0 + k * DT).expect("healthy");
+        }
+        let unix = 1_700_000_000_000_000_000u64;
+        for i in 0..confirm {
+            let _ = ahead.map(unix + i * DT);
+        }
+        let r = ahead.take_reanchor().expect("re-anchored");
+        assert_eq!((r.tick, r.stall_ns), (49 + confirm, None));
+        assert_eq!(
+            ahead.map(unix + confirm * DT).map(|(t, _)| t),
+            Ok(50 + confirm)
+        );
     }
 
     #[test]

@@ -12,6 +12,14 @@
 //! message was unusable, so a simulator that blocks on the answer never
 //! stalls.
 //!
+//! A stream that resumes after a stall (its `time_usec` advanced by more than
+//! `MAX_TICK_JUMP` ticks) is re-anchored by [`DeviceClock`] on a new epoch
+//! once `REANCHOR_CONFIRM` consecutive messages go on from each other: the gap
+//! is missing ticks ([`Step::reanchor`]). The streams the driver needs besides
+//! `HIL_SENSOR` (`HIL_STATE_QUATERNION`, and `HIL_GPS` with `pose_source =
+//! "gps"`) are watched: silent for [`STATE_DEADLINE_US`] / [`GPS_DEADLINE_US`]
+//! of sensor time, they are reported missing ([`Step::silence`]).
+//!
 //! The tick grid survives the link and the process: after a reconnection
 //! ([`LinkCore::restart`]) the grid is kept while the simulator's clock goes
 //! on (a lockstep simulator resends the step it is waiting for:
@@ -26,7 +34,7 @@ use mavlink::dialects::common::{
 };
 use nalgebra::Vector3;
 use se3_core::clock::TimeBase;
-use se3_core::driver::{ClockFault, DeviceClock, EpochError, TickEpoch};
+use se3_core::driver::{ClockFault, DeviceClock, EpochError, Reanchor, TickEpoch};
 use se3_core::msg::{ImuSample, PoseFix, VehicleTruth, imu_flags, limits};
 use se3_plant::Allocation;
 
@@ -59,6 +67,115 @@ pub struct Step {
     pub truth: Option<VehicleTruth>,
     /// The gyro or accelerometer reading exceeded the contract's range and was clamped.
     pub saturated: bool,
+    /// This message confirmed a new epoch of the device clock (after a stall).
+    pub reanchor: Option<Reanchor>,
+}
+
+/// How long `HIL_STATE_QUATERNION` may be silent while `HIL_SENSOR` goes on
+/// (µs of the sensor messages' time) before it is reported missing: it is
+/// the only source of the AHRS attitude (and of the fixes with `pose_source
+/// = "state"`, and of the truth).
+pub const STATE_DEADLINE_US: u64 = 500_000;
+
+/// How long `HIL_GPS` may be silent (with `pose_source = "gps"`), µs of sensor
+/// time: GNSS fixes come at 5–10 Hz.
+pub const GPS_DEADLINE_US: u64 = 1_000_000;
+
+/// A change in a stream the driver needs besides `HIL_SENSOR`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Silence {
+    /// `message` has not come (usable) for `for_us` of sensor time.
+    Missing { message: &'static str, for_us: u64 },
+    /// `message` came again after `sensors` sensor messages without it.
+    Back { message: &'static str, sensors: u64 },
+}
+
+impl std::fmt::Display for Silence {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match *self {
+            Silence::Missing {
+                message: "HIL_STATE_QUATERNION",
+                for_us,
+            } => write!(
+                f,
+                "no usable HIL_STATE_QUATERNION from the simulator for {:.2} s while HIL_SENSOR goes on: \
+                 the IMU samples go out without the AHRS attitude (and without fixes with pose_source = \
+                 \"state\", without truth), so the estimator cannot initialise and no command comes back; \
+                 the simulator must stream HIL_STATE_QUATERNION",
+                for_us as f64 * 1e-6
+            ),
+            Silence::Missing { message, for_us } => write!(
+                f,
+                "no usable {message} from the simulator for {:.2} s while HIL_SENSOR goes on: \
+                 no position fixes (pose_source = \"gps\")",
+                for_us as f64 * 1e-6
+            ),
+            Silence::Back { message, sensors } => {
+                write!(
+                    f,
+                    "{message} is back after {sensors} HIL_SENSOR messages without it"
+                )
+            }
+        }
+    }
+}
+
+/// Watches one stream against the sensor messages' time.
+#[derive(Clone, Copy, Debug)]
+struct StreamWatch {
+    message: &'static str,
+    deadline_us: u64,
+    /// Without any message of the stream (since the start or a
+    /// reconnection): the first sensor message's time, the silence counts from it.
+    since_usec: Option<u64>,
+    missing: bool,
+    /// Sensor messages in the current silence.
+    sensors: u64,
+}
+
+impl StreamWatch {
+    fn new(message: &'static str, deadline_us: u64) -> Self {
+        Self {
+            message,
+            deadline_us,
+            since_usec: None,
+            missing: false,
+            sensors: 0,
+        }
+    }
+
+    /// A sensor message at `time_usec`; `newest_usec`: the stream's newest
+    /// usable message. Reports a change.
+    fn on_sensor(&mut self, time_usec: u64, newest_usec: Option<u64>) -> Option<Silence> {
+        let since = match newest_usec {
+            Some(n) => n,
+            None => *self.since_usec.get_or_insert(time_usec),
+        };
+        let silent_us = time_usec.saturating_sub(since);
+        if silent_us > self.deadline_us {
+            self.sensors += 1;
+            if !self.missing {
+                self.missing = true;
+                return Some(Silence::Missing {
+                    message: self.message,
+                    for_us: silent_us,
+                });
+            }
+        } else if self.missing {
+            self.missing = false;
+            let sensors = std::mem::take(&mut self.sensors);
+            return Some(Silence::Back {
+                message: self.message,
+                sensors,
+            });
+        }
+        None
+    }
+
+    /// After a reconnection: count from the next sensor message.
+    fn restart(&mut self) {
+        self.since_usec = None;
+    }
 }
 
 /// Counters of unusable link input.
@@ -73,6 +190,16 @@ pub struct LinkCounters {
     pub saturated: u64,
     /// Sensor messages resent by the simulator after a reconnection.
     pub resent: u64,
+    /// New epochs of the device clock after a stall or a clock jump.
+    pub reanchors: u64,
+    /// Ticks the re-anchors skipped (the gaps).
+    pub missing_ticks: u64,
+    /// Times `HIL_STATE_QUATERNION` went missing ([`STATE_DEADLINE_US`]).
+    pub state_silences: u64,
+    /// Sensor messages answered while `HIL_STATE_QUATERNION` was missing.
+    pub sensors_without_state: u64,
+    /// Times `HIL_GPS` went missing with `pose_source = "gps"` ([`GPS_DEADLINE_US`]).
+    pub gps_silences: u64,
 }
 
 /// The driver's per-message logic.
@@ -98,6 +225,10 @@ pub struct LinkCore {
     pose_used: Option<(u64, u64)>,
     /// What the last answer applied (for the truth's `achieved_*`).
     applied: Option<(Allocation, u64, u64)>,
+    state_watch: StreamWatch,
+    gps_watch: StreamWatch,
+    /// What the last sensor message revealed about the other streams.
+    silence: Option<Silence>,
     pub counters: LinkCounters,
 }
 
@@ -129,6 +260,9 @@ impl LinkCore {
             attitude_used: None,
             pose_used: None,
             applied: None,
+            state_watch: StreamWatch::new("HIL_STATE_QUATERNION", STATE_DEADLINE_US),
+            gps_watch: StreamWatch::new("HIL_GPS", GPS_DEADLINE_US),
+            silence: None,
             counters: LinkCounters::default(),
         }
     }
@@ -173,6 +307,40 @@ impl LinkCore {
         self.gps = None;
         self.attitude_used = None;
         self.pose_used = None;
+        self.state_watch.restart();
+        self.gps_watch.restart();
+    }
+
+    /// Watches the streams the driver needs besides `HIL_SENSOR` (at every
+    /// sensor message, also one that is refused).
+    fn watch_streams(&mut self, time_usec: u64) -> Option<Silence> {
+        let state = self
+            .state_watch
+            .on_sensor(time_usec, self.state.map(|s| s.time_usec));
+        if self.state_watch.missing {
+            self.counters.sensors_without_state += 1;
+        }
+        if matches!(state, Some(Silence::Missing { .. })) {
+            self.counters.state_silences += 1;
+        }
+        let gps = if self.pose_source == PoseSource::Gps {
+            let g = self
+                .gps_watch
+                .on_sensor(time_usec, self.gps.map(|g| g.time_usec));
+            if matches!(g, Some(Silence::Missing { .. })) {
+                self.counters.gps_silences += 1;
+            }
+            g
+        } else {
+            None
+        };
+        state.or(gps)
+    }
+
+    /// A stream that went missing or came back at the last sensor message
+    /// (accepted or refused), once.
+    pub fn take_silence(&mut self) -> Option<Silence> {
+        self.silence.take()
     }
 
     /// The tick of a sensor message's device time (see [`Self::restart`]).
@@ -280,13 +448,22 @@ impl LinkCore {
         }
     }
 
-    /// One `HIL_SENSOR`: the tick and what to publish for it.
+    /// One `HIL_SENSOR`: the tick and what to publish for it. What it tells
+    /// about the other streams is in [`Self::take_silence`] afterwards.
     pub fn on_sensor(&mut self, m: &HIL_SENSOR_DATA) -> Result<Step, SensorError> {
         self.counters.sensors += 1;
         let reading =
             convert::imu_from_hil_sensor(m).inspect_err(|_| self.counters.bad_sensors += 1)?;
+        if let Some(change) = self.watch_streams(reading.time_usec) {
+            self.silence = Some(change);
+        }
         let device = convert::device_ns(reading.time_usec)?;
         let tick = self.tick_of(device)?;
+        let reanchor = self.clock.take_reanchor();
+        if let Some(r) = &reanchor {
+            self.counters.reanchors += 1;
+            self.counters.missing_ticks += r.missing_ticks;
+        }
         let t_ns = self.time.time_ns(tick);
         self.last_tick = Some(tick);
         let dt_ns = self.time.dt_ns;
@@ -366,6 +543,7 @@ impl LinkCore {
             pose,
             truth,
             saturated,
+            reanchor,
         })
     }
 
@@ -664,6 +842,87 @@ mod tests {
             TimeBase::from_rate_hz(250.0),
         );
         assert!(slow.resume(epoch, None).is_err());
+    }
+
+    #[test]
+    fn a_simulator_that_resumes_after_a_stall_gets_a_new_epoch_with_the_gap_missing() {
+        let mut c = core(MavlinkConfig::default());
+        for k in 0..=500 {
+            c.on_state(&state(k, 489_000)).expect("state");
+            assert_eq!(c.on_sensor(&sensor(k)).expect("sensor").tick, k);
+        }
+        // 250 ms stalled: the stream goes on at device tick 625.
+        let confirm = u64::from(se3_core::driver::REANCHOR_CONFIRM);
+        for k in 625..625 + confirm - 1 {
+            c.on_state(&state(k, 489_000)).expect("state");
+            assert!(matches!(
+                c.on_sensor(&sensor(k)),
+                Err(SensorError::Clock(_))
+            ));
+        }
+        let k = 625 + confirm - 1;
+        c.on_state(&state(k, 489_000)).expect("state");
+        let s = c.on_sensor(&sensor(k)).expect("the new epoch");
+        assert_eq!(s.tick, k);
+        let r = s.reanchor.expect("reported with the step");
+        assert_eq!((r.last_tick, r.missing_ticks), (500, k - 501));
+        assert!(s.imu.attitude_valid() && s.pose.is_some() && s.truth.is_some());
+        assert_eq!(c.epoch().map(|e| e.tick), Some(625), "the grid to save");
+        assert_eq!(
+            (c.counters.reanchors, c.counters.missing_ticks),
+            (1, k - 501)
+        );
+        assert_eq!(c.counters.clock_faults, confirm - 1);
+        assert!(c.on_sensor(&sensor(k + 1)).expect("on").reanchor.is_none());
+    }
+
+    #[test]
+    fn sensor_messages_without_state_messages_report_the_state_missing_once() {
+        let mut c = core(MavlinkConfig::default());
+        let mut changes = Vec::new();
+        // 0.5 s of sensor time is 250 messages: the 252nd is past the deadline.
+        for k in 0..400 {
+            c.on_sensor(&sensor(k)).expect("sensor");
+            if let Some(change) = c.take_silence() {
+                changes.push((k, change));
+            }
+        }
+        assert_eq!(changes.len(), 1, "{changes:?}");
+        let (k, change) = changes[0];
+        assert_eq!(k, 251);
+        assert!(matches!(
+            change,
+            Silence::Missing {
+                message: "HIL_STATE_QUATERNION",
+                ..
+            }
+        ));
+        assert!(change.to_string().contains("estimator cannot initialise"));
+        assert_eq!(
+            (c.counters.state_silences, c.counters.sensors_without_state),
+            (1, 400 - 251)
+        );
+        // The state comes: back, once; and a later silence is a second episode.
+        c.on_state(&state(400, 489_000)).expect("state");
+        c.on_sensor(&sensor(400)).expect("sensor");
+        assert_eq!(
+            c.take_silence(),
+            Some(Silence::Back {
+                message: "HIL_STATE_QUATERNION",
+                sensors: 400 - 251
+            })
+        );
+        for k in 401..700 {
+            c.on_sensor(&sensor(k)).expect("sensor");
+        }
+        assert_eq!(c.counters.state_silences, 2);
+        // Healthy streams (state with every sensor message) never report one.
+        let mut ok = core(MavlinkConfig::default());
+        for k in 0..1000 {
+            ok.on_state(&state(k, 489_000)).expect("state");
+            ok.on_sensor(&sensor(k)).expect("sensor");
+            assert_eq!(ok.take_silence(), None);
+        }
     }
 
     #[test]

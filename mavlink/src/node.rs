@@ -20,7 +20,12 @@
 //!
 //! Bad link input (a NaN, time going backwards, an undecodable frame, a CRC
 //! error seen as a sequence gap) is logged at most once a second, counted
-//! and skipped. A dropped link is reconnected; the step the simulator resends
+//! (sensor, state and GPS messages refused go into the status's `rejected`)
+//! and skipped. A simulator that resumes after a stall gets a new tick epoch
+//! (logged, its missing ticks in the status's `skipped_deadlines`, written to
+//! the epoch file); a stream the driver needs that stays silent while
+//! `HIL_SENSOR` goes on (`HIL_STATE_QUATERNION`, `HIL_GPS` with `pose_source =
+//! "gps"`) is a warning naming it and a `deadline_misses` in the status. A dropped link is reconnected; the step the simulator resends
 //! is answered without publishing it again, and ticks continue on the same
 //! grid (after the last one, if the simulator's clock restarted).
 //!
@@ -39,7 +44,7 @@ use se3_core::msg::{ClockMode, Mode};
 use se3_core::services::{NodeContext, NodeError, RateLimit};
 
 use crate::config::{MavlinkConfig, MavlinkParams};
-use crate::link::{self, LinkCore, SensorError};
+use crate::link::{self, LinkCore, SensorError, Silence};
 use crate::motor::{CHANNELS, MotorModel};
 use crate::transport::{Link, Received};
 
@@ -159,6 +164,11 @@ pub fn run<S: Service>(
         bad_gps = c.bad_gps,
         saturated = c.saturated,
         resent = c.resent,
+        reanchors = c.reanchors,
+        missing_ticks = c.missing_ticks,
+        state_silences = c.state_silences,
+        sensors_without_state = c.sensors_without_state,
+        gps_silences = c.gps_silences,
         link_errors = d.link_errors,
         "se3-mavlink link summary"
     );
@@ -268,11 +278,13 @@ impl<S: Service> Driver<S> {
                     MavMessage::HIL_SENSOR(s) => self.on_sensor(&link, &s, shutdown)?,
                     MavMessage::HIL_STATE_QUATERNION(s) => {
                         if let Err(e) = self.core.on_state(&s) {
+                            self.ports.device_input_rejected();
                             self.bad(&format!("skipping HIL_STATE_QUATERNION: {e}"));
                         }
                     }
                     MavMessage::HIL_GPS(g) => {
                         if let Err(e) = self.core.on_gps(&g) {
+                            self.ports.device_input_rejected();
                             self.bad(&format!("skipping HIL_GPS: {e}"));
                         }
                     }
@@ -284,7 +296,15 @@ impl<S: Service> Driver<S> {
             tracing::warn!(
                 lost_frames = link.lost_frames(),
                 parse_errors = link.parse_errors(),
+                duplicate_frames = link.duplicate_frames(),
+                reordered_frames = link.reordered_frames(),
                 "frames lost on the link (gaps in the simulator's sequence: bad CRC or loss)"
+            );
+        } else if link.duplicate_frames() + link.reordered_frames() > 0 {
+            tracing::info!(
+                duplicate_frames = link.duplicate_frames(),
+                reordered_frames = link.reordered_frames(),
+                "frames repeated or out of order on the link (none lost)"
             );
         }
         Ok(())
@@ -299,6 +319,21 @@ impl<S: Service> Driver<S> {
         {
             tracing::error!("{e}: a restarted driver could not resume this run");
             self.epoch_file = None;
+        }
+    }
+
+    /// Reports a stream that went missing (a warning, a deadline miss in the
+    /// status) or came back.
+    fn watch_streams(&mut self) {
+        match self.core.take_silence() {
+            Some(change @ Silence::Missing { .. }) => {
+                tracing::warn!(tick = ?self.core.last_tick(), "{change}");
+                self.ports.status_mut().deadline_misses += 1;
+            }
+            Some(change @ Silence::Back { .. }) => {
+                tracing::info!(tick = ?self.core.last_tick(), "{change}");
+            }
+            None => {}
         }
     }
 
@@ -320,8 +355,13 @@ impl<S: Service> Driver<S> {
             self.send(link, &MavMessage::HIL_ACTUATOR_CONTROLS(m));
             return Ok(self.ports.housekeeping()?);
         }
-        let (tick, published) = match self.core.on_sensor(s) {
+        let step = self.core.on_sensor(s);
+        self.watch_streams();
+        let (tick, published) = match step {
             Ok(step) => {
+                if let Some(r) = &step.reanchor {
+                    self.ports.reanchored(r);
+                }
                 self.keep_epoch();
                 if step.saturated {
                     self.bad("HIL_SENSOR beyond the contract's IMU range (±35 rad/s, ±160 m/s²): clamped");
@@ -355,6 +395,7 @@ impl<S: Service> Driver<S> {
                 (None, false)
             }
             Err(e) => {
+                self.ports.device_input_rejected();
                 self.bad(&format!("skipping {e}; answering with the last command"));
                 (None, false)
             }

@@ -7,7 +7,10 @@
 //! Frames with a bad CRC are dropped inside the crate's decoder; they show up
 //! here as gaps in the peer's sequence numbers ([`Link::lost_frames`]).
 //! Frames that pass the CRC but do not decode are counted as
-//! [`Link::parse_errors`].
+//! [`Link::parse_errors`]. The sequence number is one byte, compared in
+//! serial-number arithmetic ([`SequenceCounter`]): a repeated one is a
+//! duplicate, one slightly behind the newest a late (reordered) frame, not
+//! 255 or 254 frames lost.
 
 use std::io;
 use std::net::{TcpListener, TcpStream, ToSocketAddrs};
@@ -28,10 +31,57 @@ pub struct Link {
     /// Serial ports: `recv` would retry timeouts forever; poll with `try_recv`.
     poll: bool,
     header: MavHeader,
-    last_seq: Option<u8>,
-    lost_frames: u64,
+    sequence: SequenceCounter,
     parse_errors: u64,
     received: u64,
+}
+
+/// What the peer's sequence numbers say about the frames of one link
+/// (RFC 1982 serial-number arithmetic on the `u8`): a number 1–127 ahead of
+/// the newest moves it on, and the numbers skipped are lost until they come
+/// late; 0 ahead is a duplicate; 1–127 behind is a late frame (reordered: it
+/// was counted lost and is not any more) or, if it came already, a duplicate.
+/// 128 ahead is ambiguous and counted as 127 lost.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct SequenceCounter {
+    newest: Option<u8>,
+    /// Bit `i`: frame `newest − i` came (bit 0: the newest).
+    seen: u128,
+    /// Frames skipped by the sequence and not come since.
+    pub lost: u64,
+    /// Frames whose number came before (the same frame twice).
+    pub duplicates: u64,
+    /// Frames that came after a newer one (counted lost first, then not).
+    pub reordered: u64,
+}
+
+impl SequenceCounter {
+    /// One received frame's sequence number.
+    pub fn on_frame(&mut self, seq: u8) {
+        let Some(newest) = self.newest else {
+            (self.newest, self.seen) = (Some(seq), 1);
+            return;
+        };
+        match seq.wrapping_sub(newest) {
+            0 => self.duplicates += 1,
+            ahead @ 1..=128 => {
+                self.lost += u64::from(ahead - 1);
+                self.seen = self.seen.checked_shl(u32::from(ahead)).unwrap_or(0) | 1;
+                self.newest = Some(seq);
+            }
+            _ => {
+                let behind = newest.wrapping_sub(seq);
+                let bit = 1u128 << behind;
+                if self.seen & bit != 0 {
+                    self.duplicates += 1;
+                } else {
+                    self.seen |= bit;
+                    self.reordered += 1;
+                    self.lost = self.lost.saturating_sub(1);
+                }
+            }
+        }
+    }
 }
 
 /// What one receive call got (by value: no allocation per message).
@@ -67,8 +117,7 @@ impl Link {
                 component_id,
                 sequence: 0,
             },
-            last_seq: None,
-            lost_frames: 0,
+            sequence: SequenceCounter::default(),
             parse_errors: 0,
             received: 0,
         }
@@ -128,10 +177,7 @@ impl Link {
         };
         match r {
             Ok((h, m)) => {
-                if let Some(last) = self.last_seq {
-                    self.lost_frames += u64::from(h.sequence.wrapping_sub(last).wrapping_sub(1));
-                }
-                self.last_seq = Some(h.sequence);
+                self.sequence.on_frame(h.sequence);
                 self.received += 1;
                 Ok(Received::Message(h, m))
             }
@@ -165,7 +211,17 @@ impl Link {
 
     /// Frames missing from the peer's sequence (lost or dropped for a bad CRC).
     pub fn lost_frames(&self) -> u64 {
-        self.lost_frames
+        self.sequence.lost
+    }
+
+    /// Frames whose sequence number came before (repeated by the peer or the path).
+    pub fn duplicate_frames(&self) -> u64 {
+        self.sequence.duplicates
+    }
+
+    /// Frames that came after a newer one.
+    pub fn reordered_frames(&self) -> u64 {
+        self.sequence.reordered
     }
 
     /// Frames with a valid CRC that did not decode.
@@ -202,6 +258,45 @@ mod tests {
             }
         }
         panic!("nothing received in 2 s");
+    }
+
+    fn count(seqs: impl IntoIterator<Item = u8>) -> SequenceCounter {
+        let mut c = SequenceCounter::default();
+        for s in seqs {
+            c.on_frame(s);
+        }
+        c
+    }
+
+    #[test]
+    fn a_repeated_sequence_number_is_a_duplicate_not_255_lost_frames() {
+        let c = count([7, 8, 8, 9, 9, 9, 10]);
+        assert_eq!((c.lost, c.duplicates, c.reordered), (0, 3, 0));
+    }
+
+    #[test]
+    fn a_slightly_reordered_frame_is_late_not_a_wrap_around_loss() {
+        // 12 overtakes 11: counted lost when 12 came, found when 11 came.
+        let c = count([10, 12, 11, 13]);
+        assert_eq!((c.lost, c.duplicates, c.reordered), (0, 0, 1));
+        // Across the wrap: 255, 1, 0, 2.
+        let c = count([254, 255, 1, 0, 2]);
+        assert_eq!((c.lost, c.duplicates, c.reordered), (0, 0, 1));
+        // An old frame that came already is a duplicate, not a reorder.
+        let c = count([1, 2, 3, 4, 2]);
+        assert_eq!((c.lost, c.duplicates, c.reordered), (0, 1, 0));
+    }
+
+    #[test]
+    fn gaps_in_the_sequence_are_lost_frames_also_across_the_wrap() {
+        let c = count([250, 251, 255, 3]);
+        assert_eq!((c.lost, c.duplicates, c.reordered), (3 + 3, 0, 0));
+        // A whole wrap of frames in order: nothing lost.
+        let c = count((0..600u32).map(|i| (i % 256) as u8));
+        assert_eq!((c.lost, c.duplicates, c.reordered), (0, 0, 0));
+        // Half the range ahead is taken as a loss.
+        let c = count([0, 128]);
+        assert_eq!(c.lost, 127);
     }
 
     #[test]

@@ -35,7 +35,6 @@ use std::io::Read;
 use std::net::TcpListener;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
-use std::sync::OnceLock;
 use std::sync::atomic::AtomicBool;
 use std::time::{Duration, Instant};
 
@@ -47,37 +46,10 @@ use se3_tools::run::RunOutcome;
 
 const DURATION_S: f64 = 10.0;
 
-/// Builds `se3-mavlink` and `se3-hil-sim` once (the shared helper builds the other binaries).
+/// `target/<profile>` with `se3-mavlink` and `se3-hil-sim` (built with the rest
+/// of the workspace's binaries by the shared helper).
 fn mavlink_binaries() -> PathBuf {
-    static BUILT: OnceLock<Result<(), String>> = OnceLock::new();
-    let dir = stack::ensure_binaries();
-    let result = BUILT.get_or_init(|| {
-        let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".to_string());
-        let mut cmd = Command::new(cargo);
-        cmd.current_dir(stack::workspace_dir()).args([
-            "build",
-            "--quiet",
-            "--bins",
-            "-p",
-            "se3-mavlink",
-        ]);
-        if dir.file_name().is_some_and(|n| n == "release") {
-            cmd.arg("--release");
-        }
-        match cmd.status() {
-            Ok(s) if s.success() => Ok(()),
-            Ok(s) => Err(format!("cargo build -p se3-mavlink failed: {s}")),
-            Err(e) => Err(format!("cannot run cargo: {e}")),
-        }
-    });
-    for bin in ["se3-mavlink", "se3-hil-sim"] {
-        assert!(
-            dir.join(bin).is_file(),
-            "{bin} missing in {} ({result:?})",
-            dir.display()
-        );
-    }
-    dir
+    stack::ensure_binaries()
 }
 
 fn free_port() -> u16 {

@@ -81,3 +81,123 @@ pub fn main(
         }
     }
 }
+
+/// A stop asked for by a signal (SIGINT, SIGTERM or SIGHUP), and which one.
+///
+/// [`stop_on_signals`] blocks the three signals in the calling thread (so
+/// in every thread started after it) and takes them in a thread of its own
+/// with `sigwait`, which knows the signal (a handler such as `ctrlc` does
+/// not). Until [`Stop::defer`] is called a signal ends the process at once
+/// with [`EXIT_INTERRUPTED`] (nothing to clean up yet: a long preflight
+/// stays interruptible); after it, the signal only sets the flag and the
+/// caller stops what it started. Child processes start with an empty
+/// signal mask (`std::process::Command` resets it).
+#[derive(Debug, Default)]
+pub struct Stop {
+    requested: AtomicBool,
+    signal: std::sync::atomic::AtomicI32,
+    deferred: AtomicBool,
+}
+
+/// Exit code of a process stopped by SIGINT, SIGTERM or SIGHUP.
+pub const EXIT_INTERRUPTED: u8 = 130;
+
+impl Stop {
+    /// The flag a signal sets (what the loops poll).
+    pub fn flag(&self) -> &AtomicBool {
+        &self.requested
+    }
+
+    /// Whether a stop was asked for.
+    pub fn requested(&self) -> bool {
+        self.requested.load(Ordering::Relaxed)
+    }
+
+    /// The signal that asked for the stop ("SIGTERM"), if one did.
+    pub fn signal_name(&self) -> Option<&'static str> {
+        let n = self.signal.load(Ordering::Relaxed);
+        (n != 0)
+            .then(|| nix::sys::signal::Signal::try_from(n).ok())
+            .flatten()
+            .map(nix::sys::signal::Signal::as_str)
+    }
+
+    /// "stopped by SIGTERM" (or "stopped" when no signal is known).
+    pub fn describe(&self) -> String {
+        match self.signal_name() {
+            Some(s) => format!("stopped by {s}"),
+            None => "stopped".to_string(),
+        }
+    }
+
+    /// From now on a signal only sets the flag: the caller has started
+    /// something (children, files) it must stop and clean up itself.
+    pub fn defer(&self) {
+        self.deferred.store(true, Ordering::SeqCst);
+    }
+
+    /// A signal arrived (the signal thread's side).
+    fn on_signal(&self, signal: nix::sys::signal::Signal) {
+        self.signal.store(signal as i32, Ordering::Relaxed);
+        self.requested.store(true, Ordering::SeqCst);
+        if !self.deferred.load(Ordering::SeqCst) {
+            eprintln!("stopped by {} (nothing was started yet)", signal.as_str());
+            std::process::exit(i32::from(EXIT_INTERRUPTED));
+        }
+    }
+}
+
+static STOP: std::sync::OnceLock<Stop> = std::sync::OnceLock::new();
+
+/// Why the process is stopping: "stopped by SIGTERM" after a signal taken by
+/// [`stop_on_signals`], else "stopped" (a library caller set the flag itself).
+pub fn stop_description() -> String {
+    STOP.get().map_or_else(|| "stopped".to_string(), Stop::describe)
+}
+
+/// Arms the deferred stop of [`stop_on_signals`], if it is in use: from now on
+/// a signal only sets the flag (the caller has things to stop and clean up).
+pub fn defer_stop() {
+    if let Some(stop) = STOP.get() {
+        stop.defer();
+    }
+}
+
+/// Takes SIGINT, SIGTERM and SIGHUP for the whole process (see [`Stop`]).
+/// Call it first in `main`, before any thread starts, and once.
+pub fn stop_on_signals() -> std::io::Result<&'static Stop> {
+    use nix::sys::signal::{SigSet, Signal};
+    if let Some(stop) = STOP.get() {
+        return Ok(stop);
+    }
+    let stop = STOP.get_or_init(Stop::default);
+    let mut set = SigSet::empty();
+    for s in [Signal::SIGINT, Signal::SIGTERM, Signal::SIGHUP] {
+        set.add(s);
+    }
+    set.thread_block().map_err(std::io::Error::from)?;
+    std::thread::Builder::new()
+        .name("signals".into())
+        .spawn(move || {
+            while let Ok(signal) = set.wait() {
+                stop.on_signal(signal);
+            }
+        })?;
+    Ok(stop)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_deferred_stop_names_the_signal_that_asked_for_it() {
+        let stop = Stop::default();
+        assert_eq!(stop.describe(), "stopped");
+        stop.defer();
+        stop.on_signal(nix::sys::signal::Signal::SIGTERM);
+        assert!(stop.requested());
+        assert_eq!(stop.signal_name(), Some("SIGTERM"));
+        assert_eq!(stop.describe(), "stopped by SIGTERM");
+    }
+}

@@ -166,10 +166,13 @@ impl Topic {
     }
 }
 
+/// What an instance name must be (it becomes part of service and node names).
+const INSTANCE_RULE: &str = "must be 1..=32 characters of [A-Za-z0-9_-]";
+
 /// Errors of the contract layer; messages say what to do.
 #[derive(Debug, thiserror::Error)]
 pub enum ContractError {
-    #[error("stack.instance must be 1..=32 characters of [A-Za-z0-9_-], got {0:?}")]
+    #[error("stack.instance {INSTANCE_RULE}, got {0:?}")]
     BadInstance(String),
     #[error("invalid iceoryx2 name {name:?}: {reason}")]
     BadName { name: String, reason: String },
@@ -271,6 +274,51 @@ pub fn iceoryx_config(prefix: Option<&str>) -> Result<Config, ContractError> {
     Ok(cfg)
 }
 
+/// Where iceoryx2 keeps the shared memory of a domain (its file prefix).
+const SHM_DIR: &str = "/dev/shm";
+
+/// Removes the `global_mgmt` file of the iceoryx2 domain `prefix` (iceoryx2
+/// itself never does) when no node of the domain is left, alive or dead;
+/// returns whether it did. The caller has dropped its own nodes. iceoryx2's
+/// default prefix is shared by every program on the machine and never
+/// touched; nor is an empty one.
+pub fn remove_domain_if_unused(prefix: &str) -> bool {
+    if prefix.is_empty() || prefix == "iox2_" {
+        return false;
+    }
+    let Ok(cfg) = iceoryx_config(Some(prefix)) else {
+        return false;
+    };
+    let mut nodes = 0usize;
+    if Node::<ipc::Service>::list(&cfg, |_| {
+        nodes += 1;
+        CallbackProgression::Continue
+    })
+    .is_err()
+        || nodes > 0
+    {
+        return false;
+    }
+    remove_shm_files(prefix, |name| name.ends_with(".global_mgmt")) > 0
+}
+
+/// Removes the files in `/dev/shm` whose name starts with `prefix` and for
+/// which `remove` says so (every one with `|_| true`); returns how many.
+pub fn remove_shm_files(prefix: &str, remove: impl Fn(&str) -> bool) -> usize {
+    let Ok(entries) = std::fs::read_dir(SHM_DIR) else {
+        return 0;
+    };
+    entries
+        .flatten()
+        .filter(|e| {
+            e.file_name()
+                .to_str()
+                .is_some_and(|n| n.starts_with(prefix) && remove(n))
+        })
+        .filter(|e| std::fs::remove_file(e.path()).is_ok())
+        .count()
+}
+
 /// Silences iceoryx2's own logging below `Error` (it logs a multi-KB dump
 /// when it cleans up a dead node, which the stack reports itself).
 pub fn quiet_iceoryx_logs() {
@@ -283,12 +331,24 @@ pub fn init_process_logging() {
     quiet_iceoryx_logs();
     let filter = tracing_subscriber::EnvFilter::try_from_env("SE3_LOG")
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr());
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)
-        .with_ansi(ansi)
+        .with_ansi(stderr_colour())
         .with_writer(std::io::stderr)
         .try_init();
+}
+
+/// Whether log lines on stderr get ANSI colours: only on a terminal, and
+/// never when `NO_COLOR` is set to anything but the empty string (no-color.org).
+pub fn stderr_colour() -> bool {
+    colour_for(
+        std::io::IsTerminal::is_terminal(&std::io::stderr()),
+        std::env::var_os("NO_COLOR").as_deref(),
+    )
+}
+
+fn colour_for(terminal: bool, no_color: Option<&std::ffi::OsStr>) -> bool {
+    terminal && no_color.is_none_or(|v| v.is_empty())
 }
 
 /// Creates this process's iceoryx2 node `se3/<instance>/<kind>` (signals are
@@ -597,6 +657,16 @@ pub struct StackConfig {
     /// Extra command-line arguments for a driver (after the node arguments), e.g.
     /// its device path (default none; ignored with `plant = "sim"`).
     pub plant_args: Vec<String>,
+    /// `se3 run`: wall time from starting the processes to the first recorded
+    /// tick (every process connected and the vehicle ticking); past it the run
+    /// stops with exit code 5, ms (default 20000).
+    pub startup_timeout_ms: f64,
+    /// `se3 run`: wall time without a new tick from the vehicle once it has
+    /// ticked (a simulator gone, a driver stalled or hung) before the run
+    /// stops as failed, exit code 6; a realtime run also fails when it is
+    /// this far past its duration. ms (default 3000; more than
+    /// `lockstep_timeout_ms`, which a lockstep plant may wait per tick).
+    pub silence_timeout_ms: f64,
 }
 
 /// What `se3 run` starts in place of the vehicle (`stack.plant`).
@@ -641,6 +711,8 @@ impl Default for StackConfig {
             pinned_cpu: -1,
             plant: "sim".to_string(),
             plant_args: Vec::new(),
+            startup_timeout_ms: 20_000.0,
+            silence_timeout_ms: 3000.0,
         }
     }
 }
@@ -663,6 +735,8 @@ pub struct StackParams {
     pub pinned_cpu: Option<usize>,
     pub plant: PlantChoice,
     pub plant_args: Vec<String>,
+    pub startup_timeout: Duration,
+    pub silence_timeout: Duration,
 }
 
 impl StackParams {
@@ -691,7 +765,12 @@ fn positive_ms(field: &str, v: f64, max: f64) -> Result<Duration, ConfigError> {
 
 impl StackConfig {
     pub fn validate(&self) -> Result<StackParams, ConfigError> {
-        validate_instance(&self.instance).map_err(|e| invalid("stack.instance", e.to_string()))?;
+        validate_instance(&self.instance).map_err(|_| {
+            invalid(
+                "stack.instance",
+                format!("{INSTANCE_RULE}, got {:?}", self.instance),
+            )
+        })?;
         let prefix = (!self.iceoryx_prefix.is_empty()).then(|| self.iceoryx_prefix.clone());
         if let Some(p) = &prefix
             && (p.len() > 32 || !p.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'_'))
@@ -725,6 +804,16 @@ impl StackConfig {
                 format!("must be -1 (auto) or a CPU number, got {}", self.pinned_cpu),
             ));
         }
+        if self.silence_timeout_ms <= self.lockstep_timeout_ms {
+            return Err(invalid(
+                "stack.silence_timeout_ms",
+                format!(
+                    "must be longer than stack.lockstep_timeout_ms = {} (a lockstep plant waits that long for a \
+                     command before its failsafe step), got {}",
+                    self.lockstep_timeout_ms, self.silence_timeout_ms
+                ),
+            ));
+        }
         Ok(StackParams {
             instance: self.instance.clone(),
             iceoryx_prefix: prefix,
@@ -751,6 +840,16 @@ impl StackConfig {
             pinned_cpu: usize::try_from(self.pinned_cpu).ok(),
             plant: PlantChoice::parse(&self.plant)?,
             plant_args: self.plant_args.clone(),
+            startup_timeout: positive_ms(
+                "stack.startup_timeout_ms",
+                self.startup_timeout_ms,
+                3_600_000.0,
+            )?,
+            silence_timeout: positive_ms(
+                "stack.silence_timeout_ms",
+                self.silence_timeout_ms,
+                3_600_000.0,
+            )?,
         })
     }
 }
@@ -1222,6 +1321,11 @@ mod tests {
         .validate()
         .expect_err("bad");
         assert!(err.to_string().starts_with("stack.instance"), "{err}");
+        assert_eq!(
+            err.to_string().matches("stack.instance").count(),
+            1,
+            "the field is named once: {err}"
+        );
         let cfg = ResolvedConfig::parse("[stack]\ncommand_timeot_ms = 3\n", "t").expect("toml");
         let err = cfg.section::<StackConfig>("stack").expect_err("typo");
         assert!(err.to_string().contains("command_timeot_ms"), "{err}");
@@ -1232,6 +1336,49 @@ mod tests {
         assert_eq!(s.failsafe, FailsafeMode::MotorsOff);
         let r: RunSection = cfg.section("run").expect("absent is default");
         assert_eq!(r, RunSection::default());
+    }
+
+    #[test]
+    fn log_colours_only_on_a_terminal_and_never_with_no_color() {
+        use std::ffi::OsStr;
+        assert!(colour_for(true, None));
+        assert!(!colour_for(false, None), "a pipe or file gets no ANSI codes");
+        assert!(!colour_for(true, Some(OsStr::new("1"))));
+        assert!(colour_for(true, Some(OsStr::new(""))), "empty NO_COLOR is unset");
+    }
+
+    #[test]
+    fn the_launchers_wall_clock_limits_are_validated_with_their_names() {
+        let p = StackConfig::default().validate().expect("defaults");
+        assert_eq!(p.startup_timeout, Duration::from_secs(20));
+        assert_eq!(p.silence_timeout, Duration::from_secs(3));
+        for (cfg, field) in [
+            (
+                StackConfig {
+                    startup_timeout_ms: 0.0,
+                    ..Default::default()
+                },
+                "stack.startup_timeout_ms",
+            ),
+            (
+                StackConfig {
+                    silence_timeout_ms: f64::NAN,
+                    ..Default::default()
+                },
+                "stack.silence_timeout_ms",
+            ),
+            (
+                StackConfig {
+                    silence_timeout_ms: 1000.0,
+                    lockstep_timeout_ms: 2000.0,
+                    ..Default::default()
+                },
+                "stack.silence_timeout_ms",
+            ),
+        ] {
+            let err = cfg.validate().expect_err("bad");
+            assert!(err.to_string().starts_with(field), "{err}");
+        }
     }
 
     #[test]

@@ -50,7 +50,10 @@ fn sigint_to_the_launcher_stops_every_child_and_leaves_no_shared_memory() {
     let left = stack::iceoryx_files(&stack::prefix_of(&name));
     assert!(left.is_empty(), "stale iceoryx2 files: {left:?}");
     let json = json.expect("a summary even when interrupted");
-    assert!(json["failures"].to_string().contains("Ctrl-C"), "{json}");
+    assert!(
+        json["failures"].to_string().contains("stopped by SIGINT"),
+        "the signal is named: {json}"
+    );
     for p in [
         "se3-plant",
         "se3-sensors",

@@ -189,7 +189,7 @@ fn report(name: &str, r: &RunOutcome) {
         "{name}: final position error {:.4} m, RMS {:.4} m, max {:.4} m, estimator RMS {:.4} m, {:.1}x real time",
         s.final_position_error_m,
         s.position_rms_last10s_m,
-        s.max_position_error_m,
+        s.max_position_error_m.unwrap_or(f64::NAN),
         r.summary.estimator_position_rms_m,
         r.summary.realtime_factor
     );

@@ -14,6 +14,7 @@
 //!
 //! Bench use only: the vehicle sees thrust commands. On hardware, props off.
 
+use std::os::unix::process::CommandExt;
 use std::process::{Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -112,14 +113,90 @@ struct Seen {
     commands_sent: u64,
 }
 
-/// Runs the check; `shutdown` (Ctrl-C) ends it early.
+/// The iceoryx2 prefix of the check's own domain `se3dc<pid>_` (without `--instance`).
+const OWN_DOMAIN: &str = "se3dc";
+
+/// The pid in the name of a shared-memory file of a check's own domain
+/// (`se3dc<pid>_...`), if it is one.
+fn own_domain_pid(name: &str) -> Option<u32> {
+    let rest = name.strip_prefix(OWN_DOMAIN)?;
+    let (pid, _) = rest.split_once('_')?;
+    pid.parse().ok()
+}
+
+/// Removes what checks killed by SIGKILL left of their own domains: the
+/// shared memory of `se3dc<pid>_` whose pid is no longer a process.
+fn remove_stale_domains() {
+    let Ok(entries) = std::fs::read_dir("/dev/shm") else {
+        return;
+    };
+    let mut dead: Vec<u32> = entries
+        .flatten()
+        .filter_map(|e| own_domain_pid(e.file_name().to_str()?))
+        .filter(|pid| !resolve::pid_alive(*pid))
+        .collect();
+    dead.sort_unstable();
+    dead.dedup();
+    for pid in dead {
+        let n = services::remove_shm_files(&format!("{OWN_DOMAIN}{pid}_"), |_| true);
+        tracing::info!("removed {n} shared-memory file(s) left by driver-check pid {pid}, which is gone");
+    }
+}
+
+/// The driver process: stopped with its whole process group when dropped
+/// (on every way out of the check).
+struct DriverChild(std::process::Child);
+
+impl Drop for DriverChild {
+    fn drop(&mut self) {
+        if matches!(self.0.try_wait(), Ok(None)) {
+            children::signal_group(self.0.id(), libc::SIGKILL);
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+        // What it started and left behind.
+        children::signal_group(self.0.id(), libc::SIGKILL);
+    }
+}
+
+impl std::ops::Deref for DriverChild {
+    type Target = std::process::Child;
+    fn deref(&self) -> &Self::Target {
+        &self.0
+    }
+}
+
+impl std::ops::DerefMut for DriverChild {
+    fn deref_mut(&mut self) -> &mut Self::Target {
+        &mut self.0
+    }
+}
+
+/// Runs the check; `shutdown` (Ctrl-C) ends it early. Leaves nothing behind:
+/// the resolved config is removed and the check's iceoryx2 domain too, once
+/// the driver is gone.
 pub fn run(args: &DriverCheckArgs, shutdown: &AtomicBool) -> Result<Report> {
     services::quiet_iceoryx_logs();
+    se3_core::process::defer_stop();
+    remove_stale_domains();
+    resolve::remove_stale_run_files();
     let instance = args
         .instance
         .clone()
-        .unwrap_or_else(|| format!("dc{}", std::process::id() % 1_000_000));
+        .unwrap_or_else(|| format!("dc{}", std::process::id()));
     let prefix = format!("se3{}_", instance.replace('-', "_"));
+    let report = check(args, shutdown, &instance, &prefix);
+    services::remove_domain_if_unused(&prefix);
+    report
+}
+
+fn check(
+    args: &DriverCheckArgs,
+    shutdown: &AtomicBool,
+    instance: &str,
+    prefix: &str,
+) -> Result<Report> {
+    let (instance, prefix) = (instance.to_string(), prefix.to_string());
     let overrides = Overrides {
         instance: Some(instance.clone()),
         iceoryx_prefix: Some(prefix.clone()),
@@ -148,6 +225,7 @@ pub fn run(args: &DriverCheckArgs, shutdown: &AtomicBool) -> Result<Report> {
         stack.command_timeout
     } + Duration::from_millis(250);
     let config_path = resolve::resolved_path(&instance);
+    let _files = resolve::RunFiles::new(config_path.clone(), None);
     std::fs::write(&config_path, toml::to_string(&table)?)
         .with_context(|| format!("cannot write {}", config_path.display()))?;
     let mass = resolved.scenario.vehicle.mass_kg;
@@ -173,7 +251,7 @@ pub fn run(args: &DriverCheckArgs, shutdown: &AtomicBool) -> Result<Report> {
         .driver
         .split_first()
         .context("no driver executable given (after --)")?;
-    let mut child = Command::new(exe)
+    let mut child = DriverChild(Command::new(exe)
         .args(extra)
         .arg("--config")
         .arg(&config_path)
@@ -187,8 +265,9 @@ pub fn run(args: &DriverCheckArgs, shutdown: &AtomicBool) -> Result<Report> {
         .stdin(Stdio::null())
         .stdout(Stdio::null())
         .stderr(Stdio::inherit())
+        .process_group(0)
         .spawn()
-        .with_context(|| format!("cannot start the driver {exe}"))?;
+        .with_context(|| format!("cannot start the driver {exe}"))?);
     let mut rules = Vec::new();
     let mut seen = Seen::default();
     let mut rule = |rule: &'static str, pass: bool, detail: String| {
@@ -330,7 +409,7 @@ pub fn run(args: &DriverCheckArgs, shutdown: &AtomicBool) -> Result<Report> {
     let wall = start.elapsed().as_secs_f64();
     // Stop: SIGINT, up to 2 s.
     let stop_at = Instant::now();
-    children::send_signal(child.id(), libc::SIGINT);
+    children::signal_group(child.id(), libc::SIGINT);
     let exit = loop {
         if let Ok(Some(st)) = child.try_wait() {
             break Some(st);
@@ -344,7 +423,6 @@ pub fn run(args: &DriverCheckArgs, shutdown: &AtomicBool) -> Result<Report> {
     };
     std::thread::sleep(Duration::from_millis(20));
     drain_status(&status_in, &mut seen, None, false)?;
-    let _ = std::fs::remove_file(&config_path);
 
     let expected_ticks = last_tick.saturating_sub(1);
     rule(

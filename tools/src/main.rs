@@ -66,8 +66,18 @@ struct MonteCarloArgs {
 }
 
 fn main() -> ExitCode {
+    // First, before any thread starts: SIGINT/SIGTERM/SIGHUP are taken by one thread that
+    // knows which signal came (until a subcommand has started something, it exits at once).
+    let stop = match se3_core::process::stop_on_signals() {
+        Ok(stop) => stop,
+        Err(e) => {
+            eprintln!("se3: error: cannot take the stop signals: {e}");
+            return ExitCode::from(1);
+        }
+    };
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
+        .with_ansi(se3_core::services::stderr_colour())
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
         )
@@ -76,9 +86,9 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Sim(a) => run_sim(a).map(|()| 0),
         Command::Montecarlo(a) => run_montecarlo(a).map(|()| 0),
-        Command::Run(a) => se3_tools::run::main(a),
-        Command::Latency(a) => se3_tools::latency::main(a),
-        Command::DriverCheck(a) => run_driver_check(a),
+        Command::Run(a) => se3_tools::run::main(a, stop.flag()),
+        Command::Latency(a) => se3_tools::latency::main(a, stop.flag()),
+        Command::DriverCheck(a) => run_driver_check(a, stop.flag()),
     };
     match result {
         Ok(code) => ExitCode::from(code.clamp(0, 255) as u8),
@@ -89,14 +99,11 @@ fn main() -> ExitCode {
     }
 }
 
-fn run_driver_check(a: se3_tools::driver_check::DriverCheckArgs) -> Result<i32> {
-    use std::sync::Arc;
-    use std::sync::atomic::{AtomicBool, Ordering};
-    let shutdown = Arc::new(AtomicBool::new(false));
-    let flag = shutdown.clone();
-    ctrlc::set_handler(move || flag.store(true, Ordering::Relaxed))
-        .context("cannot install the Ctrl-C handler")?;
-    let report = se3_tools::driver_check::run(&a, &shutdown)?;
+fn run_driver_check(
+    a: se3_tools::driver_check::DriverCheckArgs,
+    shutdown: &std::sync::atomic::AtomicBool,
+) -> Result<i32> {
+    let report = se3_tools::driver_check::run(&a, shutdown)?;
     if a.json {
         println!("{}", serde_json::to_string(&report)?);
     } else {
@@ -184,11 +191,11 @@ fn write_plots(
 }
 
 fn run_montecarlo(a: MonteCarloArgs) -> Result<()> {
+    montecarlo::check_runs(a.runs).map_err(anyhow::Error::msg)?;
     let mut scenario = a.scenario.load("")?;
     if let Some(d) = a.scenario.duration {
         scenario.montecarlo.duration_s = d;
     }
-    anyhow::ensure!(a.runs > 0, "--runs must be at least 1");
     let threads = a
         .threads
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));

@@ -101,8 +101,8 @@ pub struct Summary {
     pub wall_time_s: f64,
     pub duration_s: f64,
     pub ticks: u64,
-    /// Largest `|ρ − ρ_r|` over the run, m.
-    pub max_position_error_m: f64,
+    /// Largest `|ρ − ρ_r|` over the run, m (`null` when no tick was measured).
+    pub max_position_error_m: Option<f64>,
     /// Ticks at which the controller's thrust hit its floor.
     pub thrust_floor_ticks: u64,
     /// Ticks at which the actuator saturated.
@@ -200,7 +200,7 @@ impl SummaryBuilder {
             wall_time_s,
             duration_s: t_end,
             ticks: self.ticks,
-            max_position_error_m: self.max_pos_err,
+            max_position_error_m: (self.ticks > 0).then_some(self.max_pos_err),
             thrust_floor_ticks: self.thrust_floor_ticks,
             saturated_ticks: self.saturated_ticks,
         }
@@ -281,5 +281,14 @@ mod tests {
         assert_eq!(s.min_thrust_n, 4.0);
         assert_eq!(s.max_thrust_n, 24.0);
         assert_eq!(s.ticks, 201);
+        assert!(s.max_position_error_m.is_some_and(|e| e > 5.0));
+    }
+
+    #[test]
+    fn a_summary_of_no_ticks_has_no_position_error_rather_than_zero() {
+        let s = SummaryBuilder::new(1.0).finish(0.0);
+        assert_eq!(s.max_position_error_m, None);
+        let json = serde_json::to_value(&s).expect("json");
+        assert!(json["max_position_error_m"].is_null(), "{json}");
     }
 }

@@ -22,6 +22,22 @@ use serde::Serialize;
 use crate::scenario::Scenario;
 use crate::sim::{Loop, SimError};
 
+/// Most random starts one `se3 montecarlo` flies: the report keeps every
+/// outcome in memory (about 300 bytes a run with its bookkeeping, so 30 MB
+/// here; 10^5 runs of 80 s take hours on two cores).
+pub const MAX_RUNS: usize = 100_000;
+
+/// Refuses a run count that is zero or above [`MAX_RUNS`], naming the flag.
+pub fn check_runs(runs: usize) -> Result<(), String> {
+    if (1..=MAX_RUNS).contains(&runs) {
+        Ok(())
+    } else {
+        Err(format!(
+            "--runs must be in 1..={MAX_RUNS} (every outcome is kept in memory), got {runs}"
+        ))
+    }
+}
+
 /// Where a run starts.
 #[derive(Clone, Copy, Debug, Serialize)]
 #[serde(rename_all = "snake_case")]
@@ -155,7 +171,7 @@ pub fn run_one(scenario: &Scenario, start: Start) -> Result<RunOutcome, SimError
         convergence_time_s: s.settle_time_s,
         attitude_below_90deg_s,
         min_thrust_n: s.min_thrust_n,
-        max_position_excursion_m: s.max_position_error_m,
+        max_position_excursion_m: s.max_position_error_m.unwrap_or(f64::NAN),
         initial_attitude_error_deg,
         thrust_floor_ticks: s.thrust_floor_ticks,
     })
@@ -163,6 +179,8 @@ pub fn run_one(scenario: &Scenario, start: Start) -> Result<RunOutcome, SimError
 
 /// Runs `runs` random starts (and the fixed ones) on `threads` threads,
 /// calling `progress(done, total)`.
+///
+/// `runs` must pass [`check_runs`] (the caller refuses a larger count first).
 pub fn run(
     scenario: &Scenario,
     runs: usize,

@@ -57,6 +57,39 @@ pub enum ScenarioError {
     Section { origin: String, message: String },
 }
 
+/// Largest scenario file read, bytes (a checked-in one is a few kB).
+pub const MAX_CONFIG_BYTES: u64 = 1 << 20;
+
+/// Reads a scenario file: a regular file of at most [`MAX_CONFIG_BYTES`]. A
+/// FIFO, a terminal or a device is refused before it is opened (reading one
+/// could block forever or never end).
+pub fn read_config_text(path: &Path) -> Result<String, ScenarioError> {
+    use std::io::Read;
+    let read_error = |source| ScenarioError::Read {
+        path: path.display().to_string(),
+        source,
+    };
+    let meta = std::fs::metadata(path).map_err(read_error)?;
+    if !meta.is_file() {
+        return Err(read_error(std::io::Error::new(
+            std::io::ErrorKind::InvalidInput,
+            "not a regular file (a FIFO, device or directory is not read)",
+        )));
+    }
+    let file = std::fs::File::open(path).map_err(read_error)?;
+    let mut text = String::new();
+    file.take(MAX_CONFIG_BYTES + 1)
+        .read_to_string(&mut text)
+        .map_err(read_error)?;
+    if text.len() as u64 > MAX_CONFIG_BYTES {
+        return Err(read_error(std::io::Error::new(
+            std::io::ErrorKind::InvalidData,
+            format!("larger than {MAX_CONFIG_BYTES} bytes"),
+        )));
+    }
+    Ok(text)
+}
+
 /// `[plant]`: the plant's integrator.
 #[derive(Clone, Debug, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -242,10 +275,7 @@ impl Scenario {
 
     /// Reads and parses a scenario file.
     pub fn load(path: &Path) -> Result<Self, ScenarioError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ScenarioError::Read {
-            path: path.display().to_string(),
-            source,
-        })?;
+        let text = read_config_text(path)?;
         Self::from_toml(&text, &path.display().to_string())
     }
 
@@ -273,6 +303,20 @@ impl Scenario {
             return Err(invalid(
                 "plant.substeps",
                 format!("must be in 1..=1000, got {}", self.plant.substeps),
+            ));
+        }
+        let (a, v) = (&self.actuator, &self.vehicle);
+        let weight = v.mass_kg * v.gravity_m_s2;
+        if a.limits_enabled && 4.0 * a.rotor_thrust_max_n < weight {
+            return Err(invalid(
+                "actuator.rotor_thrust_max_n",
+                format!(
+                    "= {} N gives at most {:.4} N from the four rotors, below the vehicle's weight {weight:.4} N \
+                     (vehicle.mass_kg × vehicle.gravity_m_s2): a thrust-to-weight ratio of {:.3} < 1 cannot hover",
+                    a.rotor_thrust_max_n,
+                    4.0 * a.rotor_thrust_max_n,
+                    4.0 * a.rotor_thrust_max_n / weight
+                ),
             ));
         }
         let section = |message: String| ScenarioError::Section {
@@ -374,6 +418,47 @@ mod tests {
         )
         .expect_err("reflection");
         assert!(err.to_string().contains("initial.attitude_rows"), "{err}");
+    }
+
+    #[test]
+    fn a_vehicle_whose_rotors_cannot_lift_it_is_refused_by_field() {
+        let err = Scenario::from_toml(
+            "[actuator]\nlimits_enabled = true\nrotor_thrust_max_n = 0.01\n",
+            "test",
+        )
+        .expect_err("thrust-to-weight below 1");
+        let e = err.to_string();
+        assert!(
+            e.contains("actuator.rotor_thrust_max_n") && e.contains("cannot hover"),
+            "{e}"
+        );
+        // Without limits the rotor maximum is not applied, so it is not checked.
+        Scenario::from_toml("[actuator]\nrotor_thrust_max_n = 0.01\n", "test").expect("no limits");
+        Scenario::from_toml(
+            "[actuator]\nlimits_enabled = true\nrotor_thrust_max_n = 2.3\n",
+            "test",
+        )
+        .expect("the AR.Drone-like actuator hovers");
+    }
+
+    #[test]
+    fn a_fifo_or_a_directory_is_refused_as_config_without_blocking() {
+        let dir = std::env::temp_dir().join(format!("se3-fifo-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        let fifo = dir.join("config.toml");
+        let _ = std::fs::remove_file(&fifo);
+        let made = std::process::Command::new("mkfifo")
+            .arg(&fifo)
+            .status()
+            .expect("mkfifo runs");
+        assert!(made.success());
+        // No writer ever opens it: reading it would block forever.
+        let err = Scenario::load(&fifo).expect_err("a FIFO");
+        assert!(err.to_string().contains("not a regular file"), "{err}");
+        let err = Scenario::load(&dir).expect_err("a directory");
+        assert!(err.to_string().contains("not a regular file"), "{err}");
+        let _ = std::fs::remove_file(&fifo);
+        let _ = std::fs::remove_dir(&dir);
     }
 
     #[test]

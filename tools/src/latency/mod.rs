@@ -734,7 +734,7 @@ pub fn render_table(r: &LatencyReport) -> String {
 }
 
 /// `se3 latency`: returns the exit code.
-pub fn main(args: LatencyArgs) -> Result<i32> {
+pub fn main(args: LatencyArgs, shutdown: &AtomicBool) -> Result<i32> {
     se3_core::services::quiet_iceoryx_logs();
     if let Some(role) = args.role {
         let params = args.latency_config(None).validate()?;
@@ -753,11 +753,7 @@ pub fn main(args: LatencyArgs) -> Result<i32> {
         }
         return Ok(0);
     }
-    let shutdown = Arc::new(AtomicBool::new(false));
-    let flag = shutdown.clone();
-    ctrlc::set_handler(move || flag.store(true, Ordering::Relaxed))
-        .context("cannot install the Ctrl-C handler")?;
-    let m = measure(&args, &shutdown)?;
+    let m = measure(&args, shutdown)?;
     println!("{}", render_table(&m.report));
     if let Some(path) = &args.json {
         std::fs::write(path, serde_json::to_string_pretty(&m.report)?)

@@ -2,10 +2,16 @@
 //! executable (a driver: at its path), started with the resolved config,
 //! watched, restarted ([`Children::respawn`]; a driver resumes the run with
 //! `--resume`), and stopped.
+//!
+//! Each child leads a process group of its own, and is stopped as a group:
+//! what a child started (a driver's wrapper script and its helpers) stops
+//! with it. The groups are not the terminal's foreground group, so Ctrl-C
+//! reaches the launcher only, which then stops every group itself.
 
 #![allow(unsafe_code)] // `kill(2)` to send SIGINT; one call with a SAFETY note.
 
-use std::os::unix::process::ExitStatusExt;
+use std::os::unix::fs::PermissionsExt;
+use std::os::unix::process::{CommandExt, ExitStatusExt};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
@@ -47,14 +53,25 @@ pub fn check_binaries(dir: &Path) -> Result<()> {
 
 /// Checks that every binary of the stack flying `plant` exists.
 pub fn check_binaries_for(dir: &Path, plant: &PlantChoice) -> Result<()> {
-    if let PlantChoice::Driver(path) = plant
-        && !path.is_file()
-    {
-        bail!(
-            "stack.plant = {:?}: no such driver executable (give the path of a binary written with the driver kit, \
-             or \"sim\" / \"mavlink\")",
-            path.display()
-        );
+    if let PlantChoice::Driver(path) = plant {
+        if !path.is_file() {
+            bail!(
+                "stack.plant = {:?}: no such driver executable (give the path of a binary written with the driver kit, \
+                 or \"sim\" / \"mavlink\")",
+                path.display()
+            );
+        }
+        let mode = std::fs::metadata(path)
+            .with_context(|| format!("stack.plant = {:?}", path.display()))?
+            .permissions()
+            .mode();
+        if mode & 0o111 == 0 {
+            bail!(
+                "stack.plant = {:?}: the driver is not executable (mode {:o}; chmod +x it)",
+                path.display(),
+                mode & 0o7777
+            );
+        }
     }
     let missing: Vec<_> = processes(plant)
         .iter()
@@ -129,6 +146,13 @@ pub fn describe(status: &ExitStatus) -> String {
 pub fn send_signal(pid: u32, signal: i32) -> bool {
     // SAFETY: kill(2) takes plain integers and touches no memory of ours.
     unsafe { libc::kill(pid as libc::pid_t, signal) == 0 }
+}
+
+/// Sends `signal` to every process of the group `pgid` (a child started by
+/// [`Launch`] leads its own, `pgid` = its pid); false if the group is empty.
+pub fn signal_group(pgid: u32, signal: i32) -> bool {
+    // A pgid of 0 or 1 would address our own group or every process: never.
+    pgid > 1 && send_signal(0u32.wrapping_sub(pgid), signal)
 }
 
 /// The processes `se3 run` starts for `plant`, in start order.
@@ -230,8 +254,15 @@ impl Launch {
         }
         cmd.stdin(Stdio::null())
             .stdout(Stdio::null())
-            .stderr(Stdio::inherit());
+            .stderr(Stdio::inherit())
+            // Its own process group: stopped as a whole (see the module doc).
+            .process_group(0);
         cmd
+    }
+
+    /// The path `kind` is started from (for error messages).
+    fn program(&self, kind: ProcessKind) -> PathBuf {
+        self.bin_dir.join(executable(&self.plant, kind))
     }
 }
 
@@ -257,7 +288,13 @@ impl Children {
                 Ok(c) => c,
                 Err(e) => {
                     out.stop(Duration::from_secs(1));
-                    return Err(e).with_context(|| format!("cannot start {}", kind.executable()));
+                    return Err(e).with_context(|| {
+                        format!(
+                            "cannot start {} ({})",
+                            kind.executable(),
+                            launch.program(kind).display()
+                        )
+                    });
                 }
             };
             tracing::debug!(process = kind.executable(), pid = child.id(), "started");
@@ -289,12 +326,20 @@ impl Children {
                 .as_ref()
                 .map_or_else(|| "running".to_string(), describe),
         );
+        // What the dead child left in its group goes with it.
+        signal_group(old.0, libc::SIGKILL);
         let resume = (kind == ProcessKind::Driver).then_some(recorded_tick);
         let child = self
             .launch
             .command(kind, resume)
             .spawn()
-            .with_context(|| format!("cannot restart {}", kind.executable()))?;
+            .with_context(|| {
+                format!(
+                    "cannot restart {} ({})",
+                    kind.executable(),
+                    self.launch.program(kind).display()
+                )
+            })?;
         let pid = child.id();
         *slot = ChildProcess {
             kind,
@@ -333,12 +378,14 @@ impl Children {
         self.list.iter().map(|c| (c.kind, c.child.id())).collect()
     }
 
-    /// SIGINT to every running child, up to `grace` for them to exit, then SIGKILL.
+    /// SIGINT to every running child's process group, up to `grace` for the
+    /// children to exit, then SIGKILL; then SIGKILL to what is left of every
+    /// group (what a child started and left behind).
     pub fn stop(&mut self, grace: Duration) -> Vec<(ProcessKind, ExitStatus, bool)> {
         for c in &mut self.list {
             if c.exit.is_none() {
                 c.stopped_by_us = true;
-                send_signal(c.child.id(), libc::SIGINT);
+                signal_group(c.child.id(), libc::SIGINT);
             }
         }
         let start = Instant::now();
@@ -353,6 +400,7 @@ impl Children {
                     "{} did not stop within {grace:?}: killing it",
                     c.kind.executable()
                 );
+                signal_group(c.child.id(), libc::SIGKILL);
                 let _ = c.child.kill();
                 if let Ok(status) = c.child.wait() {
                     c.exit = Some(status);
@@ -360,7 +408,23 @@ impl Children {
                 }
             }
         }
+        self.kill_leftovers();
         exits
+    }
+
+    /// SIGKILL to the process group of every child (all exited by now):
+    /// grandchildren they left behind. A group lives on while any member
+    /// does, so its id cannot have been reused by an unrelated process.
+    fn kill_leftovers(&self) {
+        for c in &self.list {
+            if signal_group(c.child.id(), libc::SIGKILL) {
+                tracing::warn!(
+                    "{} left processes behind in its group {}: killed them",
+                    c.kind.executable(),
+                    c.child.id()
+                );
+            }
+        }
     }
 }
 

@@ -14,22 +14,30 @@
 //!    stops when the last tick is recorded, on Ctrl-C (within a second), or
 //!    when a child dies (reported by name with its exit status; the stack is
 //!    stopped and the exit code is non-zero).
-//! 6. Writes the CSV (the columns of `se3 sim`, then the stack's) and prints
-//!    the summary: the keys of `se3 sim` plus the stack's ([`RunSummary`]).
+//! 6. Judges the flight ([`verdict`]), writes the CSV (the columns of `se3
+//!    sim`, then the stack's; the file is opened before anything starts) and
+//!    prints the summary: the keys of `se3 sim` plus the stack's ([`RunSummary`]).
+//!
+//! Wall-clock limits: no first tick within `stack.startup_timeout_ms` of
+//! starting the processes, or no new tick for `stack.silence_timeout_ms`
+//! (realtime: or the run that far past its duration) stops the run.
 //!
 //! Exit codes: 0 done; 4 a child died or refused to start; 5 the stack did
-//! not connect; 130 stopped by Ctrl-C/SIGTERM. Configuration errors are
-//! returned as errors (the `se3` binary exits with 2).
+//! not connect or the vehicle never ticked; 6 the flight failed (a line in
+//! `failures`: missing ticks, rejected messages, a runaway state, a silent
+//! vehicle, ...); 7 the CSV could not be written (the summary is still
+//! printed); 130 stopped by SIGINT, SIGTERM or SIGHUP. Configuration errors
+//! are returned as errors (the `se3` binary exits with 2).
 
 pub mod children;
 pub mod recorder;
 pub mod resolve;
 pub mod supervisor;
+pub mod verdict;
 
 use std::collections::{BTreeMap, HashMap};
 use std::io::{IsTerminal, Write};
 use std::path::PathBuf;
-use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
@@ -54,8 +62,17 @@ pub const MAX_RECORDED_TICKS: u64 = 1_800_000;
 pub const EXIT_CHILD_DIED: i32 = 4;
 /// Exit code: the stack did not connect within the startup timeout.
 pub const EXIT_NOT_CONNECTED: i32 = 5;
-/// Exit code: stopped by Ctrl-C or SIGTERM.
+/// Exit code: the flight failed (see [`verdict`]; the reasons are in `failures`).
+pub const EXIT_FLIGHT_FAILED: i32 = 6;
+/// Exit code: the run's output (`--csv`) could not be written.
+pub const EXIT_OUTPUT_FAILED: i32 = 7;
+/// Exit code: stopped by SIGINT, SIGTERM or SIGHUP.
 pub const EXIT_INTERRUPTED: i32 = 130;
+
+/// Realtime control rates above this are flagged before the run: the loop's
+/// end-to-end latency on a shared 2-vCPU VM is 60–300 µs (README, latency),
+/// so at a shorter period most ticks are bound to miss their command, Hz.
+pub const REALTIME_RATE_WARNING_HZ: f64 = 2000.0;
 
 /// `se3 run [--config FILE] [--duration S] [--lockstep] [--seed N] [--csv FILE] [--json] [--instance NAME]`.
 #[derive(Clone, Debug, clap::Args)]
@@ -134,6 +151,9 @@ pub struct RunSummary {
     pub base: Summary,
     /// The preflight of `se3 sim` (feasibility, Remark 11), as in `se3 sim --json`.
     pub preflight: crate::sim::Preflight,
+    /// What the launcher's own preflight flagged (e.g. a realtime rate the
+    /// loop cannot keep); the run went on.
+    pub warnings: Vec<String>,
     /// Achieved plant tick rate per wall second (lockstep: simulated ticks per wall second).
     pub loop_rate_hz: f64,
     /// Simulated seconds per wall second.
@@ -143,6 +163,8 @@ pub struct RunSummary {
     /// Plant tick deadlines skipped after a stall of over 100 ms (realtime): the
     /// schedule is re-anchored, so `loop_rate_hz` drops by these ticks.
     pub skipped_deadlines: u64,
+    /// Messages received over all processes and the recorder.
+    pub received_messages: u64,
     /// Messages lost (sequence gaps) over all processes and the recorder.
     pub lost_messages: u64,
     /// Messages rejected (non-finite, out of range) over all processes and the recorder.
@@ -178,7 +200,7 @@ pub struct RunSummary {
     pub pinned_cpu: Option<usize>,
     pub instance: String,
     pub seed: u64,
-    /// Why the run ended early, if it did.
+    /// Why the run ended early or counts as failed ([`verdict`]), if it did.
     pub failures: Vec<String>,
     /// Children restarted by `--restart` ("se3-controller pid 123: killed by signal 9 (SIGKILL)").
     pub restarts: Vec<String>,
@@ -197,27 +219,78 @@ pub struct RunOutcome {
 impl RunOutcome {
     /// Writes the CSV: the 24 columns of `se3 sim`, then [`EXTRA_CSV_HEADER`].
     pub fn write_csv(&self, path: &std::path::Path) -> Result<()> {
-        let file = std::fs::File::create(path)
-            .with_context(|| format!("cannot create CSV file {}", path.display()))?;
-        let mut w = std::io::BufWriter::new(file);
-        writeln!(w, "{CSV_HEADER},{EXTRA_CSV_HEADER}")?;
-        for (r, e) in self.records.iter().zip(&self.extra) {
-            writeln!(w, "{},{}", r.csv_line(), e.csv_fields())?;
-        }
-        w.flush()
-            .with_context(|| format!("cannot write CSV file {}", path.display()))
+        CsvOut::create(path)?.write(self)
     }
 }
 
-/// `se3 run`: installs the Ctrl-C handler, runs, prints; returns the exit code.
-pub fn main(args: RunArgs) -> Result<i32> {
-    let shutdown = Arc::new(AtomicBool::new(false));
-    let flag = shutdown.clone();
-    ctrlc::set_handler(move || flag.store(true, Ordering::Relaxed))
-        .context("cannot install the Ctrl-C handler")?;
-    let outcome = launch(&args, &shutdown)?;
-    if let Some(path) = &args.csv {
-        outcome.write_csv(path)?;
+/// The `--csv` file, created (and its header written) before the run, so a
+/// path that cannot be written is refused before anything flies.
+pub struct CsvOut {
+    path: PathBuf,
+    file: std::io::BufWriter<std::fs::File>,
+}
+
+impl CsvOut {
+    /// Creates the file and writes the header through to it (`/dev/full`
+    /// fails here, not after the flight).
+    pub fn create(path: &std::path::Path) -> Result<Self> {
+        let file = std::fs::File::create(path)
+            .with_context(|| format!("cannot create CSV file {}", path.display()))?;
+        let mut out = Self {
+            path: path.to_path_buf(),
+            file: std::io::BufWriter::new(file),
+        };
+        writeln!(out.file, "{CSV_HEADER},{EXTRA_CSV_HEADER}")
+            .and_then(|()| out.file.flush())
+            .with_context(|| format!("cannot write CSV file {}", path.display()))?;
+        Ok(out)
+    }
+
+    /// Writes the rows and checks that they reached the file at the path
+    /// (not a file removed, with its directory, during the run).
+    pub fn write(mut self, outcome: &RunOutcome) -> Result<()> {
+        use std::os::unix::fs::MetadataExt;
+        let path = self.path.display().to_string();
+        for (r, e) in outcome.records.iter().zip(&outcome.extra) {
+            writeln!(self.file, "{},{}", r.csv_line(), e.csv_fields())
+                .with_context(|| format!("cannot write CSV file {path}"))?;
+        }
+        let file = self
+            .file
+            .into_inner()
+            .map_err(|e| e.into_error())
+            .with_context(|| format!("cannot write CSV file {path}"))?;
+        let written = file
+            .metadata()
+            .with_context(|| format!("cannot check CSV file {path}"))?;
+        if written.is_file() {
+            // Where the disk is full, delayed writes fail here.
+            file.sync_data()
+                .with_context(|| format!("cannot write CSV file {path}"))?;
+        }
+        match std::fs::metadata(&self.path) {
+            Ok(m) if (m.dev(), m.ino()) == (written.dev(), written.ino()) => Ok(()),
+            _ => anyhow::bail!(
+                "CSV file {path} was removed or replaced during the run: its rows are lost"
+            ),
+        }
+    }
+}
+
+/// `se3 run`: opens the output, runs (`shutdown`: set by a stop signal),
+/// writes, prints; returns the exit code.
+pub fn main(args: RunArgs, shutdown: &AtomicBool) -> Result<i32> {
+    // A path that cannot be written is refused before anything flies.
+    let csv = args.csv.as_deref().map(CsvOut::create).transpose()?;
+    let mut outcome = launch(&args, shutdown)?;
+    if let Some(csv) = csv
+        && let Err(e) = csv.write(&outcome)
+    {
+        tracing::error!("{e:#}");
+        outcome.summary.failures.push(format!("{e:#}"));
+        if outcome.exit_code == 0 {
+            outcome.exit_code = EXIT_OUTPUT_FAILED;
+        }
     }
     for f in &outcome.summary.failures {
         eprintln!("se3 run: {f}");
@@ -344,8 +417,32 @@ pub fn launch_with(
             toml::Value::try_from(l).context("cannot serialise [latency]")?,
         );
     }
+    // Limits first: the preflight below samples the reference over the whole run.
+    let rate_hz = resolved.scenario.sim.control_rate_hz;
+    let duration_s = resolved.scenario.sim.duration_s;
+    let last_tick = (duration_s / resolved.scenario.control_period_s()).round();
+    // The recorder keeps every tick in memory (about 650 bytes each).
+    if !(last_tick <= MAX_RECORDED_TICKS as f64) {
+        anyhow::bail!(
+            "sim.duration_s = {duration_s} s at sim.control_rate_hz = {rate_hz} is {last_tick} ticks; se3 run records \
+             at most {MAX_RECORDED_TICKS} ticks (1 h at 500 Hz)"
+        );
+    }
+    let last_tick = last_tick as u64;
+    let mut warnings = Vec::new();
+    if !args.lockstep && rate_hz > REALTIME_RATE_WARNING_HZ {
+        warnings.push(format!(
+            "sim.control_rate_hz = {rate_hz} in realtime is a {:.0} µs period, shorter than the loop's end-to-end \
+             latency on a shared machine (60–300 µs): most ticks are bound to miss their command (fly it with \
+             --lockstep, or below {REALTIME_RATE_WARNING_HZ} Hz)",
+            1e6 / rate_hz
+        ));
+    }
     let lp = Loop::new(&resolved.scenario)?;
     if let Some(w) = &lp.preflight.warning {
+        tracing::warn!("{w}");
+    }
+    for w in &warnings {
         tracing::warn!("{w}");
     }
     let preflight_warning = lp.preflight.warning.clone();
@@ -377,6 +474,10 @@ pub fn launch_with(
         );
     }
 
+    // From here on there is something to stop and clean up: a stop signal
+    // sets `shutdown` instead of ending the process.
+    se3_core::process::defer_stop();
+    resolve::remove_stale_run_files();
     let iox = services::iceoryx_config(resolved.stack.iceoryx_prefix.as_deref())?;
     let node = services::create_node::<ipc::Service>(&iox, &instance, ProcessKind::Launcher)?;
     // Clean up what killed processes of an earlier run left behind, and refuse a live instance.
@@ -390,29 +491,22 @@ pub fn launch_with(
             kind.executable()
         );
     }
-    let last_tick = resolved.scenario.sim.duration_s / lp.dt;
-    let last_tick = last_tick.round() as u64;
-    // The recorder keeps every tick in memory (about 650 bytes each).
-    if last_tick > MAX_RECORDED_TICKS {
-        anyhow::bail!(
-            "sim.duration_s = {} s is {last_tick} ticks; se3 run records at most {MAX_RECORDED_TICKS} ticks (1 h at 500 Hz)",
-            resolved.scenario.sim.duration_s
-        );
-    }
     let mut rec = Recorder::<ipc::Service>::new(&node, &instance, last_tick)?;
     let channels = Connections::open(&node, &instance)?;
     let mut control_out =
         services::open_channel::<ipc::Service, RunControl>(&node, &instance)?.outlet()?;
 
     let config_path = resolve::resolved_path(&instance);
-    resolved.write(&config_path)?;
     // A driver that may be restarted keeps its tick epoch next to the config.
     let epoch_file = supervisor
         .restarts_driver()
         .then(|| children::epoch_file_for(&config_path));
+    // Both files go when this function returns, on every path.
+    let _run_files = resolve::RunFiles::new(config_path.clone(), epoch_file.clone());
     if let Some(f) = &epoch_file {
         let _ = std::fs::remove_file(f);
     }
+    resolved.write(&config_path)?;
     let lockstep = args.lockstep;
     let clock = if lockstep { "lockstep" } else { "realtime" };
     // Spinning processes must not share a CPU: no pinning with --busy-poll.
@@ -475,14 +569,15 @@ pub fn launch_with(
         {
             break true;
         }
-        if start_wait.elapsed() > Duration::from_secs(20) {
+        if start_wait.elapsed() > resolved.stack.startup_timeout {
             let missing: Vec<_> = stack
                 .iter()
                 .filter(|k| rec.status(**k).is_none())
                 .map(|k| k.executable())
                 .collect();
             failures.push(format!(
-                "the stack did not connect within 20 s (no status from: {missing:?})"
+                "the stack did not connect within stack.startup_timeout_ms = {:.0} ms (no status from: {missing:?})",
+                resolved.stack.startup_timeout.as_secs_f64() * 1e3
             ));
             exit_code = EXIT_NOT_CONNECTED;
             break false;
@@ -534,6 +629,8 @@ pub fn launch_with(
             .max(Duration::from_millis(500))
             .as_nanos() as u64;
         let mut progress_sent: Option<u64> = None;
+        // The newest tick recorded and when it was first seen.
+        let mut last_seen: (Option<u64>, Instant) = (None, Instant::now());
         let mut finished_at: Option<Instant> = None;
         // After a child died: keep recording until the plant's failsafe is on record
         // (plus a little), or at most `grace` on a loaded machine.
@@ -568,9 +665,61 @@ pub fn launch_with(
                 break;
             }
             if shutdown.load(Ordering::Relaxed) {
-                failures.push("stopped by Ctrl-C".to_string());
+                failures.push(se3_core::process::stop_description());
                 exit_code = EXIT_INTERRUPTED;
                 break;
+            }
+            // Wall-clock limits: the vehicle must start ticking, keep ticking, and
+            // (realtime) finish about on time.
+            let newest = rec.newest_truth().map(|t| t.header.tick);
+            if newest != last_seen.0 {
+                last_seen = (newest, Instant::now());
+            }
+            if stop_at.is_none() {
+                let limit_ms = |d: Duration| d.as_secs_f64() * 1e3;
+                let silence = resolved.stack.silence_timeout;
+                let why = match newest {
+                    None if start_wait.elapsed() > resolved.stack.startup_timeout => Some((
+                        format!(
+                            "no tick from {} within stack.startup_timeout_ms = {:.0} ms of starting the stack \
+                             (is its simulator or device there?)",
+                            vehicle.executable(),
+                            limit_ms(resolved.stack.startup_timeout)
+                        ),
+                        EXIT_NOT_CONNECTED,
+                    )),
+                    Some(k) if last_seen.1.elapsed() > silence => Some((
+                        format!(
+                            "no new tick from {} for {:.0} ms after tick {k} (stack.silence_timeout_ms = {:.0}): \
+                             the vehicle or its simulator went silent",
+                            vehicle.executable(),
+                            limit_ms(last_seen.1.elapsed()),
+                            limit_ms(silence)
+                        ),
+                        EXIT_FLIGHT_FAILED,
+                    )),
+                    _ if !lockstep
+                        && wall_start.elapsed().as_secs_f64() > duration_s + silence.as_secs_f64() =>
+                    {
+                        Some((
+                            format!(
+                                "the realtime run of {duration_s} s is still not done after {:.1} s \
+                                 (stack.silence_timeout_ms = {:.0} past its duration), at tick {} of {last_tick}",
+                                wall_start.elapsed().as_secs_f64(),
+                                limit_ms(silence),
+                                newest.unwrap_or(0)
+                            ),
+                            EXIT_FLIGHT_FAILED,
+                        ))
+                    }
+                    _ => None,
+                };
+                if let Some((why, code)) = why {
+                    tracing::error!("{why}");
+                    failures.push(why);
+                    exit_code = code;
+                    break;
+                }
             }
             for (kind, status, by_us) in kids.poll_exits() {
                 if by_us {
@@ -669,10 +818,6 @@ pub fn launch_with(
             "dead-node cleanup"
         );
     }
-    let _ = std::fs::remove_file(&config_path);
-    if let Some(f) = &epoch_file {
-        let _ = std::fs::remove_file(f);
-    }
 
     // The outcome.
     let built = rec.records(&lp);
@@ -683,6 +828,7 @@ pub fn launch_with(
         .context("no summary")?;
     let mut processes = BTreeMap::new();
     let mut totals = (0u64, 0u64, 0u64);
+    let mut received = 0u64;
     let all_exits: BTreeMap<u32, String> = kids
         .list
         .iter()
@@ -693,6 +839,7 @@ pub fn launch_with(
         totals.0 += s.lost;
         totals.1 += s.rejected;
         totals.2 += s.deadline_misses;
+        received += s.received;
         processes.insert(
             c.kind.executable().to_string(),
             ProcessReport {
@@ -736,13 +883,15 @@ pub fn launch_with(
     if !connected && failures.is_empty() {
         failures.push("the stack did not start".to_string());
     }
-    let summary = RunSummary {
+    let mut summary = RunSummary {
         base,
         preflight: lp.preflight.clone(),
+        warnings,
         loop_rate_hz,
         realtime_factor,
         late_ticks: plant.late,
         skipped_deadlines: plant.skipped_deadlines,
+        received_messages: received + own.received,
         lost_messages: totals.0 + own.lost,
         rejected_messages: totals.1 + own.rejected,
         estimator_position_rms_m: if truth_from_estimate {
@@ -779,6 +928,17 @@ pub fn launch_with(
             .collect(),
         processes,
     };
+    // A run that went to its end (or was ended by a wall-clock limit) is judged.
+    if connected && matches!(exit_code, 0 | EXIT_FLIGHT_FAILED) {
+        let verdict = verdict::flight_failures(&summary);
+        for f in &verdict {
+            tracing::error!("the flight failed: {f}");
+        }
+        summary.failures.extend(verdict);
+    }
+    if exit_code == 0 && !summary.failures.is_empty() {
+        exit_code = EXIT_FLIGHT_FAILED;
+    }
     Ok(RunOutcome {
         summary,
         records: built.records,

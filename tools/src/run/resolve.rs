@@ -75,8 +75,7 @@ pub const DEFAULT_STACK_CONFIG: &str = include_str!("../../../config/stack.toml"
 pub fn resolve(scenario_args: &ScenarioArgs, overrides: &Overrides) -> Result<Resolved> {
     let (text, origin) = match &scenario_args.config {
         Some(path) => (
-            std::fs::read_to_string(path)
-                .with_context(|| format!("cannot read config file {}", path.display()))?,
+            crate::scenario::read_config_text(path)?,
             path.display().to_string(),
         ),
         // The paper's simulation with every disturbance it lists (mass error, delayed
@@ -198,6 +197,66 @@ pub fn resolved_path(instance: &str) -> PathBuf {
     std::env::temp_dir().join(format!("se3-run-{instance}-{}.toml", std::process::id()))
 }
 
+/// The files of one run (the resolved config, a driver's epoch file), removed
+/// when the guard is dropped: on every way out of the launcher but SIGKILL,
+/// which [`remove_stale_run_files`] covers on the next start.
+pub struct RunFiles {
+    files: Vec<PathBuf>,
+}
+
+impl RunFiles {
+    pub fn new(config: PathBuf, epoch: Option<PathBuf>) -> Self {
+        Self {
+            files: std::iter::once(config).chain(epoch).collect(),
+        }
+    }
+}
+
+impl Drop for RunFiles {
+    fn drop(&mut self) {
+        for f in &self.files {
+            let _ = std::fs::remove_file(f);
+        }
+    }
+}
+
+/// The launcher pid in the name of a run file `se3-run-<instance>-<pid>.toml`
+/// (or `.driver-epoch`), if it is one.
+pub fn run_file_pid(name: &str) -> Option<u32> {
+    let stem = name
+        .strip_prefix("se3-run-")?
+        .strip_suffix(".toml")
+        .or_else(|| name.strip_prefix("se3-run-")?.strip_suffix(".driver-epoch"))?;
+    let (_instance, pid) = stem.rsplit_once('-')?;
+    pid.parse().ok()
+}
+
+/// Whether a process `pid` exists.
+pub fn pid_alive(pid: u32) -> bool {
+    Path::new(&format!("/proc/{pid}")).exists()
+}
+
+/// Removes the run files in the temp dir that launchers killed by SIGKILL
+/// left: only those whose pid (in the name) is no longer a process.
+pub fn remove_stale_run_files() {
+    let dir = std::env::temp_dir();
+    let Ok(entries) = std::fs::read_dir(&dir) else {
+        return;
+    };
+    for entry in entries.flatten() {
+        let name = entry.file_name();
+        let Some(pid) = name.to_str().and_then(run_file_pid) else {
+            continue;
+        };
+        if !pid_alive(pid) && std::fs::remove_file(entry.path()).is_ok() {
+            tracing::info!(
+                "removed {} (left by launcher pid {pid}, which is gone)",
+                entry.path().display()
+            );
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -271,6 +330,32 @@ mod tests {
             &Overrides::default(),
         )
         .expect("matching rates");
+    }
+
+    #[test]
+    fn run_files_are_recognised_by_the_pid_in_their_name() {
+        assert_eq!(run_file_pid("se3-run-default-1234.toml"), Some(1234));
+        assert_eq!(run_file_pid("se3-run-my-inst-77.driver-epoch"), Some(77));
+        assert_eq!(run_file_pid("se3-run-default-x.toml"), None);
+        assert_eq!(run_file_pid("other-1.toml"), None);
+        assert_eq!(run_file_pid("se3-run-default-12.txt"), None);
+    }
+
+    #[test]
+    fn a_dead_launchers_run_file_is_removed_and_a_live_ones_kept() {
+        // A pid that is no process: above the kernel's pid_max.
+        let dead = 999_999_999u32;
+        assert!(!pid_alive(dead));
+        let tmp = std::env::temp_dir();
+        let stale = tmp.join(format!("se3-run-stalecheck-{dead}.toml"));
+        let live = tmp.join(format!("se3-run-stalecheck-{}.toml", std::process::id()));
+        std::fs::write(&stale, "").expect("write");
+        std::fs::write(&live, "").expect("write");
+        remove_stale_run_files();
+        assert!(!stale.exists(), "left by a dead launcher: removed");
+        assert!(live.exists(), "a live launcher's file is kept");
+        drop(RunFiles::new(live.clone(), None));
+        assert!(!live.exists(), "the guard removes its files");
     }
 
     #[test]

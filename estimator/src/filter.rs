@@ -748,7 +748,7 @@ impl Estimator {
         let Some(fit) = position::fit_line(&points[..m], t_n, sigma) else {
             return false;
         };
-        if !(fit.rms <= pr.divergence_max_residual_sigma * sigma) {
+        if fit.rms.is_nan() || fit.rms > pr.divergence_max_residual_sigma * sigma {
             return false;
         }
         let Some(slot) = self.history.get(i).copied() else {
@@ -771,7 +771,7 @@ impl Estimator {
                 cov_pv,
             },
         };
-        if !(rho.iter().chain(v.iter()).all(|c| c.is_finite()) && var_p > 0.0) {
+        if !rho.iter().chain(v.iter()).all(|c| c.is_finite()) || var_p.is_nan() || var_p <= 0.0 {
             return false;
         }
         if let Some(s) = self.history.get_mut(i) {

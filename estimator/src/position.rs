@@ -228,7 +228,7 @@ pub fn fit_line(points: &[(f64, Vector3<f64>)], t_ref: f64, sigma: f64) -> Optio
         suy += nu * u;
     }
     let det = s0 * s2 - s1 * s1;
-    if !(det > 1e-12 * s0 * s2.max(f64::MIN_POSITIVE)) {
+    if det.is_nan() || det <= 1e-12 * s0 * s2.max(f64::MIN_POSITIVE) {
         return None;
     }
     let a = (sy * s2 - suy * s1) / det;

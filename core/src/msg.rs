@@ -805,7 +805,8 @@ pub struct Status {
     pub pid: u32,
     /// Valid input messages received.
     pub received: u64,
-    /// Input messages rejected by `validate()` (never applied).
+    /// Input messages rejected by `validate()` (never applied). A driver: also
+    /// the device messages it refused (`driver::DriverPorts::device_input_rejected`).
     pub rejected: u64,
     /// Input messages lost (gaps in the sequence numbers).
     pub lost: u64,
@@ -827,6 +828,8 @@ pub struct Status {
     /// Plant, realtime: tick deadlines skipped because the loop fell more than
     /// 50 periods (100 ms at 500 Hz) behind, e.g. while the host stalled the VM;
     /// the schedule is then re-anchored instead of running the missed ticks back to back.
+    /// A driver: ticks skipped when its device clock re-anchored after a stall
+    /// (`driver::DriverPorts::reanchored`).
     pub skipped_deadlines: u64,
 }
 

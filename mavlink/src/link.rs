@@ -874,6 +874,24 @@ mod tests {
         );
         assert_eq!(c.counters.clock_faults, confirm - 1);
         assert!(c.on_sensor(&sensor(k + 1)).expect("on").reanchor.is_none());
+        // The new epoch goes to the epoch file (it changed), and a driver
+        // restarted from it maps the resent step to the same tick.
+        let path = std::env::temp_dir().join(format!("se3-link-{}-reanchor", std::process::id()));
+        let mut file = se3_core::driver::EpochFile::new(&path);
+        let mut old = core(MavlinkConfig::default());
+        old.on_sensor(&sensor(0)).expect("sensor");
+        assert_eq!(file.keep(old.epoch()), Ok(true));
+        assert_eq!(file.keep(c.epoch()), Ok(true), "re-anchored: written again");
+        let saved = se3_core::driver::EpochFile::new(&path)
+            .load()
+            .expect("load")
+            .expect("an epoch");
+        let _ = std::fs::remove_file(&path);
+        let mut new = core(MavlinkConfig::default());
+        new.resume(saved, Some(k + 1)).expect("resume");
+        new.on_state(&state(k + 1, 489_000)).expect("state");
+        assert_eq!(new.on_sensor(&sensor(k + 1)).expect("resent").tick, k + 1);
+        assert_eq!(new.on_sensor(&sensor(k + 2)).expect("next").tick, k + 2);
     }
 
     #[test]

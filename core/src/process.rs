@@ -152,7 +152,8 @@ static STOP: std::sync::OnceLock<Stop> = std::sync::OnceLock::new();
 /// Why the process is stopping: "stopped by SIGTERM" after a signal taken by
 /// [`stop_on_signals`], else "stopped" (a library caller set the flag itself).
 pub fn stop_description() -> String {
-    STOP.get().map_or_else(|| "stopped".to_string(), Stop::describe)
+    STOP.get()
+        .map_or_else(|| "stopped".to_string(), Stop::describe)
 }
 
 /// Arms the deferred stop of [`stop_on_signals`], if it is in use: from now on

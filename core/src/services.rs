@@ -1342,9 +1342,15 @@ mod tests {
     fn log_colours_only_on_a_terminal_and_never_with_no_color() {
         use std::ffi::OsStr;
         assert!(colour_for(true, None));
-        assert!(!colour_for(false, None), "a pipe or file gets no ANSI codes");
+        assert!(
+            !colour_for(false, None),
+            "a pipe or file gets no ANSI codes"
+        );
         assert!(!colour_for(true, Some(OsStr::new("1"))));
-        assert!(colour_for(true, Some(OsStr::new(""))), "empty NO_COLOR is unset");
+        assert!(
+            colour_for(true, Some(OsStr::new(""))),
+            "empty NO_COLOR is unset"
+        );
     }
 
     #[test]

@@ -94,11 +94,17 @@ fn se3_with(args: &[&str], guard: Duration, meanwhile: impl FnOnce(u32)) -> Fini
 /// `run` with an isolated instance and prefix, then `extra`.
 fn run_args(tag: &str, extra: &[&str]) -> Vec<String> {
     let name = stack::unique(tag);
-    ["run", "--instance", &name, "--iceoryx-prefix", &stack::prefix_of(&name)]
-        .iter()
-        .chain(extra)
-        .map(|s| s.to_string())
-        .collect()
+    [
+        "run",
+        "--instance",
+        &name,
+        "--iceoryx-prefix",
+        &stack::prefix_of(&name),
+    ]
+    .iter()
+    .chain(extra)
+    .map(|s| s.to_string())
+    .collect()
 }
 
 fn strs(v: &[String]) -> Vec<&str> {
@@ -320,7 +326,10 @@ fn flights_that_never_measured_anything_exit_6_with_their_reasons() {
         );
         eprintln!(
             "{tag}: ticks {} missing {} rejected {} max error {}",
-            json["ticks"], json["ticks_missing"], json["rejected_messages"], json["max_position_error_m"]
+            json["ticks"],
+            json["ticks_missing"],
+            json["rejected_messages"],
+            json["max_position_error_m"]
         );
         if json["ticks"] == 0 {
             assert!(json["max_position_error_m"].is_null(), "{tag}: {json}");
@@ -460,11 +469,16 @@ fn driver_check_leaves_no_file_and_no_shared_memory() {
         Duration::from_secs(60),
         |p| pid = p,
     );
-    assert_eq!(f.code(), Some(0), "{}", f.stdout);
+    // Passed or not (its verdict is not under test here), it ended.
+    assert!(matches!(f.code(), Some(0 | 1)), "{}", f.stdout);
     let prefix = format!("se3dc{pid}_");
     assert!(shm_files(&prefix).is_empty(), "{:?}", shm_files(&prefix));
     let instance = format!("dc{pid}");
-    assert!(run_files(&instance).is_empty(), "{:?}", run_files(&instance));
+    assert!(
+        run_files(&instance).is_empty(),
+        "{:?}",
+        run_files(&instance)
+    );
     // A failing check (the driver exits at once) leaves nothing either.
     let quitter = script("quitter", "exit 3");
     let f = se3_with(
@@ -513,7 +527,9 @@ fn what_a_wrapper_driver_started_is_stopped_with_it_and_its_domain_is_removed() 
         .trim()
         .parse()
         .expect("a pid");
-    let gone = stack::wait_for(Duration::from_secs(2), || (!alive(grandchild)).then_some(()));
+    let gone = stack::wait_for(Duration::from_secs(2), || {
+        (!alive(grandchild)).then_some(())
+    });
     if gone.is_none() {
         stack::signal(grandchild, libc::SIGKILL);
     }
@@ -522,5 +538,9 @@ fn what_a_wrapper_driver_started_is_stopped_with_it_and_its_domain_is_removed() 
     let prefix = stack::prefix_of(&name);
     assert!(shm_files(&prefix).is_empty(), "{:?}", shm_files(&prefix));
     // Logs on a pipe carry no colour codes.
-    assert!(!f.stderr.contains('\u{1b}'), "ANSI codes on a pipe:\n{}", f.stderr);
+    assert!(
+        !f.stderr.contains('\u{1b}'),
+        "ANSI codes on a pipe:\n{}",
+        f.stderr
+    );
 }

@@ -139,7 +139,9 @@ fn remove_stale_domains() {
     dead.dedup();
     for pid in dead {
         let n = services::remove_shm_files(&format!("{OWN_DOMAIN}{pid}_"), |_| true);
-        tracing::info!("removed {n} shared-memory file(s) left by driver-check pid {pid}, which is gone");
+        tracing::info!(
+            "removed {n} shared-memory file(s) left by driver-check pid {pid}, which is gone"
+        );
     }
 }
 
@@ -251,23 +253,25 @@ fn check(
         .driver
         .split_first()
         .context("no driver executable given (after --)")?;
-    let mut child = DriverChild(Command::new(exe)
-        .args(extra)
-        .arg("--config")
-        .arg(&config_path)
-        .args(["--instance", &instance, "--iceoryx-prefix", &prefix])
-        .arg(if args.lockstep {
-            "--lockstep"
-        } else {
-            "--realtime"
-        })
-        .args(["--wait-for-start", "--die-with-parent"])
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .stderr(Stdio::inherit())
-        .process_group(0)
-        .spawn()
-        .with_context(|| format!("cannot start the driver {exe}"))?);
+    let mut child = DriverChild(
+        Command::new(exe)
+            .args(extra)
+            .arg("--config")
+            .arg(&config_path)
+            .args(["--instance", &instance, "--iceoryx-prefix", &prefix])
+            .arg(if args.lockstep {
+                "--lockstep"
+            } else {
+                "--realtime"
+            })
+            .args(["--wait-for-start", "--die-with-parent"])
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::inherit())
+            .process_group(0)
+            .spawn()
+            .with_context(|| format!("cannot start the driver {exe}"))?,
+    );
     let mut rules = Vec::new();
     let mut seen = Seen::default();
     let mut rule = |rule: &'static str, pass: bool, detail: String| {

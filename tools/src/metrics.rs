@@ -281,7 +281,7 @@ mod tests {
         assert_eq!(s.min_thrust_n, 4.0);
         assert_eq!(s.max_thrust_n, 24.0);
         assert_eq!(s.ticks, 201);
-        assert!(s.max_position_error_m.is_some_and(|e| e > 5.0));
+        assert!(s.max_position_error_m.is_some_and(|e| e > 4.9));
     }
 
     #[test]

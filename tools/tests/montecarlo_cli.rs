@@ -22,6 +22,9 @@ fn a_run_count_too_large_to_hold_is_refused_with_exit_2() {
         let out = montecarlo(args);
         let stderr = String::from_utf8_lossy(&out.stderr);
         assert_eq!(out.status.code(), Some(2), "{args:?}: {stderr}");
-        assert!(stderr.contains("--runs must be in 1..=100000"), "{args:?}: {stderr}");
+        assert!(
+            stderr.contains("--runs must be in 1..=100000"),
+            "{args:?}: {stderr}"
+        );
     }
 }

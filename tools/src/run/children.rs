@@ -329,17 +329,13 @@ impl Children {
         // What the dead child left in its group goes with it.
         signal_group(old.0, libc::SIGKILL);
         let resume = (kind == ProcessKind::Driver).then_some(recorded_tick);
-        let child = self
-            .launch
-            .command(kind, resume)
-            .spawn()
-            .with_context(|| {
-                format!(
-                    "cannot restart {} ({})",
-                    kind.executable(),
-                    self.launch.program(kind).display()
-                )
-            })?;
+        let child = self.launch.command(kind, resume).spawn().with_context(|| {
+            format!(
+                "cannot restart {} ({})",
+                kind.executable(),
+                self.launch.program(kind).display()
+            )
+        })?;
         let pid = child.id();
         *slot = ChildProcess {
             kind,

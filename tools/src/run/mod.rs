@@ -478,6 +478,9 @@ pub fn launch_with(
     // sets `shutdown` instead of ending the process.
     se3_core::process::defer_stop();
     resolve::remove_stale_run_files();
+    // Dropped after every iceoryx2 object below: removes the domain's
+    // `global_mgmt` file of a run's own prefix once no node is left.
+    let _domain = DomainCleanup(resolved.stack.iceoryx_prefix.clone());
     let iox = services::iceoryx_config(resolved.stack.iceoryx_prefix.as_deref())?;
     let node = services::create_node::<ipc::Service>(&iox, &instance, ProcessKind::Launcher)?;
     // Clean up what killed processes of an earlier run left behind, and refuse a live instance.
@@ -699,7 +702,8 @@ pub fn launch_with(
                         EXIT_FLIGHT_FAILED,
                     )),
                     _ if !lockstep
-                        && wall_start.elapsed().as_secs_f64() > duration_s + silence.as_secs_f64() =>
+                        && wall_start.elapsed().as_secs_f64()
+                            > duration_s + silence.as_secs_f64() =>
                     {
                         Some((
                             format!(
@@ -962,6 +966,21 @@ impl std::fmt::Display for ProcessReport {
             self.lost,
             self.late
         )
+    }
+}
+
+/// Removes the `global_mgmt` file of the iceoryx2 domain `stack.iceoryx_prefix`
+/// (`None`: iceoryx2's shared default, never touched) when dropped, if no node
+/// of the domain is left ([`services::remove_domain_if_unused`]).
+struct DomainCleanup(Option<String>);
+
+impl Drop for DomainCleanup {
+    fn drop(&mut self) {
+        if let Some(prefix) = &self.0
+            && services::remove_domain_if_unused(prefix)
+        {
+            tracing::debug!("removed the iceoryx2 domain {prefix}");
+        }
     }
 }
 

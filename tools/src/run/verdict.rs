@@ -167,7 +167,10 @@ mod tests {
         s.ticks_missing = 2001;
         s.base.max_position_error_m = None;
         let f = flight_failures(&s);
-        assert!(f.iter().any(|l| l.starts_with("nothing was measured")), "{f:?}");
+        assert!(
+            f.iter().any(|l| l.starts_with("nothing was measured")),
+            "{f:?}"
+        );
         assert!(f.iter().any(|l| l.contains("2001 of 2001 ticks")), "{f:?}");
         let mut s = good();
         s.base.max_position_error_m = Some(1e200);

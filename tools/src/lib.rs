@@ -8,6 +8,9 @@
 //! - [`plots`]: the paper's figures as PNGs.
 //! - [`run`]: the multi-process launcher (`se3 run`).
 //! - [`driver_check`]: the driver-contract conformance check (`se3 driver-check`).
+//! - [`record`]: MCAP recordings and the Foxglove live view (`se3 run --record/--foxglove`, `se3 record`, `se3 view`).
+//! - [`topics`]: typed topic tools (`se3 topics`, `se3 echo`, `se3 hz`).
+//! - [`replay`]: a recording's imu/pose through the estimator and controller (`se3 replay`).
 
 pub mod cli;
 pub mod driver_check;
@@ -15,6 +18,9 @@ pub mod latency;
 pub mod metrics;
 pub mod montecarlo;
 pub mod plots;
+pub mod record;
+pub mod replay;
 pub mod run;
 pub mod scenario;
 pub mod sim;
+pub mod topics;

@@ -29,6 +29,36 @@ enum Command {
     /// Runs a driver process against a stand-in stack and reports which rule of the
     /// driver contract it breaks (bench use: the vehicle gets thrust commands).
     DriverCheck(se3_tools::driver_check::DriverCheckArgs),
+    /// Attaches to a running stack and records its topics to MCAP (docs/recording.md).
+    Record(se3_tools::record::attach::RecordArgs),
+    /// Attaches to a running stack and serves the live view over the Foxglove
+    /// WebSocket protocol (no file).
+    View(ViewArgs),
+    /// Feeds a recording's imu/pose through the estimator and controller and
+    /// compares the new commands with the recorded ones.
+    Replay(se3_tools::replay::ReplayArgs),
+    /// The topics of a running stack: services, publishers, subscribers, rates, nodes.
+    Topics(se3_tools::topics::TopicsArgs),
+    /// Prints the decoded messages of a topic of a running stack.
+    Echo(se3_tools::topics::EchoArgs),
+    /// Rate and interval statistics of topics of a running stack.
+    Hz(se3_tools::topics::HzArgs),
+}
+
+#[derive(clap::Args)]
+struct ViewArgs {
+    #[command(flatten)]
+    target: se3_tools::topics::Target,
+    /// Address of the live view (loopback by default; port 0 picks a free one).
+    #[arg(long, value_name = "ADDR:PORT", default_value = "127.0.0.1:8765")]
+    foxglove: String,
+    /// The scenario the stack flies, for the reference path and the tracking errors
+    /// (default: the resolved file of the `se3 run` of this instance, if found).
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// Stop after this many seconds (default: until Ctrl-C or the stack stops).
+    #[arg(long, value_name = "S")]
+    duration: Option<f64>,
 }
 
 #[derive(clap::Args)]
@@ -79,6 +109,14 @@ fn main() -> ExitCode {
         Command::Run(a) => se3_tools::run::main(a),
         Command::Latency(a) => se3_tools::latency::main(a),
         Command::DriverCheck(a) => run_driver_check(a),
+        Command::Record(a) => run_record(a),
+        Command::View(a) => run_view(a),
+        Command::Replay(a) => se3_tools::replay::main(&a),
+        Command::Topics(a) => with_ctrlc(|stop| se3_tools::topics::topics(&a, stop)),
+        Command::Echo(a) => {
+            with_ctrlc(|stop| se3_tools::topics::echo(&a, stop, &mut std::io::stdout().lock()))
+        }
+        Command::Hz(a) => with_ctrlc(|stop| se3_tools::topics::hz(&a, stop)),
     };
     match result {
         Ok(code) => ExitCode::from(code.clamp(0, 255) as u8),
@@ -87,6 +125,59 @@ fn main() -> ExitCode {
             ExitCode::from(2)
         }
     }
+}
+
+/// Runs `f` with a flag that Ctrl-C sets.
+fn with_ctrlc(f: impl FnOnce(&std::sync::atomic::AtomicBool) -> Result<i32>) -> Result<i32> {
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    let shutdown = Arc::new(AtomicBool::new(false));
+    let flag = shutdown.clone();
+    ctrlc::set_handler(move || flag.store(true, Ordering::Relaxed))
+        .context("cannot install the Ctrl-C handler")?;
+    f(&shutdown)
+}
+
+fn print_recording(report: &se3_tools::record::RecordingReport, json: bool) -> Result<()> {
+    if json {
+        println!("{}", serde_json::to_string(report)?);
+    } else {
+        let mut v = serde_json::to_value(report)?;
+        if let Some(m) = v.as_object_mut() {
+            m.remove("topics");
+        }
+        cli::print_human("se3 record", &v)?;
+        println!("topics");
+        for (name, t) in &report.topics {
+            println!(
+                "  {name:<10} offered {:<8} written {:<8} dropped {:<6} lost {}",
+                t.offered, t.written, t.dropped, t.lost
+            );
+        }
+    }
+    Ok(())
+}
+
+fn run_record(a: se3_tools::record::attach::RecordArgs) -> Result<i32> {
+    with_ctrlc(|stop| {
+        let report = se3_tools::record::attach::run(&a, stop)?;
+        print_recording(&report, a.json)?;
+        Ok(if report.error.is_some() { 1 } else { 0 })
+    })
+}
+
+fn run_view(a: ViewArgs) -> Result<i32> {
+    with_ctrlc(|stop| {
+        let report = se3_tools::record::attach::view(
+            &a.target,
+            &a.foxglove,
+            a.config.as_deref(),
+            a.duration,
+            stop,
+        )?;
+        print_recording(&report, false)?;
+        Ok(0)
+    })
 }
 
 fn run_driver_check(a: se3_tools::driver_check::DriverCheckArgs) -> Result<i32> {

@@ -406,6 +406,7 @@ pub fn measure(args: &LatencyArgs, shutdown: &AtomicBool) -> Result<Measurement>
         restart: 0,
         plant: None,
         bin_dir: Some(bin_dir.clone()),
+        record: Default::default(),
     };
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let load = args.load.then(|| Load::start(cores));

@@ -102,6 +102,9 @@ pub struct RunArgs {
     /// Directory of the stack's binaries (default: next to this executable).
     #[arg(long, value_name = "DIR", hide = true)]
     pub bin_dir: Option<PathBuf>,
+    /// `--record`, `--foxglove`.
+    #[command(flatten)]
+    pub record: crate::record::RunRecordArgs,
 }
 
 /// Per-process results.
@@ -183,6 +186,9 @@ pub struct RunSummary {
     /// Children restarted by `--restart` ("se3-controller pid 123: killed by signal 9 (SIGKILL)").
     pub restarts: Vec<String>,
     pub processes: BTreeMap<String, ProcessReport>,
+    /// `--record`/`--foxglove`: what was written and dropped, per topic.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub recording: Option<crate::record::RecordingReport>,
 }
 
 /// A finished `se3 run`.
@@ -400,6 +406,7 @@ pub fn launch_with(
         );
     }
     let mut rec = Recorder::<ipc::Service>::new(&node, &instance, last_tick)?;
+    let recording = start_recording(args, &resolved, &node, &mut rec)?;
     let channels = Connections::open(&node, &instance)?;
     let mut control_out =
         services::open_channel::<ipc::Service, RunControl>(&node, &instance)?.outlet()?;
@@ -661,6 +668,13 @@ pub fn launch_with(
     // Statuses sent on the way out, then a cleanup of whatever a killed child left.
     std::thread::sleep(Duration::from_millis(20));
     rec.drain()?;
+    let recording = recording.map(|r| {
+        let report = r.finish(&rec.detach_tap());
+        if let Some(e) = &report.error {
+            tracing::error!("the recording failed: {e}");
+        }
+        report
+    });
     let cleanup = node.try_cleanup_dead_nodes();
     if cleanup.cleanups > 0 || cleanup.failed_cleanups > 0 {
         tracing::info!(
@@ -778,6 +792,7 @@ pub fn launch_with(
             .map(|(k, pid, how)| format!("{} pid {pid}: {how}", k.executable()))
             .collect(),
         processes,
+        recording,
     };
     Ok(RunOutcome {
         summary,
@@ -786,6 +801,48 @@ pub fn launch_with(
         exit_code,
         preflight_warning,
     })
+}
+
+/// `--record`/`--foxglove`: starts the writer and taps the recorder. Lockstep
+/// waits for the writer when its queue is full (the plant is paced on the
+/// recorder anyway); realtime drops and counts.
+fn start_recording(
+    args: &RunArgs,
+    resolved: &Resolved,
+    node: &iceoryx2::node::Node<ipc::Service>,
+    rec: &mut Recorder<ipc::Service>,
+) -> Result<Option<crate::record::Recording>> {
+    use crate::record::{QueuePolicy, RecordOptions, Recording};
+    let a = &args.record;
+    if a.record.is_none() && a.foxglove.is_none() {
+        return Ok(None);
+    }
+    let scenario = toml::to_string(&resolved.table).context("cannot serialise the scenario")?;
+    let clock = if args.lockstep {
+        "lockstep"
+    } else {
+        "realtime"
+    };
+    let recording = Recording::start(RecordOptions {
+        file: a.record.clone(),
+        foxglove: a.foxglove.clone(),
+        queue: a.record_queue,
+        policy: if args.lockstep {
+            QueuePolicy::Wait
+        } else {
+            QueuePolicy::Drop
+        },
+        scenario: Some(resolved.scenario.clone()),
+        metadata: crate::record::run_metadata(
+            &scenario,
+            &resolved.stack.instance,
+            clock,
+            "se3 run",
+        ),
+        topics: None,
+    })?;
+    rec.attach_tap(node, &resolved.stack.instance, recording.tap())?;
+    Ok(Some(recording))
 }
 
 impl std::fmt::Display for ProcessReport {

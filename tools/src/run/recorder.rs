@@ -7,12 +7,14 @@
 use iceoryx2::node::Node;
 use iceoryx2::prelude::Service;
 use se3_core::msg::{
-    ActuatorCommand, ProcessKind, StateEstimate, Status, VehicleTruth, command_flags, truth_flags,
+    ActuatorCommand, ImuSample, PoseFix, ProcessKind, StateEstimate, Status, VehicleTruth,
+    command_flags, truth_flags,
 };
 use se3_core::services::{self, Inlet, InletCounters};
 use se3_core::so3;
 
 use crate::metrics::{self, SummaryBuilder, TickRecord};
+use crate::record::{Sample, Tap};
 use crate::sim::Loop;
 
 /// Extra CSV columns of `se3 run` (after the 24 of `se3 sim`).
@@ -86,6 +88,11 @@ pub struct Recorder<S: Service> {
     in_failsafe: bool,
     /// No vehicle truth exists (a hardware driver): the estimate stands in for it.
     truth_from_estimate: bool,
+    /// `--record`/`--foxglove`: every message taken also goes to the recording.
+    tap: Option<Tap>,
+    /// The sensor topics, subscribed only while recording.
+    imu_in: Option<Inlet<S, ImuSample>>,
+    pose_in: Option<Inlet<S, PoseFix>>,
 }
 
 fn slot(kind: ProcessKind) -> usize {
@@ -120,7 +127,55 @@ impl<S: Service> Recorder<S> {
             last_failsafe_entry: None,
             in_failsafe: false,
             truth_from_estimate: false,
+            tap: None,
+            imu_in: None,
+            pose_in: None,
         })
+    }
+
+    /// Sends every message taken from now on to `tap` as well, the sensor
+    /// topics included (subscribed here, polled like the others).
+    pub fn attach_tap(
+        &mut self,
+        node: &Node<S>,
+        instance: &str,
+        tap: Tap,
+    ) -> Result<(), services::ContractError> {
+        let max = |t: services::Topic| t.qos().max_buffer_size;
+        self.imu_in = Some(
+            services::open_channel::<S, ImuSample>(node, instance)?
+                .polled_inlet(max(services::Topic::Imu))?,
+        );
+        self.pose_in = Some(
+            services::open_channel::<S, PoseFix>(node, instance)?
+                .polled_inlet(max(services::Topic::Pose))?,
+        );
+        self.tap = Some(tap);
+        Ok(())
+    }
+
+    /// Stops sending to the tap; returns the recorder's own losses per topic.
+    pub fn detach_tap(&mut self) -> Vec<(services::Topic, u64)> {
+        self.tap = None;
+        let mut lost = vec![
+            (services::Topic::Truth, self.truth_in.counters().lost),
+            (services::Topic::Estimate, self.estimate_in.counters().lost),
+            (services::Topic::Command, self.command_in.counters().lost),
+            (services::Topic::Status, self.status_in.counters().lost),
+        ];
+        if let Some(i) = &self.imu_in {
+            lost.push((services::Topic::Imu, i.counters().lost));
+        }
+        if let Some(i) = &self.pose_in {
+            lost.push((services::Topic::Pose, i.counters().lost));
+        }
+        lost
+    }
+
+    fn offer(&self, s: Sample) {
+        if let Some(t) = &self.tap {
+            t.offer(s);
+        }
     }
 
     /// Records the estimate as the truth of its tick (a driver without ground
@@ -150,9 +205,21 @@ impl<S: Service> Recorder<S> {
     /// The inlets are polled (no listener): publishers send the recorder no wake-ups.
     pub fn drain(&mut self) -> Result<(), services::ContractError> {
         while let Some(t) = self.truth_in.take()? {
+            self.offer(Sample::Truth(t));
             self.store_truth(t);
         }
+        if let Some(i) = &self.pose_in {
+            while let Some(p) = i.take()? {
+                self.offer(Sample::Pose(p));
+            }
+        }
+        if let Some(i) = &self.imu_in {
+            while let Some(m) = i.take()? {
+                self.offer(Sample::Imu(m));
+            }
+        }
         while let Some(e) = self.estimate_in.take()? {
+            self.offer(Sample::Estimate(e));
             if let Some(s) = self.estimates.get_mut(e.header.tick as usize) {
                 *s = Some(e);
             }
@@ -171,11 +238,13 @@ impl<S: Service> Recorder<S> {
         }
         self.contiguous = next.checked_sub(1).map(|c| c as u64);
         while let Some(c) = self.command_in.take()? {
+            self.offer(Sample::Command(c));
             if let Some(s) = self.commands.get_mut(c.header.tick as usize) {
                 *s = Some(c);
             }
         }
         while let Some(s) = self.status_in.take()? {
+            self.offer(Sample::Status(s));
             if let Ok(kind) = s.process_kind() {
                 self.statuses[slot(kind)] = Some(s);
                 self.status_rx_ns[slot(kind)] = se3_core::clock::monotonic_ns();

@@ -589,6 +589,40 @@ mod tests {
     }
 
     #[test]
+    fn the_foxglove_layout_names_only_channels_the_recording_has() {
+        let layout: serde_json::Value =
+            serde_json::from_str(include_str!("../../../docs/foxglove-layout.json"))
+                .expect("docs/foxglove-layout.json is JSON");
+        let known = [
+            topics::TRUTH,
+            topics::IMU,
+            topics::POSE,
+            topics::ESTIMATE,
+            topics::COMMAND,
+            topics::STATUS,
+            topics::TRACKING,
+            topics::TF,
+            topics::POSE_TRUTH,
+            topics::POSE_ESTIMATE,
+            topics::SCENE,
+        ];
+        let mut seen = 0;
+        for (id, panel) in layout["configById"].as_object().expect("panels") {
+            for p in panel["paths"].as_array().into_iter().flatten() {
+                let path = p["value"].as_str().expect("a message path");
+                let topic = path.split('.').next().expect("a topic");
+                assert!(known.contains(&topic), "{id}: {path}");
+                seen += 1;
+            }
+            for topic in panel["topics"].as_object().into_iter().flat_map(|m| m.keys()) {
+                assert!(known.contains(&topic.as_str()), "{id}: {topic}");
+                seen += 1;
+            }
+        }
+        assert!(seen >= 8, "the layout plots {seen} series");
+    }
+
+    #[test]
     fn a_full_queue_drops_and_counts_instead_of_blocking() {
         let (tx, rx) = mpsc::sync_channel(2);
         let tap = Tap {

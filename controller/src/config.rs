@@ -18,6 +18,9 @@
 //! k_omega_per_inertia = [30.0, 30.0, 30.0]
 //! k_r_per_inertia = [70.0, 70.0, 70.0]
 //! k = [0.9, 1.0, 1.1]
+//! integrator_hold_deg = 180     # anti-windup: hold P_e, p_e while |log R_e| > this (180: never)
+//! thrust_shaping_deg = 0        # recovery thrust shaping: full |T| within this angle (0: off)
+//! thrust_shaping_floor_n = 0    # the shaped thrust's floor, N (0: Remark 11's f_r − m̂ u_bound)
 //!
 //! [controller.lee]              # k_x = diag(k_x_per_mass) m̂, …, k_R = diag(k_r_per_inertia) J
 //! k_x_per_mass = [3.0, 3.0, 3.0]
@@ -166,6 +169,16 @@ pub struct LefeberConfig {
     pub k_r_per_inertia: [f64; 3],
     /// `(k1, k2, k3)`, distinct and positive (default [0.9, 1, 1.1]).
     pub k: [f64; 3],
+    /// Anti-windup: the integrator states `P_e, p_e` are held while the attitude error
+    /// `|log R_e|` exceeds this angle, degrees in (0, 180] (default 180: never, the paper's law).
+    pub integrator_hold_deg: f64,
+    /// Thrust shaping during a recovery, degrees in [0, 90): while the thrust axis is
+    /// more than this angle away from `f_d`, the thrust falls smoothly from `|T|` towards
+    /// the floor `f_r − m̂ u_bound`, reached at 90° (default 0: off, `f = |T|` as in (16)).
+    pub thrust_shaping_deg: f64,
+    /// The floor the shaped thrust falls to, N (> 0): `min(this, f_r − m̂ u_bound)`
+    /// (default 0: Remark 11's floor `f_r − m̂ u_bound`).
+    pub thrust_shaping_floor_n: f64,
 }
 
 impl Default for LefeberConfig {
@@ -178,6 +191,9 @@ impl Default for LefeberConfig {
             k_omega_per_inertia: [30.0; 3],
             k_r_per_inertia: [70.0; 3],
             k: [0.9, 1.0, 1.1],
+            integrator_hold_deg: 180.0,
+            thrust_shaping_deg: 0.0,
+            thrust_shaping_floor_n: 0.0,
         }
     }
 }
@@ -277,6 +293,30 @@ impl ControllerConfig {
         let j = self.j_hat()?;
         let k_rho = validate_positive("controller.lefeber.k_rho", c.k_rho)?;
         validate_distinct_positive("controller.lefeber.k", &c.k)?;
+        if !(c.integrator_hold_deg > 0.0 && c.integrator_hold_deg <= 180.0) {
+            return Err(ConfigError::Invalid {
+                field: "controller.lefeber.integrator_hold_deg".into(),
+                message: format!("must be in (0, 180] degrees, got {}", c.integrator_hold_deg),
+            });
+        }
+        if !(c.thrust_shaping_deg >= 0.0 && c.thrust_shaping_deg < 90.0) {
+            return Err(ConfigError::Invalid {
+                field: "controller.lefeber.thrust_shaping_deg".into(),
+                message: format!(
+                    "must be in [0, 90) degrees (0: off), got {}",
+                    c.thrust_shaping_deg
+                ),
+            });
+        }
+        if !(c.thrust_shaping_floor_n >= 0.0 && c.thrust_shaping_floor_n.is_finite()) {
+            return Err(ConfigError::Invalid {
+                field: "controller.lefeber.thrust_shaping_floor_n".into(),
+                message: format!(
+                    "must be a positive force in N (0: Remark 11's floor), got {}",
+                    c.thrust_shaping_floor_n
+                ),
+            });
+        }
         Ok(LefeberGains {
             k_pp: diagonal_gain("controller.lefeber.k_pp", c.k_pp)?,
             k_pi: diagonal_gain("controller.lefeber.k_pi", c.k_pi)?,
@@ -290,6 +330,18 @@ impl ControllerConfig {
             k: Vector3::from(c.k),
             sigma: self.sigma,
             integral: self.integral,
+            integrator_hold_rad: if c.integrator_hold_deg >= 180.0 {
+                std::f64::consts::PI
+            } else {
+                c.integrator_hold_deg.to_radians()
+            },
+            thrust_shaping_rad: (c.thrust_shaping_deg > 0.0)
+                .then(|| c.thrust_shaping_deg.to_radians()),
+            thrust_shaping_floor_n: if c.thrust_shaping_floor_n > 0.0 {
+                c.thrust_shaping_floor_n
+            } else {
+                f64::INFINITY
+            },
         })
     }
 
@@ -463,6 +515,22 @@ mod tests {
                 "controller.lefeber.k_nu",
             ),
             ("[lefeber]\nk_rho = 0.0", "controller.lefeber.k_rho"),
+            (
+                "[lefeber]\nintegrator_hold_deg = 0.0",
+                "controller.lefeber.integrator_hold_deg",
+            ),
+            (
+                "[lefeber]\nthrust_shaping_deg = 90.0",
+                "controller.lefeber.thrust_shaping_deg",
+            ),
+            (
+                "[lefeber]\nthrust_shaping_deg = nan",
+                "controller.lefeber.thrust_shaping_deg",
+            ),
+            (
+                "[lefeber]\nthrust_shaping_floor_n = -1.0",
+                "controller.lefeber.thrust_shaping_floor_n",
+            ),
             ("[lefeber]\nk = [0.9, 1.0, -1.1]", "controller.lefeber.k"),
             (
                 "[lee]\nk_x_per_mass = [3.0, 0.0, 3.0]",

@@ -39,6 +39,8 @@ pub struct Diagnostics {
     /// The state, reference or result was not finite; a safe fallback was output
     /// and the integrators were not advanced.
     pub input_invalid: bool,
+    /// The anti-windup held the integrator states this step (attitude error too large).
+    pub integrator_held: bool,
 }
 
 impl Default for Diagnostics {
@@ -57,6 +59,7 @@ impl Default for Diagnostics {
             p_e: Vector3::zeros(),
             thrust_floor_hit: false,
             input_invalid: false,
+            integrator_held: false,
         }
     }
 }

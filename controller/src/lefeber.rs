@@ -86,6 +86,17 @@ pub struct LefeberGains {
     pub sigma: Sigma,
     /// Integral action (`P_e, p_e`); without it `K_P = K_p = 0` and no integrator dynamics.
     pub integral: bool,
+    /// Anti-windup: `P_e, p_e` are held (`P_e' = p_e' = 0`) while the attitude error
+    /// `|log R_e|` exceeds this angle, rad (π: never, the paper's law). See the module doc.
+    pub integrator_hold_rad: f64,
+    /// Thrust shaping during a recovery: `Some(θ_s)` applies
+    /// `f = f_lo + (|T| − f_lo) κ(e3ᵀ R_e e3)` with `κ = 1` while the thrust axis is within
+    /// `θ_s` of `f_d`, falling smoothly to 0 at 90° (rad, in (0, π/2)); `None`: `f = |T|`,
+    /// the paper's (16). See the module doc.
+    pub thrust_shaping_rad: Option<f64>,
+    /// The floor the shaped thrust falls to, N: `f_lo = min(this, f_r − m̂ u_bound)`
+    /// (`f64::INFINITY`: Remark 11's floor `f_r − m̂ u_bound` itself). Positive.
+    pub thrust_shaping_floor_n: f64,
 }
 
 impl LefeberGains {
@@ -102,8 +113,25 @@ impl LefeberGains {
             k: Vector3::new(0.9, 1.0, 1.1),
             sigma: Sigma::Saturating,
             integral: true,
+            integrator_hold_rad: std::f64::consts::PI,
+            thrust_shaping_rad: None,
+            thrust_shaping_floor_n: f64::INFINITY,
         }
     }
+}
+
+/// `κ(c)` of the thrust shaping and `dκ/dc`: a C¹ smoothstep from 0 at `c ≤ 0`
+/// (thrust axis 90° or more away from `f_d`) to 1 at `c ≥ cos θ_s`.
+pub fn thrust_shaping_kappa(c: f64, theta_s: f64) -> (f64, f64) {
+    let c1 = theta_s.cos();
+    if c >= c1 {
+        return (1.0, 0.0);
+    }
+    if c <= 0.0 {
+        return (0.0, 0.0);
+    }
+    let s = c / c1;
+    (s * s * (3.0 - 2.0 * s), 6.0 * s * (1.0 - s) / c1)
 }
 
 /// The controller states `P_e, p_e` (inertial frame), or their time derivatives.
@@ -465,6 +493,8 @@ pub struct LefeberController {
     j_hat: Matrix3<f64>,
     j_inv: Matrix3<f64>,
     g: f64,
+    /// Remark 11's bound on `|u|` for these gains ([`Self::u_bound`]), m/s².
+    u_bound: f64,
     integ: IntegratorState,
 }
 
@@ -493,6 +523,33 @@ impl LefeberController {
         validate_spd("controller.lefeber.k_omega", &gains.k_omega)?;
         validate_spd("controller.lefeber.k_r", &gains.k_r)?;
         validate_distinct_positive("controller.lefeber.k", gains.k.as_slice())?;
+        let pi = std::f64::consts::PI;
+        if !(gains.integrator_hold_rad > 0.0 && gains.integrator_hold_rad <= pi) {
+            return Err(ConfigError::Invalid {
+                field: "controller.lefeber.integrator_hold_deg".into(),
+                message: format!(
+                    "must be in (0, 180] degrees, got {}",
+                    gains.integrator_hold_rad.to_degrees()
+                ),
+            });
+        }
+        if !(gains.thrust_shaping_floor_n > 0.0) {
+            return Err(ConfigError::NotPositive {
+                field: "controller.lefeber.thrust_shaping_floor_n".into(),
+                value: gains.thrust_shaping_floor_n,
+            });
+        }
+        if let Some(th) = gains.thrust_shaping_rad
+            && !(th > 0.0 && th < pi / 2.0)
+        {
+            return Err(ConfigError::Invalid {
+                field: "controller.lefeber.thrust_shaping_deg".into(),
+                message: format!(
+                    "must be in (0, 90) degrees (or 0: off), got {}",
+                    th.to_degrees()
+                ),
+            });
+        }
         let j_inv = j_hat
             .try_inverse()
             .ok_or_else(|| ConfigError::NotPositiveDefinite {
@@ -516,6 +573,7 @@ impl LefeberController {
             j_hat,
             j_inv,
             g,
+            u_bound: Self::remark11_bound(&gains),
             integ: IntegratorState::zero(),
         })
     }
@@ -562,16 +620,28 @@ impl LefeberController {
     /// response, attained by a bang-bang `w` for isotropic gains; [`integrator_l1_gain`]). Hence
     /// `|u| < γ |K_P| + |K_P| + k_ρ + |K_ν|` (spectral norms). Without integral
     /// action it is `k_ρ + |K_ν|`.
+    ///
+    /// The anti-windup hold keeps this bound: holding the integrator only pauses its
+    /// time, so `y` is the same convolution with the input's pauses cut out.
     pub fn u_bound(&self) -> f64 {
-        if self.gains.sigma == Sigma::Identity {
+        self.u_bound
+    }
+
+    fn remark11_bound(gains: &LefeberGains) -> f64 {
+        if gains.sigma == Sigma::Identity {
             return f64::INFINITY;
         }
-        let base = self.gains.k_rho + sym_norm(&self.gains.k_nu);
-        if !self.gains.integral {
+        let base = gains.k_rho + sym_norm(&gains.k_nu);
+        if !gains.integral {
             return base;
         }
-        let k_pp = sym_norm(&self.gains.k_pp);
-        integrator_l1_gain(&self.gains.k_pp, &self.gains.k_pi) * k_pp + k_pp + base
+        let k_pp = sym_norm(&gains.k_pp);
+        integrator_l1_gain(&gains.k_pp, &gains.k_pi) * k_pp + k_pp + base
+    }
+
+    /// Whether the anti-windup holds the integrator at attitude error `r_e` (18).
+    pub fn integrator_held(&self, r_e: &Matrix3<f64>) -> bool {
+        se3_core::so3::angle(r_e) > self.gains.integrator_hold_rad
     }
 
     /// The pure law: the output for `state`, `reference` and integrator states
@@ -609,7 +679,7 @@ impl LefeberController {
             p,
         };
         let s0 = position_law(&self.position, self.gains.sigma, &x0);
-        let integ_dot = IntegratorState {
+        let mut integ_dot = IntegratorState {
             p_big: p,
             p: s0.p_e_dot,
         };
@@ -630,9 +700,36 @@ impl LefeberController {
             return (self.rate_damping_output(state, f, diag), integ_dot);
         }
 
+        // R_d (17b) and R_e (18) from stage 0: they decide the anti-windup hold and
+        // the thrust shaping, which the derivative stages must then follow.
+        let r_d = rmin(&f_d);
+        let r_e = r_e(&r_d, &ref_r.r_r, &r);
+        if self.gains.integral && self.integrator_held(&r_e) {
+            diag.integrator_held = true;
+            integ_dot = IntegratorState::zero();
+        }
+        // The applied thrust: |T| (16), or shaped while the thrust axis is far from f_d.
+        let shaping = self.gains.thrust_shaping_rad.map(|theta_s| {
+            // f_lo = min(floor, f_r − m̂ u_bound) ≥ 0, and f_lo' (f_r' on the Remark 11 branch).
+            let remark11 = ref_r.f_r - m_hat * self.u_bound;
+            let (f_lo, f_lo_dot) = if self.gains.thrust_shaping_floor_n < remark11 {
+                (self.gains.thrust_shaping_floor_n, 0.0)
+            } else if remark11 > 0.0 {
+                (remark11, ref_r.f_r_dot)
+            } else {
+                (0.0, 0.0)
+            };
+            let (kappa, dkappa) = thrust_shaping_kappa(r_e[(2, 2)], theta_s);
+            (f_lo, f_lo_dot, kappa, dkappa)
+        });
+        let f_cmd = match shaping {
+            Some((f_lo, _, kappa, _)) => f_lo + (f - f_lo).max(0.0) * kappa,
+            None => f,
+        };
+
         // Stage 1: first-order jets → u', p_e'', f', a'.
         let r_e3 = r * e3;
-        let a = e3 * g - r_e3 * (f / m_hat);
+        let a = e3 * g - r_e3 * (f_cmd / m_hat);
         let (r_r_dot, r_r_ddot) = (ref_r.r_r_dot(), ref_r.r_r_ddot());
         let x1 = PositionArgs {
             rho_r: jet1(&ref_r.rho_r[0], &ref_r.rho_r[1]),
@@ -640,14 +737,31 @@ impl LefeberController {
             nu_r: jet1(&ref_r.nu_r, &ref_r.nu_r_dot),
             rho: jet1(&state.rho, &v),
             v: jet1(&v, &a),
-            p_big: jet1(&p_big, &p),
-            p: jet1(&p, &s0.p_e_dot),
+            p_big: jet1(&p_big, &integ_dot.p_big),
+            p: jet1(&p, &integ_dot.p),
         };
         let s1 = position_law(&self.position, self.gains.sigma, &x1);
         let u_dot = s1.u.map(|x| x.eps);
-        let p_e_ddot = s1.p_e_dot.map(|x| x.eps);
-        let f_dot = f_d.dot(&thrust_vector(ref_r.f_r_dot, &u_dot, m_hat)); // f' = f_dᵀ T'
-        let a_dot = -r_e3 * (f_dot / m_hat) - r * omega.cross(&e3) * (f / m_hat);
+        let p_e_ddot = if diag.integrator_held {
+            Vector3::zeros()
+        } else {
+            s1.p_e_dot.map(|x| x.eps)
+        };
+        let t_dot = thrust_vector(ref_r.f_r_dot, &u_dot, m_hat);
+        let t_norm_dot = f_d.dot(&t_dot); // |T|' = f_dᵀ T'
+        let f_dot = match shaping {
+            None => t_norm_dot,
+            Some((f_lo, f_lo_dot, kappa, dkappa)) => {
+                // f' = f_lo' + (|T|' − f_lo') κ + (|T| − f_lo) κ'(c) c', c = e3ᵀ R_e e3,
+                // c' = e3ᵀ R_e S(ω_e) e3 with ω_e (19) from ω_d = ω(f_d, f_d') (17b).
+                let f_d_dot = (t_dot - f_d * t_norm_dot) / f;
+                let omega_d1 = rmin_omega(&f_d, &f_d_dot);
+                let omega_e1 = omega_e(&omega, &r, &ref_r.r_r, &ref_r.omega_r, &r_e, &omega_d1);
+                let c_dot = r_e.row(2).transpose().dot(&omega_e1.cross(&e3));
+                f_lo_dot + (t_norm_dot - f_lo_dot) * kappa + (f - f_lo).max(0.0) * dkappa * c_dot
+            }
+        };
+        let a_dot = -r_e3 * (f_dot / m_hat) - r * omega.cross(&e3) * (f_cmd / m_hat);
 
         // Stage 2: second-order jets → u'', T'', f_d'', ω_d, ω_d'.
         let x2 = PositionArgs {
@@ -656,8 +770,8 @@ impl LefeberController {
             nu_r: jet2(&ref_r.nu_r, &ref_r.nu_r_dot, &ref_r.nu_r_ddot),
             rho: jet2(&state.rho, &v, &a),
             v: jet2(&v, &a, &a_dot),
-            p_big: jet2(&p_big, &p, &s0.p_e_dot),
-            p: jet2(&p, &s0.p_e_dot, &p_e_ddot),
+            p_big: jet2(&p_big, &integ_dot.p_big, &integ_dot.p),
+            p: jet2(&p, &integ_dot.p, &p_e_ddot),
         };
         let s2 = position_law(&self.position, self.gains.sigma, &x2);
         let f_r2 = Dual2_64::new(ref_r.f_r, ref_r.f_r_dot, ref_r.f_r_ddot);
@@ -668,10 +782,8 @@ impl LefeberController {
         let w = rmin_omega(&b, &b_dot); // ω formula of (17b) and its time derivative
         let omega_d = w.map(|x| x.re);
         let omega_d_dot = w.map(|x| x.eps);
-        let r_d = rmin(&f_d); // (17b)
 
         // Attitude (18)–(20).
-        let r_e = r_e(&r_d, &ref_r.r_r, &r);
         let omega_e = omega_e(&omega, &r, &ref_r.r_r, &ref_r.omega_r, &r_e, &omega_d);
         let tau = self.tau(state, ref_r, &r_d, &r_e, &omega_e, &omega_d, &omega_d_dot);
         diag.r_d = r_d;
@@ -679,7 +791,7 @@ impl LefeberController {
         diag.omega_d_dot = omega_d_dot;
         diag.r_e = r_e;
         diag.omega_e = omega_e;
-        let wrench = Wrench { f, tau };
+        let wrench = Wrench { f: f_cmd, tau };
         if !wrench.is_finite() {
             return (
                 invalid_input_output(reference, m_hat, g),
@@ -756,7 +868,12 @@ impl TrackingController for LefeberController {
         dt: f64,
     ) -> ControlOutput {
         let (out, _) = self.evaluate(state, reference, &self.integ);
-        if self.gains.integral && !out.diag.input_invalid && dt.is_finite() && dt > 0.0 {
+        if self.gains.integral
+            && !out.diag.input_invalid
+            && !out.diag.integrator_held
+            && dt.is_finite()
+            && dt > 0.0
+        {
             // RK4 of (13b)–(13c), ρ_e and R_r held over the step.
             let (r_r, rho_e, x) = (&reference.r_r, &out.diag.rho_e, self.integ);
             let k1 = self.integrator_rhs(r_r, rho_e, &x);
@@ -789,7 +906,7 @@ impl std::fmt::Display for LefeberGains {
         let d = |m: &Matrix3<f64>| fmt_vec(m.diagonal().as_slice());
         write!(
             f,
-            "K_P diag {}, K_p diag {}, k_rho {}, K_nu diag {}, K_omega diag {}, K_R diag {}, k {}, sigma {:?}, integral {}",
+            "K_P diag {}, K_p diag {}, k_rho {}, K_nu diag {}, K_omega diag {}, K_R diag {}, k {}, sigma {:?}, integral {}, integrator hold above {:.1} deg, thrust shaping {}",
             d(&self.k_pp),
             d(&self.k_pi),
             self.k_rho,
@@ -798,7 +915,16 @@ impl std::fmt::Display for LefeberGains {
             d(&self.k_r),
             fmt_vec(self.k.as_slice()),
             self.sigma,
-            self.integral
+            self.integral,
+            self.integrator_hold_rad.to_degrees(),
+            match self.thrust_shaping_rad {
+                Some(th) => format!(
+                    "within {:.1} deg, floor {} N",
+                    th.to_degrees(),
+                    self.thrust_shaping_floor_n
+                ),
+                None => "off".to_string(),
+            }
         )
     }
 }
@@ -870,10 +996,19 @@ mod tests {
     /// against `vee(R_dᵀ R̈_d)` (central differences of R_d) and against the central
     /// difference of ω_d.
     fn derivative_errors(rec: &[Rec], h: f64) -> (f64, f64, f64) {
+        derivative_errors_except(rec, h, |_| false)
+    }
+
+    /// As [`derivative_errors`], skipping the samples `i` for which `skip(i)`.
+    fn derivative_errors_except(
+        rec: &[Rec],
+        h: f64,
+        skip: impl Fn(usize) -> bool,
+    ) -> (f64, f64, f64) {
         let (mut e1, mut e2, mut e3) = (0.0_f64, 0.0_f64, 0.0_f64);
         for i in 1..rec.len() - 1 {
             let (m, c, p) = (&rec[i - 1], &rec[i], &rec[i + 1]);
-            if c.t <= 0.1 {
+            if c.t <= 0.1 || skip(i) {
                 continue;
             }
             let r_dot = (p.r_d - m.r_d) / (2.0 * h);
@@ -934,6 +1069,161 @@ mod tests {
             e1 <= 1e-5 && e2 <= 1e-5 && e3 <= 1e-5,
             "{e1:e} {e2:e} {e3:e}"
         );
+    }
+
+    /// The paper's initial state turned upside down, `R = diag(1, −1, −1)`.
+    fn upside_down() -> LoopState {
+        let mut s = start();
+        s.x.r = Matrix3::from_diagonal(&Vector3::new(1.0, -1.0, -1.0));
+        s
+    }
+
+    fn recovery_gains(hold_deg: f64, shaping_deg: Option<f64>) -> LefeberController {
+        let mut gains = LefeberGains::paper(&j_paper());
+        gains.integrator_hold_rad = hold_deg.to_radians();
+        gains.thrust_shaping_rad = shaping_deg.map(f64::to_radians);
+        LefeberController::new(gains, M_HAT, j_paper(), G).expect("valid")
+    }
+
+    #[test]
+    fn exact_omega_d_and_its_derivative_match_finite_differences_with_thrust_shaping_in_a_recovery()
+    {
+        // From upside down the shaping is active (κ < 1) for the first ~1.5 s, and the
+        // derivative chain must follow the shaped thrust (f' through κ'(c) c').
+        let h = 1e-4;
+        let ctrl = recovery_gains(180.0, Some(30.0));
+        let rec = record(ctrl, &PaperTrajectory, upside_down(), h, 3.0);
+        let c1 = 30f64.to_radians().cos();
+        let shaped = rec.iter().filter(|r| r.r_e[(2, 2)] < c1).count();
+        assert!(shaped > 5000, "shaping active in only {shaped} samples");
+        // κ is C¹ only: ω_d'' jumps where e3ᵀ R_e e3 crosses 0 or cos θ_s, and the
+        // central differences are first-order accurate there; those samples are skipped.
+        let kink = |i: usize| {
+            rec[i.saturating_sub(3)..(i + 4).min(rec.len())]
+                .windows(2)
+                .any(|w| {
+                    let (a, b) = (w[0].r_e[(2, 2)], w[1].r_e[(2, 2)]);
+                    (a - c1) * (b - c1) <= 0.0 || a * b <= 0.0
+                })
+        };
+        let (e1, e2, e3) = derivative_errors_except(&rec, h, kink);
+        eprintln!(
+            "shaped recovery: omega_d rel err {e1:.2e}, omega_d' rel err {e2:.2e} (R_d'') / {e3:.2e} (omega_d')"
+        );
+        assert!(
+            e1 <= 1e-5 && e2 <= 1e-5 && e3 <= 1e-5,
+            "{e1:e} {e2:e} {e3:e}"
+        );
+    }
+
+    #[test]
+    fn thrust_shaping_gives_the_floor_upside_down_and_the_papers_thrust_when_aligned() {
+        let r = paper_reference(0.0);
+        let (paper, shaped) = (paper_controller(), recovery_gains(180.0, Some(30.0)));
+        let f_lo = r.f_r - M_HAT * shaped.u_bound();
+        assert!(f_lo > 0.3);
+        let x = upside_down().x;
+        let (p, _) = paper.evaluate(&x, &r, &IntegratorState::zero());
+        let (s, _) = shaped.evaluate(&x, &r, &IntegratorState::zero());
+        assert!(s.diag.r_e[(2, 2)] < 0.0, "thrust axis points away from f_d");
+        assert!(
+            (s.wrench.f - f_lo).abs() < 1e-12,
+            "{} vs {f_lo}",
+            s.wrench.f
+        );
+        assert!(
+            p.wrench.f > 2.0 * f_lo,
+            "the paper's law pushes hard: {}",
+            p.wrench.f
+        );
+        // A lower floor than Remark 11's is taken as is.
+        let mut gains = *shaped.gains();
+        gains.thrust_shaping_floor_n = 0.3;
+        let low = LefeberController::new(gains, M_HAT, j_paper(), G).expect("valid");
+        assert_eq!(
+            low.evaluate(&x, &r, &IntegratorState::zero()).0.wrench.f,
+            0.3
+        );
+        // Aligned (R = R_r R_d, R_e = I): exactly the paper's thrust and torque.
+        let mut aligned = x;
+        aligned.r = r.r_r * p.diag.r_d;
+        let (p, _) = paper.evaluate(&aligned, &r, &IntegratorState::zero());
+        let (s, _) = shaped.evaluate(&aligned, &r, &IntegratorState::zero());
+        assert_eq!(p.wrench, s.wrench);
+    }
+
+    #[test]
+    fn the_thrust_shaping_factor_is_continuously_differentiable_from_zero_to_one() {
+        let th = 30f64.to_radians();
+        assert_eq!(thrust_shaping_kappa(-0.5, th), (0.0, 0.0));
+        assert_eq!(thrust_shaping_kappa(0.0, th), (0.0, 0.0));
+        assert_eq!(thrust_shaping_kappa(1.0, th), (1.0, 0.0));
+        let c1 = th.cos();
+        let (k, dk) = thrust_shaping_kappa(c1 - 1e-9, th);
+        assert!((k - 1.0).abs() < 1e-8 && dk.abs() < 1e-6, "{k} {dk}");
+        let (k, dk) = thrust_shaping_kappa(1e-9, th);
+        assert!(k.abs() < 1e-8 && dk.abs() < 1e-6, "{k} {dk}");
+        for i in 1..100 {
+            let c = c1 * i as f64 / 100.0;
+            let (k, dk) = thrust_shaping_kappa(c, th);
+            let fd = (thrust_shaping_kappa(c + 1e-7, th).0 - thrust_shaping_kappa(c - 1e-7, th).0)
+                / 2e-7;
+            assert!((0.0..=1.0).contains(&k) && dk >= 0.0 && (dk - fd).abs() < 1e-6);
+        }
+    }
+
+    #[test]
+    fn the_integrator_is_held_while_the_attitude_error_is_large_and_runs_otherwise() {
+        let r = paper_reference(0.0);
+        let x = upside_down().x;
+        let mut held = recovery_gains(45.0, None);
+        let mut paper = paper_controller();
+        let out = held.step(&x, &r, 0.01);
+        assert!(so3::angle(&out.diag.r_e) > 45f64.to_radians());
+        assert!(out.diag.integrator_held);
+        assert_eq!(held.integrator(), IntegratorState::zero());
+        let (_, d) = held.evaluate(&x, &r, &IntegratorState::zero());
+        assert_eq!(d, IntegratorState::zero(), "held: no integrator dynamics");
+        // The paper's law integrates from the same state.
+        assert!(!paper.step(&x, &r, 0.01).diag.integrator_held);
+        assert_ne!(paper.integrator(), IntegratorState::zero());
+        // Aligned: the held law integrates exactly as the paper's.
+        let mut aligned = x;
+        aligned.r = r.r_r * out.diag.r_d;
+        let (mut a, mut b) = (recovery_gains(45.0, None), paper_controller());
+        let (oa, ob) = (a.step(&aligned, &r, 0.01), b.step(&aligned, &r, 0.01));
+        assert!(!oa.diag.integrator_held);
+        assert_eq!(oa.wrench, ob.wrench);
+        assert_eq!(a.integrator(), b.integrator());
+        assert_ne!(a.integrator(), IntegratorState::zero());
+    }
+
+    /// Remark 11 survives both: from upside down, with the hold and the shaping,
+    /// `|u| < u_bound` and `f ≥ f_r − m̂ u_bound > 0` along the whole recovery, and it converges.
+    #[test]
+    fn a_held_and_shaped_recovery_keeps_u_bounded_and_the_thrust_above_its_floor() {
+        let ctrl = recovery_gains(45.0, Some(30.0));
+        let cl = ClosedLoop {
+            ctrl,
+            traj: &PaperTrajectory,
+            body: Body::new(M_HAT, j_paper()),
+        };
+        let (mut u_max, mut f_margin, mut held) = (0.0_f64, f64::INFINITY, 0usize);
+        let end = cl.run(upside_down(), 2e-3, 40_000, |s, out| {
+            u_max = u_max.max(out.diag.u.norm());
+            let f_lo = cl.reference(s.t).f_r - M_HAT * ctrl.u_bound();
+            f_margin = f_margin.min(out.wrench.f - f_lo);
+            held += usize::from(out.diag.integrator_held);
+        });
+        let eps = epsilon(&end.x, &cl.reference(end.t));
+        eprintln!(
+            "held+shaped recovery: max |u| {u_max:.3} < {:.3}, min f − f_lo {f_margin:.2e} N, {held} held steps, eps at 80 s {eps:.2e}",
+            ctrl.u_bound()
+        );
+        assert!(u_max < ctrl.u_bound());
+        assert!(f_margin > -1e-9);
+        assert!(held > 100, "the hold engaged in {held} steps");
+        assert!(eps < 1e-4, "{eps:e}");
     }
 
     #[test]

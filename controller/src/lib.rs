@@ -14,6 +14,8 @@
 //!   the Remark 11 bound on `|u|`.
 //! - [`lee`]: the geometric controller of Lee, Leok and McClamroch (2010).
 //! - [`config`]: the `[controller]` configuration and [`AnyController`].
+//! - [`recovery`]: the least excursion a recovery from a start can have under the
+//!   law's structure (thrust floor, bounded `u`).
 //! - [`ladder`]: the failsafe ladder for a stale estimate (`[failsafe]`):
 //!   hold → descend → motors off.
 //!
@@ -35,6 +37,7 @@ pub mod law;
 pub mod lee;
 pub mod lefeber;
 pub mod node;
+pub mod recovery;
 pub mod reference;
 
 #[cfg(test)]

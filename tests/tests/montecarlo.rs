@@ -64,3 +64,45 @@ fn the_lee_baseline_drops_its_thrust_to_zero_from_upside_down_starts() {
     assert_eq!(lefeber.runs_with_thrust_at_floor, 0);
     assert!(lefeber.min_thrust_n > 1.0, "{}", lefeber.min_thrust_n);
 }
+
+fn tuned() -> Scenario {
+    Scenario::load(&se3_tests::stack::config("tuned.toml")).expect("config/tuned.toml is valid")
+}
+
+/// The recovery-tuned gains (config/tuned.toml) bring both upside-down starts back,
+/// with the thrust above zero, far closer than the paper's gains and within 1.5× of
+/// the least excursion the law's structure allows along each run's attitude history.
+#[test]
+fn the_tuned_gains_recover_from_both_upside_down_starts_within_the_excursion_bound() {
+    let tuned = montecarlo::run(&tuned(), 0, 0, 2, |_, _| {}).expect("runs");
+    let paper = montecarlo::run(
+        &Scenario::from_toml("", "paper").expect("valid"),
+        0,
+        0,
+        2,
+        |_, _| {},
+    )
+    .expect("runs");
+    assert_eq!(tuned.runs, 2);
+    for (t, p) in tuned.outcomes.iter().zip(&paper.outcomes) {
+        eprintln!(
+            "{:?}: tuned excursion {:.2} m (bound {:.2} m, two-phase {:.2} m), converged in {:?} s, min f {:.3} N; paper {:.2} m",
+            t.start,
+            t.max_position_excursion_m,
+            t.excursion_bound_m,
+            t.two_phase_bound_m,
+            t.convergence_time_s,
+            t.min_thrust_n,
+            p.max_position_excursion_m
+        );
+        assert!(t.converged, "{t:?}");
+        assert!(t.min_thrust_n > 0.0 && t.thrust_floor_ticks == 0, "{t:?}");
+        assert!(
+            t.max_position_excursion_m <= 1.5 * t.excursion_bound_m,
+            "{t:?}"
+        );
+        assert!(t.max_position_excursion_m < 0.5 * p.max_position_excursion_m);
+        // The bound is a lower bound: no run beats it.
+        assert!(p.max_position_excursion_m >= p.excursion_bound_m, "{p:?}");
+    }
+}

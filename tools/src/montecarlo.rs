@@ -9,6 +9,12 @@
 //! upside down, `R = diag(1,−1,−1)` and `diag(−1,1,−1)`, so the hardest starts
 //! are always in the sample. Random run `i` is seeded with `seed + i`: any run
 //! can be replayed alone with `--seed <its seed> --runs 1`.
+//!
+//! Every run also gets the least excursion the law's structure allows from its
+//! start ([`se3_controller::recovery`], docs/controller-math.md (R1)–(R6)): the
+//! structural bound, with the most braking Remark 11 permits and no thrust
+//! floor, given the time the run's own attitude recovery kept the thrust axis at
+//! or below the horizontal.
 
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -16,6 +22,9 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use nalgebra::{Matrix3, UnitQuaternion, Vector3, Vector4};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use se3_controller::recovery::{
+    self, AttitudeHistoryBound, RecoveryLimits, RecoveryStart, TiltIntegrals,
+};
 use se3_core::{RigidBodyState, so3};
 use serde::Serialize;
 
@@ -49,6 +58,13 @@ pub struct RunOutcome {
     pub initial_attitude_error_deg: f64,
     /// Control ticks at which the law's thrust hit its floor (`f ≤ 0` clipped).
     pub thrust_floor_ticks: u64,
+    /// The least excursion any gains of the law's structure allow from this start along
+    /// this run's attitude history (docs/controller-math.md (R7), structural limits), m.
+    pub excursion_bound_m: f64,
+    /// The two-phase closed form (R6) of the same (weaker: full braking from `t_r` on), m.
+    pub two_phase_bound_m: f64,
+    /// How long the thrust axis stayed at or below the horizontal from the start, s (`t_r`).
+    pub thrust_axis_down_s: f64,
 }
 
 /// The report (`--json`).
@@ -64,6 +80,13 @@ pub struct Report {
     pub worst_attitude_below_90deg_s: Option<f64>,
     pub min_thrust_n: f64,
     pub max_position_excursion_m: f64,
+    /// The largest structural excursion bound over the runs (R7), m.
+    pub max_excursion_bound_m: f64,
+    /// `max_position_excursion_m / max_excursion_bound_m`.
+    pub excursion_over_bound: f64,
+    /// The largest ratio of a run's excursion to its own bound, and that run's start.
+    pub worst_run_excursion_over_bound: f64,
+    pub worst_run_excursion_over_bound_start: Option<Start>,
     /// Runs in which the law's thrust hit its floor at least once.
     pub runs_with_thrust_at_floor: usize,
     /// The starts that did not converge (random ones with their seed).
@@ -128,18 +151,116 @@ pub fn uniform_rotation(rng: &mut impl Rng) -> Matrix3<f64> {
     }
 }
 
-/// Runs one start and reports its outcome.
-pub fn run_one(scenario: &Scenario, start: Start) -> Result<RunOutcome, SimError> {
+/// The scenario a Monte Carlo run flies: the run duration, and the model-matched
+/// vehicle unless `montecarlo.model_matched = false`.
+pub fn run_scenario(scenario: &Scenario) -> Scenario {
     let mut sc = scenario.clone();
     sc.sim.duration_s = scenario.montecarlo.duration_s;
     if scenario.montecarlo.model_matched {
         sc.vehicle.mass_kg = sc.controller.mass_kg;
     }
-    let mut lp = Loop::new(&sc)?;
+    sc
+}
+
+/// The structural limits of the excursion bounds over a run of the reference,
+/// with Remark 11's limit `u_bound = f_r_min / m̂` and no thrust floor (`f_min = 0`).
+#[derive(Clone, Debug)]
+pub struct StructuralLimits {
+    /// `ḡ` (R2) and `a_b` (R5) for (R6).
+    pub limits: RecoveryLimits,
+    /// Per control tick: `g − ρ_r''_z` and `f_max / m = (f_r + m̂ u_bound)/m` for (R7).
+    pub per_tick: Vec<[f64; 2]>,
+}
+
+/// Samples the reference at every control tick of `lp`'s run for [`StructuralLimits`].
+pub fn structural_limits(lp: &Loop, mass_kg: f64) -> Result<StructuralLimits, SimError> {
+    let u_limit = lp.preflight.u_limit_m_s2;
+    let (mut g_bar, mut brake) = (f64::INFINITY, f64::NEG_INFINITY);
+    let mut per_tick = Vec::with_capacity(lp.ticks as usize + 1);
+    for k in 0..=lp.ticks {
+        let r = lp.reference(k as f64 * lp.dt)?;
+        let g_rel = lp.g - r.rho_r[2].z;
+        g_bar = g_bar.min(g_rel);
+        brake = brake.max(recovery::brake_at(
+            r.f_r,
+            r.r_r[(2, 2)],
+            u_limit,
+            lp.m_hat,
+            mass_kg,
+        ));
+        per_tick.push([g_rel, (r.f_r + lp.m_hat * u_limit) / mass_kg]);
+    }
+    Ok(StructuralLimits {
+        limits: RecoveryLimits {
+            g_bar_m_s2: g_bar.max(0.0),
+            f_min_per_mass_m_s2: 0.0,
+            brake_m_s2: brake,
+        },
+        per_tick,
+    })
+}
+
+/// The structural excursion bounds of a run from its records: (R6), (R7) and `t_r`.
+pub fn excursion_bounds(
+    records: &[crate::metrics::TickRecord],
+    rho_r_dot0: &Vector3<f64>,
+    structural: &StructuralLimits,
+) -> (f64, f64, f64) {
+    let Some(first) = records.first() else {
+        return (0.0, 0.0, 0.0);
+    };
+    let x0 = &first.state;
+    let (e0, w0) = (x0.rho - first.rho_r, x0.r * x0.nu - rho_r_dot0);
+    let mut history = AttitudeHistoryBound::new(&e0, &w0);
+    for (r, [g_rel, f_max]) in records.iter().zip(&structural.per_tick) {
+        history.push(
+            r.t,
+            AttitudeHistoryBound::alpha(r.state.r[(2, 2)], *g_rel, 0.0, *f_max),
+        );
+    }
+    let limits = &structural.limits;
+    let mut tilt = TiltIntegrals::default();
+    for r in records {
+        tilt.push(r.t, r.state.r[(2, 2)]);
+        if r.state.r[(2, 2)] > 0.0 {
+            break;
+        }
+    }
+    let start = RecoveryStart {
+        e0,
+        w0,
+        t_r: tilt.t_r,
+        tilt_integral_s: tilt.integral,
+        tilt_moment_s2: tilt.moment(),
+    };
+    (
+        recovery::least_excursion(&start, limits).bound_m,
+        history.bound_m,
+        tilt.t_r,
+    )
+}
+
+/// Runs one start and reports its outcome.
+pub fn run_one(scenario: &Scenario, start: Start) -> Result<RunOutcome, SimError> {
+    let sc = run_scenario(scenario);
+    let lp = Loop::new(&sc)?;
+    let limits = structural_limits(&lp, sc.vehicle.mass_kg)?;
+    run_one_with(scenario, start, lp, &limits)
+}
+
+fn run_one_with(
+    scenario: &Scenario,
+    start: Start,
+    mut lp: Loop,
+    limits: &StructuralLimits,
+) -> Result<RunOutcome, SimError> {
     let rho_r0 = lp.reference(0.0)?.rho_r[0];
     let x0 = initial_state(scenario, start, rho_r0);
     lp.plant.set_state(x0);
-    let r_r0 = lp.reference(0.0)?.r_r;
+    let (r_r0, rho_r_dot0) = {
+        let r0 = lp.reference(0.0)?;
+        (r0.r_r, r0.rho_r[1])
+    };
     let initial_attitude_error_deg = so3::angle(&(r_r0.transpose() * x0.r)).to_degrees();
     let run = lp.run(true, scenario.montecarlo.converged_epsilon, |_| {})?;
     let attitude_below_90deg_s = run
@@ -147,6 +268,8 @@ pub fn run_one(scenario: &Scenario, start: Start) -> Result<RunOutcome, SimError
         .iter()
         .find(|r| r.att_ref_err_rad < std::f64::consts::FRAC_PI_2)
         .map(|r| r.t);
+    let (two_phase_bound_m, excursion_bound_m, thrust_axis_down_s) =
+        excursion_bounds(&run.records, &rho_r_dot0, limits);
     let s = &run.summary;
     Ok(RunOutcome {
         start,
@@ -158,6 +281,9 @@ pub fn run_one(scenario: &Scenario, start: Start) -> Result<RunOutcome, SimError
         max_position_excursion_m: s.max_position_error_m,
         initial_attitude_error_deg,
         thrust_floor_ticks: s.thrust_floor_ticks,
+        excursion_bound_m,
+        two_phase_bound_m,
+        thrust_axis_down_s,
     })
 }
 
@@ -171,8 +297,11 @@ pub fn run(
     progress: impl Fn(usize, usize) + Sync,
 ) -> Result<Report, SimError> {
     let start = std::time::Instant::now();
-    // Fail fast on a bad scenario before spawning threads.
+    // Fail fast on a bad scenario before spawning threads; the limits of the
+    // bound are the same for every run.
     Loop::new(scenario)?;
+    let sc = run_scenario(scenario);
+    let limits = structural_limits(&Loop::new(&sc)?, sc.vehicle.mass_kg)?;
     let mut starts: Vec<Start> = (0..runs)
         .map(|i| Start::Random {
             seed: seed.wrapping_add(i as u64),
@@ -194,7 +323,8 @@ pub fn run(
                     if i >= total {
                         break;
                     }
-                    let outcome = run_one(scenario, starts[i]);
+                    let outcome = Loop::new(&sc)
+                        .and_then(|lp| run_one_with(scenario, starts[i], lp, &limits));
                     if let Ok(mut r) = results.lock() {
                         r[i] = Some(outcome);
                     }
@@ -215,6 +345,19 @@ pub fn run(
     let converged = outcomes.iter().filter(|o| o.converged).count();
     // A converged run always has a convergence time (ε ended below the threshold).
     let max_opt = |it: &mut dyn Iterator<Item = Option<f64>>| it.flatten().reduce(f64::max);
+    let max_position_excursion_m = outcomes
+        .iter()
+        .map(|o| o.max_position_excursion_m)
+        .fold(0.0, f64::max);
+    let max_excursion_bound_m = outcomes
+        .iter()
+        .map(|o| o.excursion_bound_m)
+        .fold(0.0, f64::max);
+    let worst_ratio = outcomes
+        .iter()
+        .map(|o| (o.max_position_excursion_m / o.excursion_bound_m, o.start))
+        .filter(|(r, _)| r.is_finite())
+        .reduce(|a, b| if b.0 > a.0 { b } else { a });
     Ok(Report {
         controller: scenario.controller.kind_name().to_string(),
         runs: total,
@@ -235,10 +378,11 @@ pub fn run(
             .iter()
             .map(|o| o.min_thrust_n)
             .fold(f64::INFINITY, f64::min),
-        max_position_excursion_m: outcomes
-            .iter()
-            .map(|o| o.max_position_excursion_m)
-            .fold(0.0, f64::max),
+        max_position_excursion_m,
+        max_excursion_bound_m,
+        excursion_over_bound: max_position_excursion_m / max_excursion_bound_m,
+        worst_run_excursion_over_bound: worst_ratio.map_or(f64::NAN, |w| w.0),
+        worst_run_excursion_over_bound_start: worst_ratio.map(|w| w.1),
         runs_with_thrust_at_floor: outcomes.iter().filter(|o| o.thrust_floor_ticks > 0).count(),
         non_converged: outcomes
             .iter()

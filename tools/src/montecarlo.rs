@@ -58,6 +58,8 @@ pub struct RunOutcome {
     pub initial_attitude_error_deg: f64,
     /// Control ticks at which the law's thrust hit its floor (`f ≤ 0` clipped).
     pub thrust_floor_ticks: u64,
+    /// Control ticks at which the actuator limited a rotor (limits enabled only).
+    pub saturated_ticks: u64,
     /// The least excursion any gains of the law's structure allow from this start along
     /// this run's attitude history (docs/controller-math.md (R7), structural limits), m.
     pub excursion_bound_m: f64,
@@ -89,6 +91,10 @@ pub struct Report {
     pub worst_run_excursion_over_bound_start: Option<Start>,
     /// Runs in which the law's thrust hit its floor at least once.
     pub runs_with_thrust_at_floor: usize,
+    /// Runs in which the actuator limited a rotor at least once, and the fraction of
+    /// all control ticks at which it did.
+    pub runs_with_rotor_limits: usize,
+    pub rotor_limited_tick_fraction: f64,
     /// The starts that did not converge (random ones with their seed).
     pub non_converged: Vec<Start>,
     /// Seeds of the random runs that did not converge (replay: `--seed <seed> --runs 1`).
@@ -281,6 +287,7 @@ fn run_one_with(
         max_position_excursion_m: s.max_position_error_m,
         initial_attitude_error_deg,
         thrust_floor_ticks: s.thrust_floor_ticks,
+        saturated_ticks: s.saturated_ticks,
         excursion_bound_m,
         two_phase_bound_m,
         thrust_axis_down_s,
@@ -384,6 +391,10 @@ pub fn run(
         worst_run_excursion_over_bound: worst_ratio.map_or(f64::NAN, |w| w.0),
         worst_run_excursion_over_bound_start: worst_ratio.map(|w| w.1),
         runs_with_thrust_at_floor: outcomes.iter().filter(|o| o.thrust_floor_ticks > 0).count(),
+        runs_with_rotor_limits: outcomes.iter().filter(|o| o.saturated_ticks > 0).count(),
+        rotor_limited_tick_fraction: outcomes.iter().map(|o| o.saturated_ticks).sum::<u64>() as f64
+            / (total.max(1) as f64
+                * (scenario.montecarlo.duration_s / scenario.control_period_s()).round().max(1.0)),
         non_converged: outcomes
             .iter()
             .filter(|o| !o.converged)

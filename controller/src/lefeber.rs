@@ -32,6 +32,18 @@
 //! (zero-order hold of the sample, as a sampled controller sees them). For a
 //! continuous-time closed loop use [`LefeberController::evaluate`], which returns
 //! `(P_e', p_e')` so the caller integrates them with the plant.
+//!
+//! ## Recovery: thrust shaping and integrator hold (both off by default)
+//! The paper's `f = |T|` (16) is applied along the current body axis; upside down
+//! that axis points down and the vehicle is pushed down the harder the position
+//! loop asks for thrust. With `thrust_shaping_rad = Some(θ_s)` the applied thrust is
+//! `f = f_lo + (|T| − f_lo) κ(e3ᵀ R_e e3)` ([`thrust_shaping_kappa`], C¹, 1 within
+//! `θ_s` of `f_d`, 0 from 90° on) with `f_lo = min(floor, f_r − m̂ u_bound)`, and the
+//! derivative chain follows it (`f'` through `κ'(c) c'`, `c' = e3ᵀ R_e S(ω_e) e3`), so
+//! `ω_d, ω_d'` stay exact. With `integrator_hold_rad < π`, `P_e, p_e` are held while
+//! `|log R_e|` exceeds it (anti-windup); this pauses the integrator's time, so the
+//! Remark 11 bound [`LefeberController::u_bound`] still holds. Math doc, "Where the
+//! paper's excursion comes from, and a bounded recovery".
 
 use nalgebra::{Matrix2, Matrix3, Matrix6, RealField, SMatrix, Vector2, Vector3};
 use num_dual::{Dual2_64, Dual64};
@@ -533,7 +545,7 @@ impl LefeberController {
                 ),
             });
         }
-        if !(gains.thrust_shaping_floor_n > 0.0) {
+        if gains.thrust_shaping_floor_n.is_nan() || gains.thrust_shaping_floor_n <= 0.0 {
             return Err(ConfigError::NotPositive {
                 field: "controller.lefeber.thrust_shaping_floor_n".into(),
                 value: gains.thrust_shaping_floor_n,

@@ -1,5 +1,5 @@
 //! The least excursion a recovery can have under the paper's structure
-//! (docs/controller-math.md, "The least excursion of a recovery", (R1)–(R6)).
+//! (docs/controller-math.md, "The least excursion of a recovery", (R1)–(R7)).
 //!
 //! The paper's law keeps its thrust at or above a floor `f_min > 0` (Remark 11) and
 //! its virtual input bounded, `|u| ≤ u_bound`. From a start with the thrust axis at or
@@ -7,7 +7,8 @@
 //! (phase 1, `0 ≤ t ≤ t_r`), and then brakes with a bounded vertical acceleration
 //! relative to the reference (phase 2). [`least_excursion`] is the smallest
 //! `max_t |ρ(t) − ρ_r(t)|` that any gain set with these two properties can reach
-//! from the start, given how long the attitude takes to bring the thrust axis up.
+//! from the start, given how long the attitude takes to bring the thrust axis up;
+//! [`AttitudeHistoryBound`] (R7) the same along a whole attitude history.
 //!
 //! Plain functions, no state: the callers (the Monte Carlo, the tuning run) fill
 //! [`RecoveryStart`] from a run and [`RecoveryLimits`] from the gains or from

@@ -394,7 +394,9 @@ pub fn run(
         runs_with_rotor_limits: outcomes.iter().filter(|o| o.saturated_ticks > 0).count(),
         rotor_limited_tick_fraction: outcomes.iter().map(|o| o.saturated_ticks).sum::<u64>() as f64
             / (total.max(1) as f64
-                * (scenario.montecarlo.duration_s / scenario.control_period_s()).round().max(1.0)),
+                * (scenario.montecarlo.duration_s / scenario.control_period_s())
+                    .round()
+                    .max(1.0)),
         non_converged: outcomes
             .iter()
             .filter(|o| !o.converged)

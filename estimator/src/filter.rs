@@ -1637,7 +1637,7 @@ mod tests {
                 *k >= SPIKE_TICK && (*p > POSITION_BOUND_M || *v > VELOCITY_BOUND_M_S)
             })
             .map(|(k, _, _)| *k)
-            .last();
+            .next_back();
         let fixes_to_recover =
             last_bad.map_or(0, |kb| fix_ticks.iter().filter(|&&k| k <= kb).count());
         let max = |range: &dyn Fn(usize) -> bool| {

@@ -614,7 +614,11 @@ mod tests {
                 assert!(known.contains(&topic), "{id}: {path}");
                 seen += 1;
             }
-            for topic in panel["topics"].as_object().into_iter().flat_map(|m| m.keys()) {
+            for topic in panel["topics"]
+                .as_object()
+                .into_iter()
+                .flat_map(|m| m.keys())
+            {
                 assert!(known.contains(&topic.as_str()), "{id}: {topic}");
                 seen += 1;
             }

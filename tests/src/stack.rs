@@ -12,13 +12,15 @@ use se3_tools::cli::ScenarioArgs;
 use se3_tools::run::{RunArgs, RunOutcome};
 
 /// The binaries a process test spawns.
-pub const BINARIES: [&str; 6] = [
+pub const BINARIES: [&str; 8] = [
     "se3",
     "se3-plant",
     "se3-sensors",
     "se3-estimator",
     "se3-controller",
     "se3-sim-driver",
+    "se3-mavlink",
+    "se3-hil-sim",
 ];
 
 /// `target/release` (the test executable lives in `target/release/deps`).
@@ -46,6 +48,11 @@ pub fn config(name: &str) -> PathBuf {
 /// Builds the stack's binaries once per test process (`cargo test` builds only
 /// the binaries of the package under test; these belong to other packages), and
 /// fails with a clear message if that is impossible and they are missing.
+///
+/// It asks for what `cargo test --workspace` builds (every binary, with the
+/// dev-dependencies' features): a `-p` subset or `--bins` alone would resolve
+/// the dependencies' features differently, compile them once more and relink
+/// every binary, in every test binary that calls this.
 pub fn ensure_binaries() -> PathBuf {
     static BUILT: OnceLock<Result<(), String>> = OnceLock::new();
     let dir = bin_dir();
@@ -53,13 +60,15 @@ pub fn ensure_binaries() -> PathBuf {
         let release = dir.file_name().is_some_and(|n| n == "release");
         let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".to_string());
         let mut cmd = Command::new(cargo);
-        cmd.current_dir(workspace_dir())
-            .args(["build", "--quiet", "--bins"]);
+        cmd.current_dir(workspace_dir()).args([
+            "build",
+            "--quiet",
+            "--workspace",
+            "--bins",
+            "--tests",
+        ]);
         if release {
             cmd.arg("--release");
-        }
-        for p in ["se3-tools", "se3-plant", "se3-estimator", "se3-controller"] {
-            cmd.args(["-p", p]);
         }
         match cmd.status() {
             Ok(s) if s.success() => Ok(()),

@@ -128,6 +128,7 @@ mod tests {
             failures: Vec::new(),
             restarts: Vec::new(),
             processes: Default::default(),
+            recording: None,
         }
     }
 

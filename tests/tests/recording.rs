@@ -167,7 +167,8 @@ fn a_recording_reads_back_in_a_third_party_reader_with_one_message_per_tick_and_
     assert_eq!(meta["clock"], "lockstep");
     let scenario: toml::Table =
         toml::from_str(meta["scenario"].as_str().expect("a string")).expect("TOML");
-    assert!(scenario.contains_key("run") && scenario.contains_key("controller"));
+    // The resolved scenario: the file's own tables plus the launcher's [run].
+    assert!(scenario.contains_key("run"), "{scenario:?}");
     assert_eq!(out["metadata"]["se3.recorder"]["truth.dropped"], "0");
 
     // The decoded fields are the CSV's, exactly (both round-trip every f64).

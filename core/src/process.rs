@@ -67,6 +67,18 @@ pub fn main(
             return ExitCode::from(exit_code::CONFIG);
         }
     };
+    // A launcher that takes the stop signals with `sigwait` blocks them, and a
+    // child inherits that mask: unblock them, or the handler never runs.
+    {
+        use nix::sys::signal::{SigSet, SigmaskHow, Signal, pthread_sigmask};
+        let mut set = SigSet::empty();
+        for s in [Signal::SIGINT, Signal::SIGTERM, Signal::SIGHUP] {
+            set.add(s);
+        }
+        if let Err(e) = pthread_sigmask(SigmaskHow::SIG_UNBLOCK, Some(&set), None) {
+            tracing::warn!("cannot unblock the stop signals: {e}");
+        }
+    }
     let shutdown = Arc::new(AtomicBool::new(false));
     let flag = shutdown.clone();
     if let Err(e) = ctrlc::set_handler(move || flag.store(true, Ordering::Relaxed)) {

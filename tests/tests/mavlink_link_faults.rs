@@ -352,12 +352,8 @@ impl Flight {
 
 fn fly(tag: &str, fault: Fault) -> Flight {
     let _one_at_a_time = stack::exclusive();
+    // Asserts every binary, se3-mavlink included, is there.
     let dir = stack::ensure_binaries();
-    assert!(
-        dir.join("se3-mavlink").is_file(),
-        "se3-mavlink missing in {}: cargo build --release --workspace",
-        dir.display()
-    );
     let listener = TcpListener::bind("127.0.0.1:0").expect("a free port");
     let port = listener.local_addr().expect("addr").port();
     let config = scenario(tag, port);

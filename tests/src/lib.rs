@@ -1,2 +1,3 @@
 //! Cross-crate tests live in tests/.
+pub mod monitor;
 pub mod stack;

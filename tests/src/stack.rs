@@ -133,6 +133,12 @@ pub fn run_args(config: &Path, tag: &str) -> RunArgs {
     }
 }
 
+/// `config/stack.toml` plus `extra` tables, written as the test's own file.
+pub fn config_with(tag: &str, extra: &str) -> PathBuf {
+    let base = std::fs::read_to_string(config("stack.toml")).expect("config/stack.toml");
+    write_config(tag, &format!("{base}\n{extra}"))
+}
+
 /// Writes a config file for a test into the temp dir.
 pub fn write_config(tag: &str, text: &str) -> PathBuf {
     let path = std::env::temp_dir().join(format!("{}.toml", unique(tag)));
@@ -275,4 +281,33 @@ pub fn signal(pid: i32, sig: i32) {
         .status()
         .expect("run kill");
     assert!(status.success(), "kill -{sig} {pid} failed");
+}
+
+/// config/mavlink.toml for `duration_s`, the driver pointed at `tcpout:127.0.0.1:<port>`; `edit` edits
+/// `[mavlink]`, `edit_file` the whole file.
+pub fn mavlink_scenario(
+    tag: &str,
+    port: u16,
+    duration_s: f64,
+    edit: impl FnOnce(&mut toml::Table),
+    edit_file: impl FnOnce(&mut toml::Table),
+) -> PathBuf {
+    let text = std::fs::read_to_string(config("mavlink.toml")).expect("config/mavlink.toml");
+    let mut table: toml::Table = toml::from_str(&text).expect("toml");
+    edit_file(&mut table);
+    let sim = table
+        .get_mut("sim")
+        .and_then(toml::Value::as_table_mut)
+        .expect("[sim]");
+    sim.insert("duration_s".into(), toml::Value::Float(duration_s));
+    let mav = table
+        .get_mut("mavlink")
+        .and_then(toml::Value::as_table_mut)
+        .expect("[mavlink]");
+    mav.insert(
+        "transport".into(),
+        toml::Value::String(format!("tcpout:127.0.0.1:{port}")),
+    );
+    edit(mav);
+    write_config(tag, &toml::to_string(&table).expect("serialise"))
 }

@@ -10,79 +10,16 @@
 //! Figures are printed (`eprintln!`, run with `--nocapture`); bounds are
 //! ratios to the same run's own pre-fault flight or generous absolute levels.
 
-use std::path::PathBuf;
-use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::Duration;
-
-use iceoryx2::prelude::ipc;
-use se3_core::msg::{Mode, ProcessKind, Status};
-use se3_core::services;
+use se3_core::msg::{Mode, ProcessKind};
+use se3_tests::monitor::Monitor;
 use se3_tests::stack;
 use se3_tools::run::RunOutcome;
-
-/// `config/stack.toml` plus `extra` tables.
-fn config_with(tag: &str, extra: &str) -> PathBuf {
-    let base = std::fs::read_to_string(stack::config("stack.toml")).expect("config/stack.toml");
-    stack::write_config(tag, &format!("{base}\n{extra}"))
-}
 
 /// The `[faults]` entry: the accelerometer clipped for `count` samples from `from_tick`.
 fn clipped(from_tick: u64, count: u64) -> String {
     format!(
         "[[faults.inject]]\ntopic = \"imu\"\nkind = \"saturated_accel\"\nfrom_tick = {from_tick}\ncount = {count}\n"
     )
-}
-
-/// The estimator's modes in the order a status monitor saw them (repeats collapsed).
-struct EstimatorModes {
-    stop: Arc<AtomicBool>,
-    thread: std::thread::JoinHandle<Vec<Mode>>,
-}
-
-impl EstimatorModes {
-    fn start(tag: &str) -> Self {
-        let name = stack::unique(tag);
-        let stop = Arc::new(AtomicBool::new(false));
-        let flag = stop.clone();
-        let (ready_tx, ready_rx) = std::sync::mpsc::channel();
-        let thread = std::thread::spawn(move || {
-            let cfg = services::iceoryx_config(Some(&stack::prefix_of(&name))).expect("prefix");
-            let node = services::create_node::<ipc::Service>(&cfg, &name, ProcessKind::Other)
-                .expect("monitor node");
-            let inlet = services::open_channel::<ipc::Service, Status>(&node, &name)
-                .expect("status")
-                .inlet(256)
-                .expect("status subscriber");
-            ready_tx.send(()).expect("ready");
-            let mut modes: Vec<Mode> = Vec::new();
-            loop {
-                let stopping = flag.load(Ordering::Relaxed);
-                inlet.wait(Duration::from_millis(10)).expect("wait");
-                while let Some(s) = inlet.take().expect("take") {
-                    if s.process_kind() == Ok(ProcessKind::Estimator)
-                        && let Ok(mode) = s.mode_kind()
-                        && modes.last() != Some(&mode)
-                    {
-                        modes.push(mode);
-                    }
-                }
-                if stopping {
-                    break;
-                }
-            }
-            modes
-        });
-        ready_rx
-            .recv_timeout(Duration::from_secs(10))
-            .expect("the monitor subscribed");
-        Self { stop, thread }
-    }
-
-    fn finish(self) -> Vec<Mode> {
-        self.stop.store(true, Ordering::Relaxed);
-        self.thread.join().expect("monitor thread")
-    }
 }
 
 /// Largest estimator error `|ρ̂ − ρ|` and commanded torque `|τ|` over `t ∈ [from, to)`.
@@ -97,11 +34,11 @@ fn max_errors(run: &RunOutcome, from: f64, to: f64) -> (f64, f64) {
 }
 
 fn clipped_run(tag: &str, from_tick: u64, count: u64, duration: f64) -> (RunOutcome, Vec<Mode>) {
-    let mut args = stack::run_args(&config_with(tag, &clipped(from_tick, count)), tag);
+    let mut args = stack::run_args(&stack::config_with(tag, &clipped(from_tick, count)), tag);
     args.scenario.duration = Some(duration);
-    let monitor = EstimatorModes::start(tag);
+    let monitor = Monitor::start(tag);
     let run = stack::launch(&args);
-    (run, monitor.finish())
+    (run, monitor.finish().modes_of(ProcessKind::Estimator))
 }
 
 /// Checks a run whose accelerometer clipped from 5 s on for `count` samples.
@@ -181,9 +118,9 @@ fn the_paper_scenario_declares_no_divergence_in_30_s() {
     let tag = "enodiv";
     let mut args = stack::run_args(&stack::config("stack.toml"), tag);
     args.scenario.duration = Some(30.0);
-    let monitor = EstimatorModes::start(tag);
+    let monitor = Monitor::start(tag);
     let run = stack::launch(&args);
-    let modes = monitor.finish();
+    let modes = monitor.finish().modes_of(ProcessKind::Estimator);
     let s = &run.summary;
     eprintln!(
         "paper scenario 30 s: clipped {}, divergences {}, recoveries {}, resets {}, modes {modes:?}, estimator RMS {:.4} m",

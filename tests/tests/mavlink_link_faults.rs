@@ -25,7 +25,7 @@
 
 use std::io::Read;
 use std::net::TcpListener;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
@@ -212,26 +212,6 @@ fn fake_simulator(
     })
 }
 
-/// config/mavlink.toml for `DURATION_S` in realtime, the driver pointed at `port`.
-fn scenario(tag: &str, port: u16) -> PathBuf {
-    let text = std::fs::read_to_string(stack::config("mavlink.toml")).expect("config/mavlink.toml");
-    let mut table: toml::Table = toml::from_str(&text).expect("toml");
-    let sim = table
-        .get_mut("sim")
-        .and_then(toml::Value::as_table_mut)
-        .expect("[sim]");
-    sim.insert("duration_s".into(), toml::Value::Float(DURATION_S));
-    let mav = table
-        .get_mut("mavlink")
-        .and_then(toml::Value::as_table_mut)
-        .expect("[mavlink]");
-    mav.insert(
-        "transport".into(),
-        toml::Value::String(format!("tcpout:127.0.0.1:{port}")),
-    );
-    stack::write_config(tag, &toml::to_string(&table).expect("serialise"))
-}
-
 /// The controller's and the driver's statuses, read from the status topic
 /// while the run goes on.
 struct ControllerWatch {
@@ -356,7 +336,7 @@ fn fly(tag: &str, fault: Fault) -> Flight {
     let dir = stack::ensure_binaries();
     let listener = TcpListener::bind("127.0.0.1:0").expect("a free port");
     let port = listener.local_addr().expect("addr").port();
-    let config = scenario(tag, port);
+    let config = stack::mavlink_scenario(tag, port, DURATION_S, |_| {}, |_| {});
     let stop = Arc::new(AtomicBool::new(false));
     let simulator = fake_simulator(listener, &config, fault, stop.clone());
     let (name, prefix) = (stack::unique(tag), stack::prefix_of(&stack::unique(tag)));

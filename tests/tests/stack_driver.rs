@@ -136,7 +136,7 @@ fn check(tag: &str, extra: &[&str]) -> driver_check::Report {
         driver,
     };
     let report = driver_check::run(&args, &AtomicBool::new(false)).expect("the check runs");
-    driver_check::print(&report);
+    driver_check::print(&report).expect("print the report");
     report
 }
 

@@ -61,36 +61,7 @@ fn free_port() -> u16 {
 
 /// config/mavlink.toml for `DURATION_S`, pointed at `port`, edited by `edit` (on `[mavlink]`).
 fn scenario(tag: &str, port: u16, edit: impl FnOnce(&mut toml::Table)) -> PathBuf {
-    scenario_for(tag, port, DURATION_S, edit, |_| {})
-}
-
-/// config/mavlink.toml for `duration_s`, pointed at `port`; `edit` edits
-/// `[mavlink]`, `edit_file` the whole file.
-fn scenario_for(
-    tag: &str,
-    port: u16,
-    duration_s: f64,
-    edit: impl FnOnce(&mut toml::Table),
-    edit_file: impl FnOnce(&mut toml::Table),
-) -> PathBuf {
-    let text = std::fs::read_to_string(stack::config("mavlink.toml")).expect("config/mavlink.toml");
-    let mut table: toml::Table = toml::from_str(&text).expect("toml");
-    edit_file(&mut table);
-    let sim = table
-        .get_mut("sim")
-        .and_then(toml::Value::as_table_mut)
-        .expect("[sim]");
-    sim.insert("duration_s".into(), toml::Value::Float(duration_s));
-    let mav = table
-        .get_mut("mavlink")
-        .and_then(toml::Value::as_table_mut)
-        .expect("[mavlink]");
-    mav.insert(
-        "transport".into(),
-        toml::Value::String(format!("tcpout:127.0.0.1:{port}")),
-    );
-    edit(mav);
-    stack::write_config(tag, &toml::to_string(&table).expect("serialise"))
+    stack::mavlink_scenario(tag, port, DURATION_S, edit, |_| {})
 }
 
 fn start_sim(dir: &Path, config: &Path, port: u16) -> Child {
@@ -149,7 +120,7 @@ fn native(tag: &str) -> RunOutcome {
 }
 
 fn native_for(tag: &str, duration_s: f64) -> RunOutcome {
-    let cfg = scenario_for(tag, 1, duration_s, |_| {}, |_| {});
+    let cfg = stack::mavlink_scenario(tag, 1, duration_s, |_| {}, |_| {});
     let mut args = stack::run_args(&cfg, tag);
     args.plant = Some("sim".into());
     stack::launch(&args)
@@ -306,7 +277,7 @@ fn a_killed_mavlink_driver_is_restarted_and_the_flight_goes_on() {
     // The same run uninterrupted, for a tick-by-tick comparison.
     let (whole, whole_line, _) = {
         let port = free_port();
-        let simulator = scenario_for("mrus", port, RESTART_DURATION_S, |_| {}, |_| {});
+        let simulator = stack::mavlink_scenario("mrus", port, RESTART_DURATION_S, |_| {}, |_| {});
         let sim = start_sim(&dir, &simulator, port);
         let mut args = stack::run_args(&simulator, "mru");
         args.plant = Some("mavlink".into());
@@ -318,8 +289,9 @@ fn a_killed_mavlink_driver_is_restarted_and_the_flight_goes_on() {
     assert!(whole_line.contains("0 reconnections"), "{whole_line}");
 
     let port = free_port();
-    let simulator = scenario_for("mrs", port, RESTART_DURATION_S, |_| {}, |_| {});
-    let driver = scenario_for("mrd", port, RESTART_DURATION_S, |_| {}, restart_the_driver);
+    let simulator = stack::mavlink_scenario("mrs", port, RESTART_DURATION_S, |_| {}, |_| {});
+    let driver =
+        stack::mavlink_scenario("mrd", port, RESTART_DURATION_S, |_| {}, restart_the_driver);
     let sim = start_sim(&dir, &simulator, port);
     let tag = "mrd";
     let (name, prefix) = (stack::unique(tag), stack::prefix_of(&stack::unique(tag)));
@@ -477,7 +449,7 @@ fn a_killed_mavlink_driver_is_restarted_and_the_flight_goes_on() {
 fn a_vehicle_whose_state_dies_with_it_is_refused_a_restart() {
     let stop = AtomicBool::new(false);
     let refused = |tag: &str, plant: String, edit: fn(&mut toml::Table)| {
-        let cfg = scenario_for(tag, 1, 1.0, |_| {}, edit);
+        let cfg = stack::mavlink_scenario(tag, 1, 1.0, |_| {}, edit);
         let mut args = stack::run_args(&cfg, tag);
         args.plant = Some(plant);
         match se3_tools::run::launch(&args, &stop) {

@@ -89,7 +89,11 @@ fn topics_echo_and_hz_decode_and_time_a_running_stack() {
     };
     assert_eq!(row("command")["publishers"], 1);
     // The plant and the launcher read the commands.
-    assert!(row("command")["subscribers"].as_u64().expect("a count") >= 2);
+    assert!(
+        row("command")["subscribers"].as_u64().expect("a count") >= 2,
+        "{}",
+        row("command")
+    );
     assert!(row("truth")["rate_hz"].as_f64().expect("a rate") > 300.0);
     let nodes = report["nodes"].as_object().expect("a map");
     for kind in ["plant", "sensors", "estimator", "controller", "launcher"] {

@@ -83,18 +83,37 @@ pub fn write_csv(path: &Path, records: &[TickRecord]) -> Result<()> {
     Ok(())
 }
 
+/// `println!` that returns the write's error instead of panicking (a closed pipe:
+/// `se3 echo imu | head -3`); the caller's `?` passes it on, and `se3` ends
+/// quietly when its reader has gone (see [`is_broken_pipe`]).
+#[macro_export]
+macro_rules! outln {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        writeln!(std::io::stdout().lock(), $($arg)*)
+    }};
+}
+
+/// Whether an error comes from writing to a pipe whose reader has gone.
+pub fn is_broken_pipe(e: &anyhow::Error) -> bool {
+    e.chain().any(|c| {
+        c.downcast_ref::<std::io::Error>()
+            .is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe)
+    })
+}
+
 /// Prints a serialisable summary as `key: value` lines, one per field.
 pub fn print_human(title: &str, value: &impl serde::Serialize) -> Result<()> {
-    println!("{title}");
+    crate::outln!("{title}")?;
     if let serde_json::Value::Object(map) = serde_json::to_value(value)? {
         for (k, v) in map {
             match v {
                 serde_json::Value::Number(n) => match n.as_f64() {
-                    Some(x) if n.is_f64() => println!("  {k:<28} {x:.6}"),
-                    _ => println!("  {k:<28} {n}"),
+                    Some(x) if n.is_f64() => crate::outln!("  {k:<28} {x:.6}")?,
+                    _ => crate::outln!("  {k:<28} {n}")?,
                 },
-                serde_json::Value::Null => println!("  {k:<28} -"),
-                other => println!("  {k:<28} {other}"),
+                serde_json::Value::Null => crate::outln!("  {k:<28} -")?,
+                other => crate::outln!("  {k:<28} {other}")?,
             }
         }
     }

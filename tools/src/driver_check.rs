@@ -635,22 +635,25 @@ fn drain_status(
 }
 
 /// Prints the report as a table.
-pub fn print(report: &Report) {
-    println!(
+pub fn print(report: &Report) -> std::io::Result<()> {
+    crate::outln!(
         "se3 driver-check: {} ({} clock, {:.1} s)",
-        report.driver, report.clock, report.duration_s
-    );
+        report.driver,
+        report.clock,
+        report.duration_s
+    )?;
     for r in &report.rules {
-        println!(
+        crate::outln!(
             "  {:<5} {:<18} {}",
             if r.pass { "PASS" } else { "FAIL" },
             r.rule,
             r.detail
-        );
+        )?;
     }
     if report.passed() {
-        println!("all {} rules kept", report.rules.len());
+        crate::outln!("all {} rules kept", report.rules.len())?;
     } else {
-        println!("broken: {}", report.failed().join(", "));
+        crate::outln!("broken: {}", report.failed().join(", "))?;
     }
+    Ok(())
 }

@@ -130,6 +130,8 @@ fn main() -> ExitCode {
     };
     match result {
         Ok(code) => ExitCode::from(code.clamp(0, 255) as u8),
+        // Its reader went away (`se3 echo imu | head -3`): nothing more to say.
+        Err(e) if cli::is_broken_pipe(&e) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("se3: error: {e:#}");
             ExitCode::from(2)
@@ -146,19 +148,22 @@ fn deferred(stop: &se3_core::process::Stop) -> &std::sync::atomic::AtomicBool {
 
 fn print_recording(report: &se3_tools::record::RecordingReport, json: bool) -> Result<()> {
     if json {
-        println!("{}", serde_json::to_string(report)?);
+        se3_tools::outln!("{}", serde_json::to_string(report)?)?;
     } else {
         let mut v = serde_json::to_value(report)?;
         if let Some(m) = v.as_object_mut() {
             m.remove("topics");
         }
         cli::print_human("se3 record", &v)?;
-        println!("topics");
+        se3_tools::outln!("topics")?;
         for (name, t) in &report.topics {
-            println!(
+            se3_tools::outln!(
                 "  {name:<10} offered {:<8} written {:<8} dropped {:<6} lost {}",
-                t.offered, t.written, t.dropped, t.lost
-            );
+                t.offered,
+                t.written,
+                t.dropped,
+                t.lost
+            )?;
         }
     }
     Ok(())
@@ -191,9 +196,9 @@ fn run_driver_check(
 ) -> Result<i32> {
     let report = se3_tools::driver_check::run(&a, shutdown)?;
     if a.json {
-        println!("{}", serde_json::to_string(&report)?);
+        se3_tools::outln!("{}", serde_json::to_string(&report)?)?;
     } else {
-        se3_tools::driver_check::print(&report);
+        se3_tools::driver_check::print(&report)?;
     }
     Ok(if report.passed() { 0 } else { 1 })
 }
@@ -221,7 +226,7 @@ fn run_sim(a: SimArgs) -> Result<()> {
     if a.json {
         let mut v = serde_json::to_value(&run.summary)?;
         v["preflight"] = serde_json::to_value(&run.preflight)?;
-        println!("{}", serde_json::to_string(&v)?);
+        se3_tools::outln!("{}", serde_json::to_string(&v)?)?;
     } else {
         cli::print_human(
             &format!(
@@ -294,7 +299,7 @@ fn run_montecarlo(a: MonteCarloArgs) -> Result<()> {
         }
     })?;
     if a.json {
-        println!("{}", serde_json::to_string(&report)?);
+        se3_tools::outln!("{}", serde_json::to_string(&report)?)?;
     } else {
         let mut v = serde_json::to_value(&report)?;
         if let Some(m) = v.as_object_mut() {

@@ -571,7 +571,7 @@ pub fn main(args: &ReplayArgs) -> Result<i32> {
     let rec = read_recording(&args.file)?;
     let report = replay(args, &rec)?;
     if args.json {
-        println!("{}", serde_json::to_string(&report)?);
+        crate::outln!("{}", serde_json::to_string(&report)?)?;
     } else {
         crate::cli::print_human(
             &format!(

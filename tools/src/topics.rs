@@ -109,10 +109,8 @@ fn attach(t: &Target) -> Result<Attached> {
 impl Attached {
     fn exists(&self, topic: Topic) -> Result<bool> {
         let name = services::service_name(&self.instance, topic)?;
-        Ok(
-            ipc::Service::does_exist(&name, &self.cfg, MessagingPattern::PublishSubscribe)
-                .map_err(|e| anyhow::anyhow!("cannot look up {}: {e:?}", name.as_str()))?,
-        )
+        ipc::Service::does_exist(&name, &self.cfg, MessagingPattern::PublishSubscribe)
+            .map_err(|e| anyhow::anyhow!("cannot look up {}: {e:?}", name.as_str()))
     }
 
     fn require(&self, topic: Topic) -> Result<()> {
@@ -375,10 +373,22 @@ fn measure(
     duration: f64,
     shutdown: &AtomicBool,
 ) -> Result<Vec<HzStats>> {
-    let inlets: Vec<(Topic, AnyInlet)> = topics
+    measure_with(&open_inlets(a, topics)?, duration, shutdown)
+}
+
+/// A subscriber on each topic (while they live they count among the topics' subscribers).
+fn open_inlets(a: &Attached, topics: &[Topic]) -> Result<Vec<(Topic, AnyInlet)>> {
+    topics
         .iter()
         .map(|t| Ok((*t, AnyInlet::open(a, *t)?)))
-        .collect::<Result<_>>()?;
+        .collect()
+}
+
+fn measure_with(
+    inlets: &[(Topic, AnyInlet)],
+    duration: f64,
+    shutdown: &AtomicBool,
+) -> Result<Vec<HzStats>> {
     let mut meters = vec![HzMeter::default(); inlets.len()];
     let started = Instant::now();
     while started.elapsed().as_secs_f64() < duration && !shutdown.load(Ordering::Relaxed) {
@@ -420,9 +430,9 @@ pub fn hz(args: &HzArgs, shutdown: &AtomicBool) -> Result<i32> {
         }
     };
     if args.json {
-        println!("{}", serde_json::to_string(&stats)?);
+        crate::outln!("{}", serde_json::to_string(&stats)?)?;
     } else {
-        println!(
+        crate::outln!(
             "{:<10} {:>8} {:>10} {:>10} {:>9} {:>9} {:>9} {:>9} {:>5} {:>5}",
             "topic",
             "msgs",
@@ -434,9 +444,9 @@ pub fn hz(args: &HzArgs, shutdown: &AtomicBool) -> Result<i32> {
             "std ms",
             "gaps",
             "lost"
-        );
+        )?;
         for s in &stats {
-            println!(
+            crate::outln!(
                 "{:<10} {:>8} {:>10} {:>10} {:>9} {:>9} {:>9} {:>9} {:>5} {:>5}",
                 s.topic,
                 s.messages,
@@ -448,7 +458,7 @@ pub fn hz(args: &HzArgs, shutdown: &AtomicBool) -> Result<i32> {
                 fmt_opt(s.interval_std_ms, 3),
                 s.gaps,
                 s.lost
-            );
+            )?;
         }
     }
     Ok(0)
@@ -513,7 +523,9 @@ pub fn topics(args: &TopicsArgs, shutdown: &AtomicBool) -> Result<i32> {
         .copied()
         .filter(|t| *t != Topic::Control)
         .collect();
-    let stats = measure(&a, &measured, args.duration, shutdown)?;
+    // Our subscribers stay open while the others are counted, and are taken off the counts.
+    let inlets = open_inlets(&a, &measured)?;
+    let stats = measure_with(&inlets, args.duration, shutdown)?;
     let mut rows = Vec::new();
     for t in &present {
         let (publishers, subscribers) = match t {
@@ -538,20 +550,26 @@ pub fn topics(args: &TopicsArgs, shutdown: &AtomicBool) -> Result<i32> {
                 .and_then(|s| s.rate_hz),
         });
     }
+    drop(inlets);
     let report = TopicsReport {
         instance: a.instance.clone(),
         topics: rows,
         nodes: a.nodes().into_iter().collect(),
     };
     if args.json {
-        println!("{}", serde_json::to_string(&report)?);
+        crate::outln!("{}", serde_json::to_string(&report)?)?;
     } else {
-        println!(
+        crate::outln!(
             "{:<10} {:<28} {:<22} {:>4} {:>4} {:>9}",
-            "topic", "service", "type", "pub", "sub", "rate Hz"
-        );
+            "topic",
+            "service",
+            "type",
+            "pub",
+            "sub",
+            "rate Hz"
+        )?;
         for r in &report.topics {
-            println!(
+            crate::outln!(
                 "{:<10} {:<28} {:<22} {:>4} {:>4} {:>9}",
                 r.topic,
                 r.service,
@@ -559,11 +577,11 @@ pub fn topics(args: &TopicsArgs, shutdown: &AtomicBool) -> Result<i32> {
                 r.publishers,
                 r.subscribers,
                 fmt_opt(r.rate_hz, 1)
-            );
+            )?;
         }
-        println!("nodes");
+        crate::outln!("nodes")?;
         for (name, pid) in &report.nodes {
-            println!("  {name:<28} pid {pid}");
+            crate::outln!("  {name:<28} pid {pid}")?;
         }
     }
     Ok(0)

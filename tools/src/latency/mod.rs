@@ -755,7 +755,7 @@ pub fn main(args: LatencyArgs, shutdown: &AtomicBool) -> Result<i32> {
         return Ok(0);
     }
     let m = measure(&args, shutdown)?;
-    println!("{}", render_table(&m.report));
+    crate::outln!("{}", render_table(&m.report))?;
     if let Some(path) = &args.json {
         std::fs::write(path, serde_json::to_string_pretty(&m.report)?)
             .with_context(|| format!("cannot write {}", path.display()))?;

@@ -572,6 +572,19 @@ mod tests {
     use super::*;
 
     #[test]
+    fn every_stream_of_the_contract_is_recorded_and_has_a_channel() {
+        let streams: Vec<Topic> = Topic::ALL
+            .into_iter()
+            .filter(|t| *t != Topic::Control)
+            .collect();
+        assert_eq!(RECORDED.to_vec(), streams);
+        for t in RECORDED {
+            assert!(channel_of(t).is_some(), "{t:?} has no channel");
+        }
+        assert_eq!(channel_of(Topic::Control), None);
+    }
+
+    #[test]
     fn host_and_port_are_parsed_with_a_default_port() {
         assert_eq!(
             parse_host_port("127.0.0.1:9000").expect("parses"),

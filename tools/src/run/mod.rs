@@ -44,7 +44,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result};
 use iceoryx2::prelude::ipc;
 use se3_core::clock::monotonic_ns;
-use se3_core::msg::{ControlCommand, Mode, ProcessKind, RunControl, Status};
+use se3_core::msg::{ControlCommand, Mode, ProcessKind, RunControl};
 use se3_core::services::{self, PeerWatch, PlantChoice};
 use serde::Serialize;
 
@@ -309,26 +309,38 @@ pub fn main(args: RunArgs, shutdown: &AtomicBool) -> Result<i32> {
     for f in &outcome.summary.failures {
         eprintln!("se3 run: {f}");
     }
-    if args.json {
-        println!("{}", serde_json::to_string(&outcome.summary)?);
-    } else {
-        let mut v = serde_json::to_value(&outcome.summary)?;
-        if let Some(m) = v.as_object_mut() {
-            m.remove("processes");
+    // The run's own exit code stands even when no one reads the summary any more.
+    if let Err(e) = print_summary(&outcome.summary, args.json) {
+        if !cli::is_broken_pipe(&e) {
+            return Err(e);
         }
-        cli::print_human(
-            &format!(
-                "se3 run: {} clock, instance {}",
-                outcome.summary.clock, outcome.summary.instance
-            ),
-            &v,
-        )?;
-        println!("processes");
-        for (name, report) in &outcome.summary.processes {
-            println!("  {name:<16} {report}");
-        }
+        tracing::warn!("stdout was closed: the summary was not printed");
     }
     Ok(outcome.exit_code)
+}
+
+/// The summary on stdout: one JSON object, or `key value` lines and the processes.
+fn print_summary(summary: &RunSummary, json: bool) -> Result<()> {
+    if json {
+        crate::outln!("{}", serde_json::to_string(summary)?)?;
+        return Ok(());
+    }
+    let mut v = serde_json::to_value(summary)?;
+    if let Some(m) = v.as_object_mut() {
+        m.remove("processes");
+    }
+    cli::print_human(
+        &format!(
+            "se3 run: {} clock, instance {}",
+            summary.clock, summary.instance
+        ),
+        &v,
+    )?;
+    crate::outln!("processes")?;
+    for (name, report) in &summary.processes {
+        crate::outln!("  {name:<16} {report}")?;
+    }
+    Ok(())
 }
 
 fn percentile(sorted: &[f64], p: f64) -> f64 {
@@ -436,7 +448,7 @@ pub fn launch_with(
     let duration_s = resolved.scenario.sim.duration_s;
     let last_tick = (duration_s / resolved.scenario.control_period_s()).round();
     // The recorder keeps every tick in memory (about 650 bytes each).
-    if !(last_tick <= MAX_RECORDED_TICKS as f64) {
+    if last_tick.is_nan() || last_tick > MAX_RECORDED_TICKS as f64 {
         anyhow::bail!(
             "sim.duration_s = {duration_s} s at sim.control_rate_hz = {rate_hz} is {last_tick} ticks; se3 run records \
              at most {MAX_RECORDED_TICKS} ticks (1 h at 500 Hz)"
@@ -913,9 +925,6 @@ pub fn launch_with(
         .status(ProcessKind::Estimator)
         .copied()
         .unwrap_or_default();
-    if let Some(line) = estimator_failure(&estimator) {
-        failures.push(line);
-    }
     let mut summary = RunSummary {
         base,
         preflight: lp.preflight.clone(),
@@ -983,18 +992,6 @@ pub fn launch_with(
         extra: built.extra,
         exit_code,
         preflight_warning,
-    })
-}
-
-/// The `failures` line of an estimator whose estimate diverged and had not recovered by
-/// the end of the run (from its last status).
-fn estimator_failure(s: &Status) -> Option<String> {
-    (s.estimator_divergences > s.estimator_recoveries).then(|| {
-        format!(
-            "the state estimate diverged and had not recovered by the end of the run \
-             (se3-estimator: {} divergence(s), {} recovered, {} re-initialisation(s) from the fixes)",
-            s.estimator_divergences, s.estimator_recoveries, s.estimator_resets
-        )
     })
 }
 
@@ -1159,32 +1156,5 @@ impl Connections {
             && self.command.publishers() == 1
             && self.command.subscribers() >= 2
             && self.control.subscribers() >= 1
-    }
-}
-
-#[cfg(test)]
-mod estimator_health_tests {
-    use super::*;
-
-    #[test]
-    fn an_estimate_diverged_at_the_end_is_a_failure_and_a_recovered_one_is_not() {
-        let recovered = Status {
-            estimator_divergences: 2,
-            estimator_recoveries: 2,
-            estimator_resets: 2,
-            ..Default::default()
-        };
-        assert_eq!(estimator_failure(&recovered), None);
-        assert_eq!(estimator_failure(&Status::default()), None);
-        let open = Status {
-            estimator_recoveries: 1,
-            ..recovered
-        };
-        let line = estimator_failure(&open).expect("a failure line");
-        assert!(
-            line.starts_with("the state estimate diverged and had not recovered"),
-            "{line}"
-        );
-        assert!(line.contains("2 divergence(s), 1 recovered"), "{line}");
     }
 }

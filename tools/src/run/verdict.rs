@@ -13,6 +13,7 @@
 //! | messages rejected (non-finite, out of range) | more than [`MAX_REJECTED_FRACTION`] of those received |
 //! | nothing measured | no tick with both its truth and its command |
 //! | a runaway or non-finite state | the largest `|ρ − ρ_r|` above [`MAX_POSITION_ERROR_M`], or the final one not finite |
+//! | a diverged state estimate | more divergences than recoveries in the estimator's last status |
 //!
 //! The lines the launcher writes while flying ("the last tick's command
 //! never arrived", a silent vehicle, ...) are failures too: any line in
@@ -63,7 +64,7 @@ pub fn flight_failures(s: &RunSummary) -> Vec<String> {
     }
     match s.base.max_position_error_m {
         None => out.push("nothing was measured: no tick has both its truth and its command".into()),
-        Some(e) if !(e <= MAX_POSITION_ERROR_M) => out.push(format!(
+        Some(e) if e.is_nan() || e > MAX_POSITION_ERROR_M => out.push(format!(
             "the vehicle ran away: position error up to {e:.3e} m (more than {MAX_POSITION_ERROR_M} m)"
         )),
         Some(_) if !s.base.final_position_error_m.is_finite() => out.push(format!(
@@ -71,6 +72,13 @@ pub fn flight_failures(s: &RunSummary) -> Vec<String> {
             s.base.final_position_error_m
         )),
         Some(_) => {}
+    }
+    if s.estimator_divergences > s.estimator_recoveries {
+        out.push(format!(
+            "the state estimate diverged and had not recovered by the end of the run \
+             (se3-estimator: {} divergence(s), {} recovered, {} re-initialisation(s) from the fixes)",
+            s.estimator_divergences, s.estimator_recoveries, s.estimator_resets
+        ));
     }
     out
 }
@@ -187,5 +195,24 @@ mod tests {
         let mut s = good();
         s.base.final_position_error_m = f64::INFINITY;
         assert!(flight_failures(&s)[0].contains("non-finite"));
+    }
+
+    #[test]
+    fn an_estimate_diverged_at_the_end_fails_the_flight_and_a_recovered_one_does_not() {
+        let mut s = good();
+        (
+            s.estimator_divergences,
+            s.estimator_recoveries,
+            s.estimator_resets,
+        ) = (2, 2, 2);
+        assert!(flight_failures(&s).is_empty(), "{:?}", flight_failures(&s));
+        s.estimator_recoveries = 1;
+        let f = flight_failures(&s);
+        assert_eq!(f.len(), 1, "{f:?}");
+        assert!(
+            f[0].starts_with("the state estimate diverged and had not recovered"),
+            "{f:?}"
+        );
+        assert!(f[0].contains("2 divergence(s), 1 recovered"), "{f:?}");
     }
 }

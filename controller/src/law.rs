@@ -7,9 +7,26 @@
 //! and flags it in [`Diagnostics`].
 
 use nalgebra::{Matrix3, Vector3};
-use se3_core::{RigidBodyState, Wrench};
+use se3_core::{RigidBodyState, Wrench, so3};
 
 use crate::flatness::ReferenceSample;
+
+/// The paper's error measure (8): `ε = |ρ̃| + |log R̃| + |ν̃| + |ω̃|` with
+/// `ρ̃ = R_rᵀ(ρ − ρ_r)`, `R̃ = R_rᵀR`, `ν̃ = −R̃ᵀ S(ω_r) ρ̃ + ν − R̃ᵀ ν_r`, `ω̃ = ω − R̃ᵀ ω_r`
+/// (zero exactly on the reference; what convergence is judged by).
+pub fn epsilon(
+    x: &RigidBodyState,
+    rho_r: &Vector3<f64>,
+    r_r: &Matrix3<f64>,
+    nu_r: &Vector3<f64>,
+    omega_r: &Vector3<f64>,
+) -> f64 {
+    let rho_t = r_r.transpose() * (x.rho - rho_r);
+    let r_t = r_r.transpose() * x.r;
+    let nu_t = -r_t.transpose() * so3::skew(omega_r) * rho_t + x.nu - r_t.transpose() * nu_r;
+    let omega_t = x.omega - r_t.transpose() * omega_r;
+    rho_t.norm() + so3::angle(&r_t) + nu_t.norm() + omega_t.norm()
+}
 
 /// What a law computed besides the wrench (frames as in the math doc).
 /// A law fills what it has; the rest is zero (vectors) or the identity (rotations).
@@ -114,10 +131,21 @@ pub(crate) fn invalid_input_output(
 #[cfg(test)]
 mod tests {
     use super::*;
+
     use crate::alloc_counter::allocations_by_this_thread;
     use crate::config::ControllerConfig;
     use crate::flatness::reference_sample;
     use crate::reference::{PaperTrajectory, Trajectory};
+
+    #[test]
+    fn epsilon_is_zero_on_the_reference_and_positive_off_it() {
+        let mut x = RigidBodyState::at_rest();
+        let z = Vector3::zeros();
+        assert_eq!(epsilon(&x, &z, &Matrix3::identity(), &z, &z), 0.0);
+        x.rho.x = 0.3;
+        x.omega.z = 0.1;
+        assert!((epsilon(&x, &z, &Matrix3::identity(), &z, &z) - 0.4).abs() < 1e-12);
+    }
 
     #[test]
     fn control_steps_and_reference_samples_do_not_allocate() {

@@ -1420,11 +1420,7 @@ mod tests {
 
     /// ε of (8).
     fn epsilon(x: &RigidBodyState, r: &ReferenceSample) -> f64 {
-        let rho_t = r.r_r.transpose() * (x.rho - r.rho_r[0]);
-        let r_t = r.r_r.transpose() * x.r;
-        let nu_t = -r_t.transpose() * skew(&r.omega_r) * rho_t + x.nu - r_t.transpose() * r.nu_r;
-        let omega_t = x.omega - r_t.transpose() * r.omega_r;
-        rho_t.norm() + so3::angle(&r_t) + nu_t.norm() + omega_t.norm()
+        crate::law::epsilon(x, &r.rho_r[0], &r.r_r, &r.nu_r, &r.omega_r)
     }
 
     #[test]

@@ -35,110 +35,13 @@
 //! `integral` and `sigma` apply to the paper's law only.
 
 use nalgebra::{Matrix3, Vector3};
-use se3_core::{RigidBodyState, STANDARD_GRAVITY};
+use se3_core::STANDARD_GRAVITY;
 use serde::Deserialize;
 
-use crate::flatness::ReferenceSample;
-use crate::law::{ControlOutput, TrackingController};
+use crate::any::AnyController;
 use crate::lee::{LeeController, LeeGains};
 use crate::lefeber::{LefeberController, LefeberGains, Sigma};
-
-/// A configuration value that cannot be used; the message names the key.
-#[derive(Clone, Debug, PartialEq, thiserror::Error)]
-pub enum ConfigError {
-    #[error("{field} must be finite, got {value}")]
-    NotFinite { field: String, value: String },
-    #[error("{field} must be positive, got {value}")]
-    NotPositive { field: String, value: f64 },
-    #[error("{field} must be symmetric positive definite, got {value}")]
-    NotPositiveDefinite { field: String, value: String },
-    #[error("{field} must have distinct entries, got {value}")]
-    NotDistinct { field: String, value: String },
-    #[error("{field} {message}")]
-    Invalid { field: String, message: String },
-}
-
-/// `[1, 1, 1.1]`.
-pub(crate) fn fmt_vec(v: &[f64]) -> String {
-    let items: Vec<String> = v.iter().map(|x| x.to_string()).collect();
-    format!("[{}]", items.join(", "))
-}
-
-/// `[[a, b, c], [d, e, f], [g, h, i]]` (rows).
-pub(crate) fn fmt_matrix(m: &Matrix3<f64>) -> String {
-    let rows: Vec<String> = (0..3)
-        .map(|i| fmt_vec(&[m[(i, 0)], m[(i, 1)], m[(i, 2)]]))
-        .collect();
-    format!("[{}]", rows.join(", "))
-}
-
-pub(crate) fn validate_positive(field: &str, x: f64) -> Result<f64, ConfigError> {
-    if x.is_finite() && x > 0.0 {
-        Ok(x)
-    } else {
-        Err(ConfigError::NotPositive {
-            field: field.to_string(),
-            value: x,
-        })
-    }
-}
-
-/// Finite, symmetric (to 1e-12 relative) and positive definite (Cholesky).
-pub(crate) fn validate_spd(field: &str, m: &Matrix3<f64>) -> Result<(), ConfigError> {
-    let bad = || ConfigError::NotPositiveDefinite {
-        field: field.to_string(),
-        value: fmt_matrix(m),
-    };
-    if !m.iter().all(|x| x.is_finite()) {
-        return Err(ConfigError::NotFinite {
-            field: field.to_string(),
-            value: fmt_matrix(m),
-        });
-    }
-    if (m - m.transpose()).amax() > 1e-12 * m.amax() || m.cholesky().is_none() {
-        return Err(bad());
-    }
-    Ok(())
-}
-
-/// Entries finite, positive and pairwise distinct (Theorem 4).
-pub(crate) fn validate_distinct_positive(field: &str, k: &[f64]) -> Result<(), ConfigError> {
-    if !k.iter().all(|x| x.is_finite() && *x > 0.0) {
-        return Err(ConfigError::Invalid {
-            field: field.to_string(),
-            message: format!("must be positive, got {}", fmt_vec(k)),
-        });
-    }
-    let scale = k.iter().fold(0.0_f64, |a, &x| a.max(x));
-    for i in 0..k.len() {
-        for j in i + 1..k.len() {
-            if (k[i] - k[j]).abs() <= 1e-9 * scale {
-                return Err(ConfigError::NotDistinct {
-                    field: field.to_string(),
-                    value: fmt_vec(k),
-                });
-            }
-        }
-    }
-    Ok(())
-}
-
-/// A diagonal gain from a config 3-vector: every entry finite and positive.
-fn diagonal_gain(field: &str, v: [f64; 3]) -> Result<Matrix3<f64>, ConfigError> {
-    if !v.iter().all(|x| x.is_finite()) {
-        return Err(ConfigError::NotFinite {
-            field: field.to_string(),
-            value: fmt_vec(&v),
-        });
-    }
-    if !v.iter().all(|x| *x > 0.0) {
-        return Err(ConfigError::NotPositiveDefinite {
-            field: field.to_string(),
-            value: fmt_vec(&v),
-        });
-    }
-    Ok(Matrix3::from_diagonal(&Vector3::from(v)))
-}
+use crate::validate::{ConfigError, diagonal_gain, validate_distinct_positive, validate_positive};
 
 /// Which law flies.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize)]
@@ -385,55 +288,10 @@ impl ControllerConfig {
     }
 }
 
-/// Either law, without heap allocation.
-#[derive(Clone, Copy, Debug, PartialEq)]
-#[allow(clippy::large_enum_variant)] // by design: plain data, no box, built once
-pub enum AnyController {
-    Lefeber(LefeberController),
-    Lee(LeeController),
-}
-
-impl AnyController {
-    /// Remark 11 bound on `|u|` (m/s²); the Lee law has none (`f64::INFINITY`).
-    pub fn u_bound(&self) -> f64 {
-        match self {
-            AnyController::Lefeber(c) => c.u_bound(),
-            AnyController::Lee(_) => f64::INFINITY,
-        }
-    }
-}
-
-impl TrackingController for AnyController {
-    fn step(
-        &mut self,
-        state: &RigidBodyState,
-        reference: &ReferenceSample,
-        dt: f64,
-    ) -> ControlOutput {
-        match self {
-            AnyController::Lefeber(c) => c.step(state, reference, dt),
-            AnyController::Lee(c) => c.step(state, reference, dt),
-        }
-    }
-
-    fn reset(&mut self) {
-        match self {
-            AnyController::Lefeber(c) => c.reset(),
-            AnyController::Lee(c) => c.reset(),
-        }
-    }
-
-    fn name(&self) -> &'static str {
-        match self {
-            AnyController::Lefeber(c) => c.name(),
-            AnyController::Lee(c) => c.name(),
-        }
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::law::TrackingController;
 
     fn parse(text: &str) -> Result<ControllerConfig, String> {
         toml::from_str::<ControllerConfig>(text).map_err(|e| e.to_string())

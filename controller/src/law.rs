@@ -150,9 +150,8 @@ mod tests {
     #[test]
     fn control_steps_and_reference_samples_do_not_allocate() {
         let cfg = ControllerConfig::default();
-        let mut lefeber =
-            crate::config::AnyController::Lefeber(cfg.build_lefeber().expect("valid"));
-        let mut lee = crate::config::AnyController::Lee(cfg.build_lee().expect("valid"));
+        let mut lefeber = crate::any::AnyController::Lefeber(cfg.build_lefeber().expect("valid"));
+        let mut lee = crate::any::AnyController::Lee(cfg.build_lee().expect("valid"));
         let j = cfg.j_hat().expect("valid");
         let x = PaperTrajectory::vehicle_initial_state();
         let mut nan = x;

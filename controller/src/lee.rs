@@ -26,10 +26,10 @@ use nalgebra::Matrix3;
 use se3_core::so3::{e3, skew, vee};
 use se3_core::{RigidBodyState, Wrench};
 
-use crate::config::{ConfigError, validate_positive, validate_spd};
 use crate::flatness::ReferenceSample;
 use crate::law::{ControlOutput, Diagnostics, TrackingController, invalid_input_output};
 use crate::lefeber::{nu_e, rho_e};
+use crate::validate::{ConfigError, validate_positive, validate_spd};
 
 /// Gains of the Lee law: `k_x` (N/m), `k_v` (N s/m), `k_r` (N m), `k_omega` (N m s),
 /// symmetric positive definite.

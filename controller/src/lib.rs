@@ -12,8 +12,11 @@
 //! - [`law`]: the [`TrackingController`] trait, [`ControlOutput`], [`Diagnostics`].
 //! - [`lefeber`]: the paper's law (13), (16)–(20) with exact `ω_d, ω_d'`, and
 //!   the Remark 11 bound on `|u|`.
+//! - [`remark11`]: the bound on `|u|` and the thrust-margin check of Remark 11.
 //! - [`lee`]: the geometric controller of Lee, Leok and McClamroch (2010).
-//! - [`config`]: the `[controller]` configuration and [`AnyController`].
+//! - [`config`]: the `[controller]` configuration, built into an [`AnyController`]
+//!   ([`any`]: either law behind one type).
+//! - [`validate`]: [`ConfigError`] and the checks every table uses.
 //! - [`recovery`]: the least excursion a recovery from a start can have under the
 //!   law's structure (thrust floor, bounded `u`).
 //! - [`ladder`]: the failsafe ladder for a stale estimate (`[failsafe]`):
@@ -30,6 +33,7 @@
 //! assert!(out.wrench.f > 0.0 && !out.diag.thrust_floor_hit);
 //! ```
 
+pub mod any;
 pub mod config;
 pub mod flatness;
 pub mod ladder;
@@ -39,15 +43,19 @@ pub mod lefeber;
 pub mod node;
 pub mod recovery;
 pub mod reference;
+pub mod remark11;
+pub mod validate;
 
 #[cfg(test)]
 mod alloc_counter;
 #[cfg(test)]
 mod test_support;
 
-pub use config::{AnyController, ConfigError, ControllerConfig, ControllerKind};
+pub use any::AnyController;
+pub use config::{ControllerConfig, ControllerKind};
 pub use flatness::{FlatnessError, ReferenceSample, reference_sample};
 pub use law::{ControlOutput, Diagnostics, TrackingController};
 pub use lee::{LeeController, LeeGains};
 pub use lefeber::{IntegratorState, LefeberController, LefeberGains, Sigma};
 pub use reference::{FlatOutput, ReferenceConfig, Trajectory};
+pub use validate::ConfigError;

@@ -45,7 +45,8 @@ use se3_core::services::{
 use se3_core::so3;
 use se3_core::tick::{MAX_TICK_JUMP, TickGate};
 
-use crate::config::{AnyController, ControllerConfig};
+use crate::any::AnyController;
+use crate::config::ControllerConfig;
 use crate::flatness;
 use crate::ladder::{FailsafeConfig, Ladder, LadderParams, Rung, Transition};
 use crate::law::TrackingController;

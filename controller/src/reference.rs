@@ -22,7 +22,7 @@ use nalgebra::{Matrix3, Vector3};
 use se3_core::{RigidBodyState, so3};
 use serde::Deserialize;
 
-use crate::config::ConfigError;
+use crate::validate::{ConfigError, fmt_vec, validate_positive};
 
 /// The flat output of the quadrotor at one instant: `rho[k]` is the k-th time
 /// derivative of `ρ_r` (NED, m/sᵏ), k = 0..4; `psi = [ψ_r, ψ_r', ψ_r'']` (rad, rad/s, rad/s²).
@@ -262,18 +262,7 @@ fn finite_vec(field: &str, v: [f64; 3]) -> Result<Vector3<f64>, ConfigError> {
     } else {
         Err(ConfigError::NotFinite {
             field: field.to_string(),
-            value: crate::config::fmt_vec(&v),
-        })
-    }
-}
-
-fn positive(field: &str, x: f64) -> Result<f64, ConfigError> {
-    if x.is_finite() && x > 0.0 {
-        Ok(x)
-    } else {
-        Err(ConfigError::NotPositive {
-            field: field.to_string(),
-            value: x,
+            value: fmt_vec(&v),
         })
     }
 }
@@ -294,8 +283,8 @@ impl ReferenceConfig {
                 heading_rad,
             } => {
                 let center = finite_vec("reference.center_m", center_m)?;
-                let radius_m = positive("reference.radius_m", radius_m)?;
-                let period_s = positive("reference.period_s", period_s)?;
+                let radius_m = validate_positive("reference.radius_m", radius_m)?;
+                let period_s = validate_positive("reference.period_s", period_s)?;
                 let heading = match (heading, heading_rad) {
                     (HeadingKind::Fixed, psi) => {
                         let psi = psi.unwrap_or(0.0);
@@ -335,7 +324,7 @@ impl ReferenceConfig {
                         field: "reference.frequency_rad_s".into(),
                         message: format!(
                             "must be non-negative, got {} (use phase_rad to reverse an axis)",
-                            crate::config::fmt_vec(&frequency_rad_s)
+                            fmt_vec(&frequency_rad_s)
                         ),
                     });
                 }

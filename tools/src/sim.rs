@@ -62,7 +62,7 @@ pub struct SimRun {
 /// Everything the loop needs, built and validated from a scenario.
 pub struct Loop {
     pub plant: Plant,
-    pub controller: se3_controller::config::AnyController,
+    pub controller: se3_controller::AnyController,
     pub trajectory: Box<dyn se3_controller::reference::Trajectory>,
     pub m_hat: f64,
     pub j_hat: nalgebra::Matrix3<f64>,
@@ -112,9 +112,9 @@ impl Loop {
         let u_limit = feasibility.f_r_min / m_hat;
         // Remark 11 is the paper's law's guarantee; the Lee baseline makes no such claim.
         let warning = match controller {
-            se3_controller::config::AnyController::Lee(_) => None,
-            se3_controller::config::AnyController::Lefeber(_) => {
-                se3_controller::lefeber::check_remark11(u_bound, feasibility.f_r_min, m_hat)
+            se3_controller::AnyController::Lee(_) => None,
+            se3_controller::AnyController::Lefeber(_) => {
+                se3_controller::remark11::check_remark11(u_bound, feasibility.f_r_min, m_hat)
                     .err()
                     .map(|v| v.to_string())
             }

@@ -43,6 +43,15 @@ fn sin_derivative(w: f64, t: f64, phase: f64, k: i32) -> f64 {
     w.powi(k) * (w * t + phase + f64::from(k) * FRAC_PI_2).sin()
 }
 
+/// The paper's printed initial attitude (Section VII), by rows. It is not a rotation
+/// (det 0.976): [`PaperTrajectory::vehicle_initial_state`] and the scenario's
+/// `[initial] attitude_rows` project it onto SO(3).
+pub const PAPER_PRINTED_ATTITUDE: [[f64; 3]; 3] = [
+    [-0.25, -0.433, 0.866],
+    [0.533, -0.808, -0.25],
+    [0.808, 0.34, 0.433],
+];
+
 /// The paper's reference `ρ_r(t) = [cos t, sin t, 1.5 + sin t]` m (Section VII), `ψ_r = 0`.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct PaperTrajectory;
@@ -53,9 +62,7 @@ impl PaperTrajectory {
     /// (polar projection, orthonormal to round-off) of the printed initial
     /// attitude, which is not a rotation (see the math doc).
     pub fn vehicle_initial_state() -> RigidBodyState {
-        let printed = Matrix3::new(
-            -0.25, -0.433, 0.866, 0.533, -0.808, -0.25, 0.808, 0.34, 0.433,
-        );
+        let printed = Matrix3::from_fn(|i, j| PAPER_PRINTED_ATTITUDE[i][j]);
         // The math doc's 9-digit projection, used only if the SVD were to fail.
         let projected = Matrix3::new(
             -0.260629004,

@@ -46,12 +46,12 @@ use nalgebra::{Matrix3, Vector3};
 use se3_core::RigidBodyState;
 use se3_core::so3;
 
-/// Largest plausible angular rate on an axis, rad/s (AR.Drone gyro range ±2000 °/s ≈ 34.9).
-pub const MAX_GYRO_RAD_S: f64 = 35.0;
-/// Largest plausible specific force on an axis, m/s² (≈ 16 g).
-pub const MAX_ACCEL_M_S2: f64 = 160.0;
-/// Largest plausible position coordinate, m.
-pub const MAX_POSITION_M: f64 = 1.0e5;
+/// Largest plausible angular rate on an axis, rad/s: the contract's limit (a 2000 °/s gyro).
+pub const MAX_GYRO_RAD_S: f64 = se3_core::msg::limits::ANGULAR_VELOCITY_RAD_S;
+/// Largest plausible specific force on an axis, m/s²: the contract's limit (16 g).
+pub const MAX_ACCEL_M_S2: f64 = se3_core::msg::limits::SPECIFIC_FORCE_M_S2;
+/// Largest plausible position coordinate, m: the contract's limit.
+pub const MAX_POSITION_M: f64 = se3_core::msg::limits::POSITION_M;
 /// Largest orthonormality error of an attitude reading that is still projected and used.
 pub const MAX_ORTHONORMALITY_ERROR: f64 = 1e-3;
 

@@ -28,13 +28,7 @@ use nalgebra::{Matrix3, Vector3};
 use se3_core::{RigidBodyState, so3};
 use serde::Deserialize;
 
-/// The paper's printed initial attitude (Section VII). It is not a rotation
-/// (det 0.976); [`InitialConfig::validate`] projects it onto SO(3).
-pub const PAPER_PRINTED_ATTITUDE: [[f64; 3]; 3] = [
-    [-0.25, -0.433, 0.866],
-    [0.533, -0.808, -0.25],
-    [0.808, 0.34, 0.433],
-];
+use se3_controller::reference::PAPER_PRINTED_ATTITUDE;
 
 /// A problem with a scenario file, naming the file and the field.
 #[derive(Debug, thiserror::Error)]

@@ -328,6 +328,17 @@ fn jet2_m(x: &Matrix3<f64>, x1: &Matrix3<f64>, x2: &Matrix3<f64>) -> Matrix3<Dua
 // The attitude law (18)–(20).
 // ---------------------------------------------------------------------------
 
+/// `ω_d` and `ω_d'` from the thrust vector `T` on second-order jets in time
+/// (`T, T', T''`): `f_d = T / |T|` (17a) on the jets, then the ω formula of (17b)
+/// applied to `(f_d, f_d')` on first-order jets, whose derivative part is `ω_d'`.
+pub fn desired_angular_velocity(thrust: &Vector3<Dual2_64>) -> (Vector3<f64>, Vector3<f64>) {
+    let f_d2 = thrust / thrust.norm();
+    let b = Vector3::from_fn(|i, _| Dual64::new(f_d2[i].re, f_d2[i].v1));
+    let b_dot = Vector3::from_fn(|i, _| Dual64::new(f_d2[i].v1, f_d2[i].v2));
+    let w = rmin_omega(&b, &b_dot);
+    (w.map(|x| x.re), w.map(|x| x.eps))
+}
+
 /// Attitude error `R_e = R_dᵀ R_rᵀ R`, (18).
 pub fn r_e(r_d: &Matrix3<f64>, r_r: &Matrix3<f64>, r: &Matrix3<f64>) -> Matrix3<f64> {
     r_d.tr_mul(&r_r.tr_mul(r))
@@ -653,12 +664,7 @@ impl LefeberController {
         let s2 = position_law(&self.position, self.gains.sigma, &x2);
         let f_r2 = Dual2_64::new(ref_r.f_r, ref_r.f_r_dot, ref_r.f_r_ddot);
         let thrust2 = thrust_vector(f_r2, &s2.u, Dual2_64::from_re(m_hat));
-        let f_d2 = thrust2 / thrust2.norm(); // (17a) on jets
-        let b = Vector3::from_fn(|i, _| Dual64::new(f_d2[i].re, f_d2[i].v1));
-        let b_dot = Vector3::from_fn(|i, _| Dual64::new(f_d2[i].v1, f_d2[i].v2));
-        let w = rmin_omega(&b, &b_dot); // ω formula of (17b) and its time derivative
-        let omega_d = w.map(|x| x.re);
-        let omega_d_dot = w.map(|x| x.eps);
+        let (omega_d, omega_d_dot) = desired_angular_velocity(&thrust2);
 
         // Attitude (18)–(20).
         let omega_e = omega_e(&omega, &r, &ref_r.r_r, &ref_r.omega_r, &r_e, &omega_d);

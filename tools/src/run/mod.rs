@@ -102,7 +102,8 @@ pub struct RunArgs {
     #[arg(long, value_name = "PREFIX")]
     pub iceoryx_prefix: Option<String>,
     /// The processes poll their inputs (yielding between polls) instead of sleeping:
-    /// lower latency, 100 % CPU per process.
+    /// lower latency, 100 % CPU per process (unpinned in realtime; in lockstep they
+    /// share the stack's one CPU, which they hand over by yielding).
     #[arg(long)]
     pub busy_poll: bool,
     /// Restart a dead sensors, estimator or controller process up to N times, with
@@ -539,8 +540,10 @@ pub fn launch_with(
     resolved.write(&config_path)?;
     let lockstep = args.lockstep;
     let clock = if lockstep { "lockstep" } else { "realtime" };
-    // Spinning processes must not share a CPU: no pinning with --busy-poll.
-    let cpu = if args.busy_poll {
+    // Spinning processes must not share a CPU in realtime: no pinning with --busy-poll
+    // there. In lockstep one process works at a time, and pollers that yield hand the
+    // one CPU over without a wake-up.
+    let cpu = if args.busy_poll && !lockstep {
         None
     } else {
         resolved.stack.cpu_for(lockstep)

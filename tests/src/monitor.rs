@@ -2,7 +2,7 @@
 //! stack, seen from outside it (as an operator's monitor would).
 
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Duration;
 
 use iceoryx2::prelude::ipc;
@@ -41,6 +41,8 @@ impl StatusLog {
 /// stack starts.
 pub struct Monitor {
     stop: Arc<AtomicBool>,
+    /// The newest tick a vehicle (plant or driver) reported.
+    vehicle_tick: Arc<AtomicU64>,
     thread: std::thread::JoinHandle<StatusLog>,
 }
 
@@ -49,6 +51,8 @@ impl Monitor {
         let name = stack::unique(tag);
         let stop = Arc::new(AtomicBool::new(false));
         let flag = stop.clone();
+        let vehicle_tick = Arc::new(AtomicU64::new(0));
+        let newest = vehicle_tick.clone();
         let (ready_tx, ready_rx) = std::sync::mpsc::channel();
         let thread = std::thread::spawn(move || {
             let cfg = services::iceoryx_config(Some(&stack::prefix_of(&name))).expect("prefix");
@@ -68,6 +72,9 @@ impl Monitor {
                     let (Ok(kind), Ok(mode)) = (s.process_kind(), s.mode_kind()) else {
                         continue;
                     };
+                    if matches!(kind, ProcessKind::Plant | ProcessKind::Driver) {
+                        newest.fetch_max(s.header.tick, Ordering::Relaxed);
+                    }
                     let slot = &mut last[kind as usize % 8];
                     if *slot != Some(mode) {
                         *slot = Some(mode);
@@ -84,7 +91,20 @@ impl Monitor {
         ready_rx
             .recv_timeout(Duration::from_secs(10))
             .expect("the monitor subscribed");
-        Self { stop, thread }
+        Self {
+            stop,
+            vehicle_tick,
+            thread,
+        }
+    }
+
+    /// Waits until the vehicle reported tick `tick` (its status comes at 10 Hz) or
+    /// `timeout` passed; returns whether it did.
+    pub fn wait_for_tick(&self, tick: u64, timeout: Duration) -> bool {
+        stack::wait_for(timeout, || {
+            (self.vehicle_tick.load(Ordering::Relaxed) >= tick).then_some(())
+        })
+        .is_some()
     }
 
     pub fn finish(self) -> StatusLog {

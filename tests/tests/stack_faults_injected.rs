@@ -203,7 +203,11 @@ fn a_stalled_controller_trips_the_plant_failsafe_which_ends_on_sigcont() {
     // 10 s: the 0.5 s stall leaves about 190 ticks without a command, under the
     // verdict's 5 % of the run (at 7 s it would fail the flight, exit 6).
     let (run, monitor, pid) = realtime_run(tag, 10.0, ProcessKind::Controller);
-    std::thread::sleep(Duration::from_secs(3));
+    // 3 s of flight first (tick 1500 at 500 Hz).
+    assert!(
+        monitor.wait_for_tick(1500, Duration::from_secs(30)),
+        "the plant reached tick 1500"
+    );
     let stopped_ns = monotonic_ns();
     stack::signal(pid, libc::SIGSTOP);
     std::thread::sleep(Duration::from_millis(500));
@@ -258,7 +262,11 @@ fn a_stalled_estimator_sends_the_controller_down_its_failsafe_ladder_and_back() 
     let _serial = stack::exclusive();
     let tag = "fstope";
     let (run, monitor, pid) = realtime_run(tag, 12.0, ProcessKind::Estimator);
-    std::thread::sleep(Duration::from_secs(3));
+    // 3 s of flight first (tick 1500 at 500 Hz).
+    assert!(
+        monitor.wait_for_tick(1500, Duration::from_secs(30)),
+        "the plant reached tick 1500"
+    );
     let stopped_ns = monotonic_ns();
     stack::signal(pid, libc::SIGSTOP);
     // Longer than hold_s (1 s): hold, then descend.

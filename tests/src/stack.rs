@@ -130,6 +130,7 @@ pub fn run_args(config: &Path, tag: &str) -> RunArgs {
         plant: None,
         bin_dir: Some(ensure_binaries()),
         record: Default::default(),
+        quiet: false,
     }
 }
 

@@ -407,6 +407,7 @@ pub fn measure(args: &LatencyArgs, shutdown: &AtomicBool) -> Result<Measurement>
         plant: None,
         bin_dir: Some(bin_dir.clone()),
         record: Default::default(),
+        quiet: false,
     };
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let load = args.load.then(|| Load::start(cores));

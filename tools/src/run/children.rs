@@ -205,6 +205,8 @@ pub struct Launch {
     /// Where a driver that may be restarted keeps its tick epoch
     /// (`--epoch-file`; `None`: the driver is never restarted).
     pub epoch_file: Option<PathBuf>,
+    /// The children log errors only, unless `SE3_LOG` is set.
+    pub quiet: bool,
 }
 
 /// The epoch file of a run's driver: next to its resolved config.
@@ -251,6 +253,9 @@ impl Launch {
                 cmd.arg("--epoch-file").arg(file);
             }
             cmd.args(&self.plant_args);
+        }
+        if self.quiet && std::env::var_os("SE3_LOG").is_none() {
+            cmd.env("SE3_LOG", "error");
         }
         cmd.stdin(Stdio::null())
             .stdout(Stdio::null())
@@ -462,6 +467,7 @@ mod tests {
             plant: PlantChoice::Mavlink,
             plant_args: vec!["--extra".into()],
             epoch_file: Some(epoch_file_for(Path::new("/tmp/se3-run-x-1.toml"))),
+            quiet: false,
         };
         let first = args(&launch.command(ProcessKind::Driver, None));
         assert!(first.contains(&"--wait-for-start".to_string()), "{first:?}");

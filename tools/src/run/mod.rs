@@ -122,6 +122,10 @@ pub struct RunArgs {
     /// `--record`, `--foxglove`.
     #[command(flatten)]
     pub record: crate::record::RunRecordArgs,
+    /// No status line, and the children log errors only (unless `SE3_LOG` says
+    /// otherwise): for callers that fly many runs (`se3 montecarlo --stack`).
+    #[arg(skip)]
+    pub quiet: bool,
 }
 
 /// Per-process results.
@@ -351,6 +355,7 @@ fn cpu_seconds(pid: u32) -> Option<f64> {
 }
 
 struct LiveLine {
+    quiet: bool,
     tty: bool,
     next: Instant,
     last_tick: u64,
@@ -366,7 +371,7 @@ impl LiveLine {
         failsafe: bool,
     ) {
         let now = Instant::now();
-        if now < self.next {
+        if self.quiet || now < self.next {
             return;
         }
         self.next = now + Duration::from_secs(1);
@@ -399,7 +404,7 @@ impl LiveLine {
     }
 
     fn finish(&self) {
-        if self.tty {
+        if self.tty && !self.quiet {
             eprintln!();
         }
     }
@@ -542,6 +547,7 @@ pub fn launch_with(
         plant: plant.clone(),
         plant_args: resolved.stack.plant_args.clone(),
         epoch_file: epoch_file.clone(),
+        quiet: args.quiet,
     })?;
     for (kind, pid) in kids.pids() {
         tracing::info!(process = kind.executable(), pid, "started");
@@ -636,6 +642,7 @@ pub fn launch_with(
         )?;
         wall_start = Instant::now();
         let mut live = LiveLine {
+            quiet: args.quiet,
             tty: std::io::stderr().is_terminal(),
             next: Instant::now() + Duration::from_secs(1),
             last_tick: 0,

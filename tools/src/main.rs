@@ -20,7 +20,8 @@ struct Cli {
 enum Command {
     /// Closed loop in one process, ideal state feedback (the paper's scenario by default).
     Sim(SimArgs),
-    /// Random initial conditions on the model-matched vehicle: the region of attraction.
+    /// Random initial conditions on the model-matched vehicle: the region of attraction
+    /// (in-process; with --stack also through the real processes).
     Montecarlo(MonteCarloArgs),
     /// The multi-process stack over iceoryx2 (plant, sensors, estimator, controller).
     Run(se3_tools::run::RunArgs),
@@ -87,10 +88,24 @@ struct MonteCarloArgs {
     /// Seed of the first run; run i uses seed + i.
     #[arg(long, default_value_t = 1)]
     seed: u64,
-    /// Worker threads (default: all cores).
-    #[arg(long)]
+    /// Fly only this start: seed:N (the random start of seed N), upside-down-x or
+    /// upside-down-y (every run of a report has the command that replays it).
+    #[arg(long, value_name = "START", conflicts_with_all = ["runs", "seed"])]
+    start: Option<montecarlo::Start>,
+    /// Worker threads (default: all cores); with --stack, the stacks flown at once.
+    #[arg(long, visible_alias = "parallel", value_name = "N")]
     threads: Option<usize>,
-    /// Print the report as one JSON object on stdout (with every run's outcome).
+    /// Also fly every start through the real processes (se3-plant, se3-sensors,
+    /// se3-estimator, se3-controller in lockstep: the scenario's sensors, delays,
+    /// actuator limits and motor lag), several isolated stacks at once, and report
+    /// both side by side. Without --config: `se3 run`'s scenario (config/stack.toml).
+    #[arg(long)]
+    stack: bool,
+    /// Directory of the stack's binaries (default: next to this executable).
+    #[arg(long, value_name = "DIR", hide = true)]
+    bin_dir: Option<PathBuf>,
+    /// Print the report as one JSON object on stdout (with every run's outcome;
+    /// with --stack: `in_process` and `stack`).
     #[arg(long)]
     json: bool,
 }
@@ -105,17 +120,24 @@ fn main() -> ExitCode {
             return ExitCode::from(1);
         }
     };
+    let cli = Cli::parse();
+    // A stack Monte Carlo launches many stacks: their launcher's lines would bury its
+    // progress (each run's failures are in its report).
+    let default_filter = match &cli.command {
+        Command::Montecarlo(a) if a.stack => "warn,se3_tools::run=off",
+        _ => "info",
+    };
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
         .with_ansi(se3_core::services::stderr_colour())
         .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| default_filter.into()),
         )
         .init();
-    let cli = Cli::parse();
     let result = match cli.command {
         Command::Sim(a) => run_sim(a).map(|()| 0),
-        Command::Montecarlo(a) => run_montecarlo(a).map(|()| 0),
+        Command::Montecarlo(a) => run_montecarlo(a, stop.flag()),
         Command::Run(a) => se3_tools::run::main(a, stop.flag()),
         Command::Latency(a) => se3_tools::latency::main(a, stop.flag()),
         Command::DriverCheck(a) => run_driver_check(a, stop.flag()),
@@ -276,34 +298,105 @@ fn write_plots(
     Ok(())
 }
 
-fn run_montecarlo(a: MonteCarloArgs) -> Result<()> {
+fn run_montecarlo(a: MonteCarloArgs, shutdown: &std::sync::atomic::AtomicBool) -> Result<i32> {
     montecarlo::check_runs(a.runs).map_err(anyhow::Error::msg)?;
-    let mut scenario = a.scenario.load("")?;
-    if let Some(d) = a.scenario.duration {
-        scenario.montecarlo.duration_s = d;
-    }
     let threads = a
         .threads
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-    let report = montecarlo::run(&scenario, a.runs, a.seed, threads, |done, total| {
+    anyhow::ensure!(
+        threads >= 1,
+        "--threads/--parallel must be at least 1, got 0"
+    );
+    if a.stack {
+        montecarlo::stack::check_parallel(threads).map_err(anyhow::Error::msg)?;
+    }
+    // `--stack` flies `se3 run`'s scenario by default; in-process, the paper's.
+    let (text, origin) = if a.stack {
+        montecarlo::stack::scenario_text(a.scenario.config.as_deref())?
+    } else {
+        match &a.scenario.config {
+            Some(path) => (
+                se3_tools::scenario::read_config_text(path)?,
+                path.display().to_string(),
+            ),
+            None => (String::new(), "(built-in default)".to_string()),
+        }
+    };
+    let mut scenario = se3_tools::scenario::Scenario::from_toml(&text, &origin)?;
+    a.scenario.apply(&mut scenario)?;
+    if let Some(d) = a.scenario.duration {
+        scenario.montecarlo.duration_s = d;
+    }
+    let (starts, seed) = match a.start {
+        Some(s @ montecarlo::Start::Random { seed }) => (vec![s], seed),
+        Some(s) => (vec![s], a.seed),
+        None => (montecarlo::starts(&scenario, a.runs, a.seed), a.seed),
+    };
+    let report = montecarlo::run_starts(&scenario, &starts, seed, threads, |done, total| {
         if done == total || done % (total / 20).max(1) == 0 {
             eprint!("\rmontecarlo: {done}/{total} runs");
             if done == total {
-                eprintln!();
+                eprintln!("{}", if a.stack { " in-process" } else { "" });
             }
         }
     })?;
-    if a.json {
-        println!("{}", serde_json::to_string(&report)?);
-    } else {
-        let mut v = serde_json::to_value(&report)?;
-        if let Some(m) = v.as_object_mut() {
-            m.remove("outcomes");
+    if !a.stack {
+        if a.json {
+            println!("{}", serde_json::to_string(&report)?);
+        } else {
+            let mut v = serde_json::to_value(&report)?;
+            if let Some(m) = v.as_object_mut() {
+                m.remove("outcomes");
+            }
+            cli::print_human(
+                &format!("se3 montecarlo: {} controller", report.controller),
+                &v,
+            )?;
         }
-        cli::print_human(
-            &format!("se3 montecarlo: {} controller", report.controller),
-            &v,
-        )?;
+        return Ok(0);
     }
-    Ok(())
+    let base: toml::Table =
+        toml::from_str(&text).with_context(|| format!("invalid config {origin}"))?;
+    let experiment = montecarlo::stack::Experiment {
+        scenario: &scenario,
+        base: &base,
+        origin: &origin,
+        args: &a.scenario,
+        bin_dir: a.bin_dir.clone(),
+        parallel: threads,
+    };
+    let began = std::time::Instant::now();
+    let stack = montecarlo::stack::run(&experiment, &starts, seed, shutdown, |done, total| {
+        let elapsed = began.elapsed().as_secs_f64();
+        let eta = elapsed / done as f64 * (total - done) as f64;
+        eprint!(
+            "\rmontecarlo --stack: {done}/{total} runs, {elapsed:.0} s elapsed, ETA {eta:.0} s   "
+        );
+        if done == total {
+            eprintln!();
+        }
+    })?;
+    if stack.interrupted {
+        eprintln!(
+            "\nse3 montecarlo: {}; {} of {} starts flew",
+            se3_core::process::stop_description(),
+            stack.flown,
+            stack.starts
+        );
+    }
+    if a.json {
+        println!(
+            "{}",
+            serde_json::to_string(&serde_json::json!({ "in_process": report, "stack": stack }))?
+        );
+    } else {
+        montecarlo::stack::print_comparison(&mut std::io::stdout().lock(), &report, &stack)?;
+    }
+    Ok(if stack.interrupted {
+        se3_tools::run::EXIT_INTERRUPTED
+    } else if stack.failed > 0 {
+        se3_tools::run::EXIT_CHILD_DIED
+    } else {
+        0
+    })
 }

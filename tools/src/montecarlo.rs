@@ -31,6 +31,8 @@ use serde::Serialize;
 use crate::scenario::Scenario;
 use crate::sim::{Loop, SimError};
 
+pub mod stack;
+
 /// Most random starts one `se3 montecarlo` flies: the report keeps every
 /// outcome in memory (about 300 bytes a run with its bookkeeping, so 30 MB
 /// here; 10^5 runs of 80 s take hours on two cores).
@@ -48,7 +50,7 @@ pub fn check_runs(runs: usize) -> Result<(), String> {
 }
 
 /// Where a run starts.
-#[derive(Clone, Copy, Debug, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Start {
     /// Random initial conditions from this seed.
@@ -57,6 +59,49 @@ pub enum Start {
     UpsideDownAboutX,
     /// The paper's initial state with `R = diag(−1,1,−1)`.
     UpsideDownAboutY,
+}
+
+impl std::fmt::Display for Start {
+    /// The value of `--start` that flies this start alone.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Start::Random { seed } => write!(f, "seed:{seed}"),
+            Start::UpsideDownAboutX => f.write_str("upside-down-x"),
+            Start::UpsideDownAboutY => f.write_str("upside-down-y"),
+        }
+    }
+}
+
+impl std::str::FromStr for Start {
+    type Err = String;
+
+    /// `seed:N` (random start `N`), `upside-down-x` or `upside-down-y`.
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "upside-down-x" => Ok(Start::UpsideDownAboutX),
+            "upside-down-y" => Ok(Start::UpsideDownAboutY),
+            _ => match s.strip_prefix("seed:").map(str::parse::<u64>) {
+                Some(Ok(seed)) => Ok(Start::Random { seed }),
+                _ => Err(format!(
+                    "a start is seed:N (the random start of seed N), upside-down-x or upside-down-y, got {s:?}"
+                )),
+            },
+        }
+    }
+}
+
+/// The starts of `runs` random runs from `seed` (run `i` uses `seed + i`), then the
+/// two upside-down ones unless `montecarlo.upside_down_starts = false`.
+pub fn starts(scenario: &Scenario, runs: usize, seed: u64) -> Vec<Start> {
+    let mut starts: Vec<Start> = (0..runs)
+        .map(|i| Start::Random {
+            seed: seed.wrapping_add(i as u64),
+        })
+        .collect();
+    if scenario.montecarlo.upside_down_starts {
+        starts.extend([Start::UpsideDownAboutX, Start::UpsideDownAboutY]);
+    }
+    starts
 }
 
 /// One run's outcome.
@@ -276,24 +321,42 @@ fn run_one_with(
     mut lp: Loop,
     limits: &StructuralLimits,
 ) -> Result<RunOutcome, SimError> {
-    let rho_r0 = lp.reference(0.0)?.rho_r[0];
-    let x0 = initial_state(scenario, start, rho_r0);
+    let r0 = lp.reference(0.0)?;
+    let x0 = initial_state(scenario, start, r0.rho_r[0]);
     lp.plant.set_state(x0);
-    let (r_r0, rho_r_dot0) = {
-        let r0 = lp.reference(0.0)?;
-        (r0.r_r, r0.rho_r[1])
-    };
-    let initial_attitude_error_deg = so3::angle(&(r_r0.transpose() * x0.r)).to_degrees();
     let run = lp.run(true, scenario.montecarlo.converged_epsilon, |_| {})?;
-    let attitude_below_90deg_s = run
-        .records
+    Ok(outcome_of(
+        scenario,
+        start,
+        &x0,
+        &r0,
+        &run.records,
+        &run.summary,
+        limits,
+    ))
+}
+
+/// A run's outcome from its per-tick records and their summary (with the settle
+/// threshold `montecarlo.converged_epsilon`), for the start `x0` of `start`; `r0` is
+/// the reference at `t = 0`. The same for the in-process loop and for the stack.
+pub fn outcome_of(
+    scenario: &Scenario,
+    start: Start,
+    x0: &RigidBodyState,
+    r0: &se3_controller::flatness::ReferenceSample,
+    records: &[crate::metrics::TickRecord],
+    summary: &crate::metrics::Summary,
+    limits: &StructuralLimits,
+) -> RunOutcome {
+    let initial_attitude_error_deg = so3::angle(&(r0.r_r.transpose() * x0.r)).to_degrees();
+    let attitude_below_90deg_s = records
         .iter()
         .find(|r| r.att_ref_err_rad < std::f64::consts::FRAC_PI_2)
         .map(|r| r.t);
     let (two_phase_bound_m, excursion_bound_m, thrust_axis_down_s) =
-        excursion_bounds(&run.records, &rho_r_dot0, limits);
-    let s = &run.summary;
-    Ok(RunOutcome {
+        excursion_bounds(records, &r0.rho_r[1], limits);
+    let s = summary;
+    RunOutcome {
         start,
         converged: s.final_epsilon < scenario.montecarlo.converged_epsilon,
         final_epsilon: s.final_epsilon,
@@ -307,7 +370,7 @@ fn run_one_with(
         excursion_bound_m,
         two_phase_bound_m,
         thrust_axis_down_s,
-    })
+    }
 }
 
 /// Runs `runs` random starts (and the fixed ones) on `threads` threads,
@@ -321,20 +384,30 @@ pub fn run(
     threads: usize,
     progress: impl Fn(usize, usize) + Sync,
 ) -> Result<Report, SimError> {
+    run_starts(
+        scenario,
+        &starts(scenario, runs, seed),
+        seed,
+        threads,
+        progress,
+    )
+}
+
+/// Flies `starts` in-process on `threads` threads, calling `progress(done, total)`;
+/// `seed` is the report's.
+pub fn run_starts(
+    scenario: &Scenario,
+    starts: &[Start],
+    seed: u64,
+    threads: usize,
+    progress: impl Fn(usize, usize) + Sync,
+) -> Result<Report, SimError> {
     let start = std::time::Instant::now();
     // Fail fast on a bad scenario before spawning threads; the limits of the
     // bound are the same for every run.
     Loop::new(scenario)?;
     let sc = run_scenario(scenario);
     let limits = structural_limits(&Loop::new(&sc)?, sc.vehicle.mass_kg)?;
-    let mut starts: Vec<Start> = (0..runs)
-        .map(|i| Start::Random {
-            seed: seed.wrapping_add(i as u64),
-        })
-        .collect();
-    if scenario.montecarlo.upside_down_starts {
-        starts.extend([Start::UpsideDownAboutX, Start::UpsideDownAboutY]);
-    }
     let total = starts.len();
     let next = AtomicUsize::new(0);
     let done = AtomicUsize::new(0);
@@ -367,6 +440,22 @@ pub fn run(
     {
         outcomes.push(r?);
     }
+    Ok(report(
+        scenario,
+        seed,
+        outcomes,
+        start.elapsed().as_secs_f64(),
+    ))
+}
+
+/// The report over `outcomes` (every run that flew), `wall_time_s` the whole experiment's.
+pub fn report(
+    scenario: &Scenario,
+    seed: u64,
+    outcomes: Vec<RunOutcome>,
+    wall_time_s: f64,
+) -> Report {
+    let total = outcomes.len();
     let converged = outcomes.iter().filter(|o| o.converged).count();
     // A converged run always has a convergence time (ε ended below the threshold).
     let max_opt = |it: &mut dyn Iterator<Item = Option<f64>>| it.flatten().reduce(f64::max);
@@ -383,7 +472,7 @@ pub fn run(
         .map(|o| (o.max_position_excursion_m / o.excursion_bound_m, o.start))
         .filter(|(r, _)| r.is_finite())
         .reduce(|a, b| if b.0 > a.0 { b } else { a });
-    Ok(Report {
+    Report {
         controller: scenario.controller.kind_name().to_string(),
         runs: total,
         seed,
@@ -428,7 +517,7 @@ pub fn run(
                 _ => None,
             })
             .collect(),
-        wall_time_s: start.elapsed().as_secs_f64(),
+        wall_time_s,
         outcomes,
-    })
+    }
 }

@@ -217,6 +217,12 @@ pub struct MonteCarloConfig {
     pub angular_velocity_rad_s: f64,
     /// A run has converged when ε at the end is below this (default 1e-3).
     pub converged_epsilon: f64,
+    /// The same through the stack (`se3 montecarlo --stack`) with real sensing
+    /// (default 0.1): the sensors' noise and delays keep the true ε of a recovered
+    /// flight at 0.02–0.05 (config/stack.toml's sensors), so `converged_epsilon`
+    /// would count none. With ideal sensing (`sensors.ideal` and a pass-through
+    /// estimator) the stack is the in-process loop and `converged_epsilon` applies.
+    pub stack_converged_epsilon: f64,
     /// Use the model-matched vehicle `m = m̂` (default true, so that ε → 0).
     pub model_matched: bool,
     /// Also fly the two upside-down starts `diag(1,−1,−1)`, `diag(−1,1,−1)` (default true).
@@ -231,6 +237,7 @@ impl Default for MonteCarloConfig {
             velocity_m_s: 2.0,
             angular_velocity_rad_s: 3.0,
             converged_epsilon: 1e-3,
+            stack_converged_epsilon: 0.1,
             model_matched: true,
             upside_down_starts: true,
         }
@@ -353,6 +360,10 @@ impl Scenario {
         for (field, v) in [
             ("montecarlo.duration_s", mc.duration_s),
             ("montecarlo.converged_epsilon", mc.converged_epsilon),
+            (
+                "montecarlo.stack_converged_epsilon",
+                mc.stack_converged_epsilon,
+            ),
         ] {
             if !(v.is_finite() && v > 0.0) {
                 return Err(invalid(field, format!("must be positive, got {v}")));

@@ -28,3 +28,56 @@ fn a_run_count_too_large_to_hold_is_refused_with_exit_2() {
         );
     }
 }
+
+#[test]
+fn bad_stack_options_and_starts_are_refused_with_exit_2() {
+    for (args, says) in [
+        (
+            &["--stack", "--parallel", "0"][..],
+            "--threads/--parallel must be",
+        ),
+        (
+            &["--stack", "--parallel", "65"][..],
+            "--threads/--parallel must be in 1..=64",
+        ),
+        (
+            &["--threads", "0"][..],
+            "--threads/--parallel must be at least 1",
+        ),
+        (&["--start", "seed:x"][..], "a start is seed:N"),
+        (&["--start", "sideways"][..], "a start is seed:N"),
+        (
+            &["--start", "seed:3", "--runs", "5"][..],
+            "cannot be used with",
+        ),
+        (
+            &[
+                "--stack",
+                "--start",
+                "seed:1",
+                "--config",
+                "/nonexistent/se3.toml",
+            ][..],
+            "/nonexistent/se3.toml",
+        ),
+    ] {
+        let out = montecarlo(args);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{args:?}: {stderr}");
+        assert!(stderr.contains(says), "{args:?}: {stderr}");
+    }
+}
+
+#[test]
+fn one_start_flies_alone_in_process() {
+    let out = montecarlo(&["--start", "upside-down-y", "--duration", "2", "--json"]);
+    assert_eq!(
+        out.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
+    assert_eq!(report["runs"], 1);
+    assert_eq!(report["outcomes"][0]["start"], "upside_down_about_y");
+}

@@ -34,9 +34,10 @@
 //! processes"): `--config config/tuned.toml --runs 100`, 102 starts of 80 s, all
 //! recovered through the stack (final `ε` 0.016–0.072), worst excursion 24.4 m
 //! against 19.4 m in-process (1.52× and 1.25× the largest structural bound).
-//! A lockstep stack flies at 16–22× real time there: 0.21 runs/s with one stack,
-//! 0.33 with two (1.6×; the start and stop around each flight grow from 0.5 s to
-//! 1.5 s with two stacks), against ≈ 5 runs/s in-process.
+//! A lockstep stack flies at 15–25× real time there: 0.21 runs/s with one stack,
+//! 0.32–0.33 with two (1.5–1.6×: the flights are as fast, but the start and stop
+//! around each grow from 0.5 s to 1.5 s with two stacks, some stacks taking 4 s to
+//! connect), against ≈ 5 runs/s in-process.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};

@@ -408,31 +408,79 @@ pub fn open_channel<S: Service, M: Message>(
     let service = name.as_str().to_string();
     let qos = topic.qos();
     let verifier = contract_verifier()?;
-    let pubsub = node
-        .service_builder(&name)
-        .publish_subscribe::<M>()
-        .max_publishers(qos.max_publishers)
-        .max_subscribers(qos.max_subscribers)
-        .subscriber_max_buffer_size(qos.max_buffer_size)
-        .history_size(qos.history_size)
-        .enable_safe_overflow(qos.safe_overflow)
-        .subscriber_max_borrowed_samples(qos.max_borrowed)
-        .open_or_create_with_attributes(&verifier)
-        .map_err(|e| pubsub_error(&service, e))?;
-    let event = node
-        .service_builder(&name)
-        .event()
-        .max_notifiers(qos.max_publishers + 1)
-        .max_listeners(qos.max_subscribers + 1)
-        .notifier_dead_event(EventId::new(EVENT_PUBLISHER_DEAD))
-        .open_or_create_with_attributes(&verifier)
-        .map_err(|e| event_error(&service, e))?;
+    let pubsub = retry_while_in_creation(pubsub_in_creation, || {
+        node.service_builder(&name)
+            .publish_subscribe::<M>()
+            .max_publishers(qos.max_publishers)
+            .max_subscribers(qos.max_subscribers)
+            .subscriber_max_buffer_size(qos.max_buffer_size)
+            .history_size(qos.history_size)
+            .enable_safe_overflow(qos.safe_overflow)
+            .subscriber_max_borrowed_samples(qos.max_borrowed)
+            .open_or_create_with_attributes(&verifier)
+    })
+    .map_err(|e| pubsub_error(&service, e))?;
+    let event = retry_while_in_creation(event_in_creation, || {
+        node.service_builder(&name)
+            .event()
+            .max_notifiers(qos.max_publishers + 1)
+            .max_listeners(qos.max_subscribers + 1)
+            .notifier_dead_event(EventId::new(EVENT_PUBLISHER_DEAD))
+            .open_or_create_with_attributes(&verifier)
+    })
+    .map_err(|e| event_error(&service, e))?;
     Ok(Channel {
         instance: instance.to_string(),
         service,
         pubsub,
         event,
     })
+}
+
+/// How long an open of a service that another process is creating (or removing) at
+/// that moment is retried: iceoryx2 0.10's `open_or_create` can then report it as
+/// missing, hanging in creation or in flux (seen when several stacks start at once);
+/// its own creation timeout is 1 s.
+pub const OPEN_RETRY_TIME: Duration = Duration::from_secs(3);
+
+/// Runs `open` until it succeeds, fails for a reason `in_creation` does not call
+/// transient, or [`OPEN_RETRY_TIME`] passes (then the last error).
+fn retry_while_in_creation<T, E>(
+    in_creation: fn(&E) -> bool,
+    mut open: impl FnMut() -> Result<T, E>,
+) -> Result<T, E> {
+    let deadline = std::time::Instant::now() + OPEN_RETRY_TIME;
+    loop {
+        match open() {
+            Err(e) if in_creation(&e) && std::time::Instant::now() < deadline => {
+                std::thread::sleep(Duration::from_millis(10));
+            }
+            other => return other,
+        }
+    }
+}
+
+fn pubsub_in_creation(e: &PublishSubscribeOpenOrCreateError) -> bool {
+    use PublishSubscribeOpenError as O;
+    matches!(
+        e,
+        PublishSubscribeOpenOrCreateError::SystemInFlux
+            | PublishSubscribeOpenOrCreateError::PublishSubscribeOpenError(
+                O::DoesNotExist | O::HangsInCreation | O::Interrupt
+            )
+    )
+}
+
+fn event_in_creation(e: &EventOpenOrCreateError) -> bool {
+    matches!(
+        e,
+        EventOpenOrCreateError::SystemInFlux
+            | EventOpenOrCreateError::EventOpenError(
+                EventOpenError::DoesNotExist
+                    | EventOpenError::HangsInCreation
+                    | EventOpenError::Interrupt
+            )
+    )
 }
 
 fn pubsub_error(service: &str, e: PublishSubscribeOpenOrCreateError) -> ContractError {
@@ -1155,6 +1203,33 @@ impl NodeContext {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_open_is_retried_while_the_service_is_in_creation_and_not_for_other_errors() {
+        let mut calls = 0;
+        let r: Result<u32, EventOpenOrCreateError> =
+            retry_while_in_creation(event_in_creation, || {
+                calls += 1;
+                if calls < 3 {
+                    Err(EventOpenOrCreateError::EventOpenError(
+                        EventOpenError::DoesNotExist,
+                    ))
+                } else {
+                    Ok(7)
+                }
+            });
+        assert_eq!((r.ok(), calls), (Some(7), 3));
+        let mut calls = 0;
+        let r: Result<u32, EventOpenOrCreateError> =
+            retry_while_in_creation(event_in_creation, || {
+                calls += 1;
+                Err(EventOpenOrCreateError::EventOpenError(
+                    EventOpenError::IncompatibleAttributes,
+                ))
+            });
+        assert!(r.is_err());
+        assert_eq!(calls, 1, "an incompatible service is refused at once");
+    }
     use crate::msg::{ActuatorCommand, Header, StateEstimate, Status, VehicleTruth};
 
     /// A unique iceoryx2 prefix per test (processes and threads of other tests never see it).

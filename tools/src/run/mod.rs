@@ -123,6 +123,10 @@ pub struct RunArgs {
     /// `--record`, `--foxglove`.
     #[command(flatten)]
     pub record: crate::record::RunRecordArgs,
+    /// No status line, and the children log errors only (unless `SE3_LOG` says
+    /// otherwise): for callers that fly many runs (`se3 montecarlo --stack`).
+    #[arg(skip)]
+    pub quiet: bool,
 }
 
 /// Per-process results.
@@ -364,6 +368,7 @@ fn cpu_seconds(pid: u32) -> Option<f64> {
 }
 
 struct LiveLine {
+    quiet: bool,
     tty: bool,
     next: Instant,
     last_tick: u64,
@@ -379,7 +384,7 @@ impl LiveLine {
         failsafe: bool,
     ) {
         let now = Instant::now();
-        if now < self.next {
+        if self.quiet || now < self.next {
             return;
         }
         self.next = now + Duration::from_secs(1);
@@ -412,7 +417,7 @@ impl LiveLine {
     }
 
     fn finish(&self) {
-        if self.tty {
+        if self.tty && !self.quiet {
             eprintln!();
         }
     }
@@ -557,6 +562,7 @@ pub fn launch_with(
         plant: plant.clone(),
         plant_args: resolved.stack.plant_args.clone(),
         epoch_file: epoch_file.clone(),
+        quiet: args.quiet,
     })?;
     for (kind, pid) in kids.pids() {
         tracing::info!(process = kind.executable(), pid, "started");
@@ -651,6 +657,7 @@ pub fn launch_with(
         )?;
         wall_start = Instant::now();
         let mut live = LiveLine {
+            quiet: args.quiet,
             tty: std::io::stderr().is_terminal(),
             next: Instant::now() + Duration::from_secs(1),
             last_tick: 0,

@@ -112,3 +112,13 @@ impl Monitor {
         self.thread.join().expect("monitor thread")
     }
 }
+
+/// Waits until the vehicle (plant or driver) of the stack `tag` names reported tick
+/// `tick` on the status topic, or `timeout` passed; returns whether it did. What a
+/// test waits on before it acts on a flying stack, instead of a fixed sleep.
+pub fn wait_for_vehicle_tick(tag: &str, tick: u64, timeout: Duration) -> bool {
+    let monitor = Monitor::start(tag);
+    let reached = monitor.wait_for_tick(tick, timeout);
+    monitor.finish();
+    reached
+}

@@ -9,6 +9,7 @@
 use std::time::{Duration, Instant};
 
 use se3_core::msg::ProcessKind;
+use se3_tests::monitor;
 use se3_tests::stack;
 
 #[test]
@@ -27,7 +28,10 @@ fn sigint_to_the_launcher_stops_every_child_and_leaves_no_shared_memory() {
     );
     let launcher = child.id() as i32;
     let pids = stack::wait_for_stack(&mut child, tag, Duration::from_secs(20));
-    std::thread::sleep(Duration::from_millis(500));
+    assert!(
+        monitor::wait_for_vehicle_tick(tag, 250, Duration::from_secs(30)),
+        "the plant reached tick 250"
+    );
     let name = stack::unique(tag);
     assert!(
         !stack::iceoryx_files(&stack::prefix_of(&name)).is_empty(),
@@ -83,7 +87,10 @@ fn killing_the_controller_triggers_the_plant_failsafe_and_is_reported_and_the_ne
         ],
     );
     let pids = stack::wait_for_stack(&mut child, tag, Duration::from_secs(20));
-    std::thread::sleep(Duration::from_secs(1));
+    assert!(
+        monitor::wait_for_vehicle_tick(tag, 500, Duration::from_secs(30)),
+        "the plant reached tick 500"
+    );
     let controller = pids
         .iter()
         .find(|(k, _)| *k == ProcessKind::Controller)
@@ -235,7 +242,10 @@ fn a_run_after_kill_minus_9_of_the_whole_stack_starts_cleanly() {
         ],
     );
     let pids = stack::wait_for_stack(&mut child, tag, Duration::from_secs(20));
-    std::thread::sleep(Duration::from_millis(500));
+    assert!(
+        monitor::wait_for_vehicle_tick(tag, 250, Duration::from_secs(30)),
+        "the plant reached tick 250"
+    );
     // Everything at once, launcher included: nobody gets to clean up.
     let mut all: Vec<String> = pids.iter().map(|(_, p)| p.to_string()).collect();
     all.push(child.id().to_string());
@@ -329,7 +339,10 @@ fn killed_controller_restarted_in_realtime(tag: &str) -> serde_json::Value {
         ],
     );
     let pids = stack::wait_for_stack(&mut child, tag, Duration::from_secs(20));
-    std::thread::sleep(Duration::from_secs(2));
+    assert!(
+        monitor::wait_for_vehicle_tick(tag, 1000, Duration::from_secs(30)),
+        "the plant reached tick 1000 (2 s)"
+    );
     let controller = pids
         .iter()
         .find(|(k, _)| *k == ProcessKind::Controller)
@@ -382,7 +395,10 @@ fn killed_in_lockstep_and_restarted(victim: ProcessKind, tag: &str) {
         ],
     );
     let pids = stack::wait_for_stack(&mut child, tag, Duration::from_secs(20));
-    std::thread::sleep(Duration::from_millis(500));
+    assert!(
+        monitor::wait_for_vehicle_tick(tag, 5000, Duration::from_secs(30)),
+        "the plant reached tick 5000"
+    );
     let pid = pids
         .iter()
         .find(|(k, _)| *k == victim)

@@ -9,6 +9,7 @@ use std::path::PathBuf;
 use std::process::{Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
+use se3_tests::monitor;
 use se3_tests::stack;
 
 /// What a finished `se3` child printed.
@@ -265,7 +266,10 @@ fn sigterm_is_reported_by_name_and_exits_130() {
             )
         })
         .expect("the stack came up");
-        std::thread::sleep(Duration::from_millis(1000));
+        assert!(
+            monitor::wait_for_vehicle_tick("term", 500, Duration::from_secs(30)),
+            "the plant reached tick 500"
+        );
         stack::signal(pid as i32, libc::SIGTERM);
     });
     assert_eq!(f.code(), Some(130));

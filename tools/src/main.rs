@@ -79,6 +79,9 @@ struct SimArgs {
 }
 
 #[derive(clap::Args)]
+#[command(mut_arg("duration", |a| a.help(
+    "Simulated duration of each run in seconds (default: montecarlo.duration_s, 80)"
+)))]
 struct MonteCarloArgs {
     #[command(flatten)]
     scenario: ScenarioArgs,

@@ -81,3 +81,14 @@ fn one_start_flies_alone_in_process() {
     assert_eq!(report["runs"], 1);
     assert_eq!(report["outcomes"][0]["start"], "upside_down_about_y");
 }
+
+#[test]
+fn the_help_gives_the_monte_carlo_run_duration_default() {
+    let out = montecarlo(&["--help"]);
+    let help = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success());
+    assert!(
+        help.contains("default: montecarlo.duration_s, 80"),
+        "{help}"
+    );
+}

@@ -1203,6 +1203,7 @@ impl NodeContext {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::msg::{ActuatorCommand, Header, StateEstimate, Status, VehicleTruth};
 
     #[test]
     fn an_open_is_retried_while_the_service_is_in_creation_and_not_for_other_errors() {
@@ -1230,7 +1231,6 @@ mod tests {
         assert!(r.is_err());
         assert_eq!(calls, 1, "an incompatible service is refused at once");
     }
-    use crate::msg::{ActuatorCommand, Header, StateEstimate, Status, VehicleTruth};
 
     /// A unique iceoryx2 prefix per test (processes and threads of other tests never see it).
     fn test_config(tag: &str) -> Config {

@@ -17,7 +17,7 @@
 //! or below the horizontal.
 
 use std::sync::Mutex;
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
 use nalgebra::{Matrix3, UnitQuaternion, Vector3, Vector4};
 use rand::{Rng, SeedableRng};
@@ -409,35 +409,17 @@ pub fn run_starts(
     let sc = run_scenario(scenario);
     let limits = structural_limits(&Loop::new(&sc)?, sc.vehicle.mass_kg)?;
     let total = starts.len();
-    let next = AtomicUsize::new(0);
-    let done = AtomicUsize::new(0);
-    let results: Mutex<Vec<Option<Result<RunOutcome, SimError>>>> =
-        Mutex::new((0..total).map(|_| None).collect());
-    std::thread::scope(|s| {
-        for _ in 0..threads.clamp(1, total.max(1)) {
-            s.spawn(|| {
-                loop {
-                    let i = next.fetch_add(1, Ordering::Relaxed);
-                    if i >= total {
-                        break;
-                    }
-                    let outcome = Loop::new(&sc)
-                        .and_then(|lp| run_one_with(scenario, starts[i], lp, &limits));
-                    if let Ok(mut r) = results.lock() {
-                        r[i] = Some(outcome);
-                    }
-                    progress(done.fetch_add(1, Ordering::Relaxed) + 1, total);
-                }
-            });
-        }
-    });
+    // Nothing stops an in-process Monte Carlo early.
+    let never = AtomicBool::new(false);
+    let results = work_pool(
+        total,
+        threads,
+        &never,
+        |_, i| Loop::new(&sc).and_then(|lp| run_one_with(scenario, starts[i], lp, &limits)),
+        progress,
+    );
     let mut outcomes = Vec::with_capacity(total);
-    for r in results
-        .into_inner()
-        .unwrap_or_default()
-        .into_iter()
-        .flatten()
-    {
+    for r in results.into_iter().flatten() {
         outcomes.push(r?);
     }
     Ok(report(
@@ -446,6 +428,41 @@ pub fn run_starts(
         outcomes,
         start.elapsed().as_secs_f64(),
     ))
+}
+
+/// Runs `work(slot, i)` for every `i` in `0..total` on `workers` threads (clamped
+/// to `1..=total`; worker `slot` takes the next index until none is left or `stop`
+/// is set), calling `progress(done, total)` after each. Entry `i` of the result is
+/// item `i`'s result, `None` if it was not run.
+pub(crate) fn work_pool<T: Send>(
+    total: usize,
+    workers: usize,
+    stop: &AtomicBool,
+    work: impl Fn(usize, usize) -> T + Sync,
+    progress: impl Fn(usize, usize) + Sync,
+) -> Vec<Option<T>> {
+    let next = AtomicUsize::new(0);
+    let done = AtomicUsize::new(0);
+    let results: Mutex<Vec<Option<T>>> = Mutex::new((0..total).map(|_| None).collect());
+    std::thread::scope(|s| {
+        for slot in 0..workers.clamp(1, total.max(1)) {
+            let (next, done, results, work, progress) = (&next, &done, &results, &work, &progress);
+            s.spawn(move || {
+                while !stop.load(Ordering::Relaxed) {
+                    let i = next.fetch_add(1, Ordering::Relaxed);
+                    if i >= total {
+                        break;
+                    }
+                    let result = work(slot, i);
+                    if let Ok(mut r) = results.lock() {
+                        r[i] = Some(result);
+                    }
+                    progress(done.fetch_add(1, Ordering::Relaxed) + 1, total);
+                }
+            });
+        }
+    });
+    results.into_inner().unwrap_or_default()
 }
 
 /// The report over `outcomes` (every run that flew), `wall_time_s` the whole experiment's.

@@ -41,8 +41,7 @@
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::sync::Mutex;
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 use anyhow::{Context, Result};
@@ -493,32 +492,13 @@ pub fn run(
         cpus: se3_core::clock::allowed_cpus(),
     };
     let total = starts.len();
-    let next = AtomicUsize::new(0);
-    let done = AtomicUsize::new(0);
-    let results: Mutex<Vec<Option<Flight>>> = Mutex::new((0..total).map(|_| None).collect());
-    std::thread::scope(|s| {
-        for slot in 0..exp.parallel.clamp(1, total.max(1)) {
-            let (shared, next, done, results, progress) =
-                (&shared, &next, &done, &results, &progress);
-            s.spawn(move || {
-                loop {
-                    if shutdown.load(Ordering::Relaxed) {
-                        break;
-                    }
-                    let i = next.fetch_add(1, Ordering::Relaxed);
-                    if i >= total {
-                        break;
-                    }
-                    let result = shared.fly(i, slot, starts[i], shutdown);
-                    if let Ok(mut r) = results.lock() {
-                        r[i] = Some(result);
-                    }
-                    progress(done.fetch_add(1, Ordering::Relaxed) + 1, total);
-                }
-            });
-        }
-    });
-    let results = results.into_inner().unwrap_or_default();
+    let results = super::work_pool(
+        total,
+        exp.parallel,
+        shutdown,
+        |slot, i| shared.fly(i, slot, starts[i], shutdown),
+        progress,
+    );
     let mut stack_runs = Vec::with_capacity(total);
     let mut outcomes = Vec::new();
     for (i, r) in results.into_iter().enumerate() {

@@ -7,7 +7,7 @@ use std::process::ExitCode;
 use clap::Parser;
 use iceoryx2::prelude::ipc;
 use se3_core::msg::ProcessKind;
-use se3_core::process::{self, NodeArgs};
+use se3_node::process::{self, NodeArgs};
 
 /// The se3 tracking controller process (normally started by `se3 run`).
 #[derive(Debug, Parser)]

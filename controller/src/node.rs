@@ -32,18 +32,18 @@ use std::time::Duration;
 
 use iceoryx2::prelude::*;
 use nalgebra::{Matrix3, Vector3};
-use se3_core::Wrench;
-use se3_core::clock::{self, TimeBase, monotonic_ns};
 use se3_core::msg::{
     ActuatorCommand, ClockMode, Mode, ProcessKind, StateEstimate, Status, command_flags,
     estimate_flags,
 };
-use se3_core::services::{
-    self, NodeContext, NodeError, PIPELINE_BUFFER, PeerWatch, ResolvedConfig, SilenceWatch,
-    StatusReporter,
-};
-use se3_core::so3;
-use se3_core::tick::{MAX_TICK_JUMP, TickGate};
+use se3_core::time::{TimeBase, monotonic_ns};
+use se3_core::topics::PIPELINE_BUFFER;
+use se3_core::{Wrench, so3};
+use se3_node::config::ResolvedConfig;
+use se3_node::context::{NodeContext, NodeError};
+use se3_node::ports::{PeerWatch, SilenceWatch, StatusReporter};
+use se3_node::tick::{MAX_TICK_JUMP, TickGate};
+use se3_node::{channel, os, timing};
 
 use crate::any::AnyController;
 use crate::config::ControllerConfig;
@@ -206,10 +206,10 @@ where
         ..lp
     });
     let instance = ctx.instance();
-    let node = services::create_node::<S>(&ctx.iceoryx, instance, ProcessKind::Controller)?;
-    let estimates = services::open_channel::<S, StateEstimate>(&node, instance)?;
-    let commands = services::open_channel::<S, ActuatorCommand>(&node, instance)?;
-    let statuses = services::open_channel::<S, Status>(&node, instance)?;
+    let node = channel::create_node::<S>(&ctx.iceoryx, instance, ProcessKind::Controller)?;
+    let estimates = channel::open_channel::<S, StateEstimate>(&node, instance)?;
+    let commands = channel::open_channel::<S, ActuatorCommand>(&node, instance)?;
+    let statuses = channel::open_channel::<S, Status>(&node, instance)?;
     // The command topic admits one publisher: a second controller stops here with a clear error.
     let mut command_out = commands.outlet()?.with_faults(&ctx.faults);
     let estimate_in = estimates.inlet(PIPELINE_BUFFER)?;
@@ -221,12 +221,12 @@ where
     );
     let mut peers = PeerWatch::new(instance, Duration::from_millis(500));
     let mut silence = SilenceWatch::new(ctx.input_deadline());
-    let clock::PipelineTiming {
+    let timing::PipelineTiming {
         params: lat,
         mut log,
         strategy,
         window,
-    } = clock::PipelineTiming::new(ctx, "controller")?;
+    } = timing::PipelineTiming::new(ctx, "controller")?;
     tracing::info!(
         instance,
         law = core.law_name(),
@@ -297,7 +297,7 @@ where
                 last_command_tick =
                     Some(last_command_tick.map_or(est.header.tick, |c| c.max(est.header.tick)));
                 // The injected delay of `se3 latency`'s attribution test (0: none).
-                clock::busy_wait_ns(lat.controller_delay_ns);
+                os::busy_wait_ns(lat.controller_delay_ns);
                 let sent = command_out.publish(cmd, est.header.tick, est.header.sample_time_ns)?;
                 log.record([
                     est.header.tick,

@@ -27,7 +27,7 @@
 //! The type names carry the contract version (`se3::VehicleTruth/1`): a
 //! process built against another layout fails at `open()` with
 //! `IncompatibleTypes` instead of misreading memory; the services also carry a
-//! `contract_version` attribute (see [`crate::services`]).
+//! `contract_version` attribute (see [`crate::topics`]).
 //!
 //! Every type has `validate()`: finite and within the physical ranges of
 //! [`limits`], returning the offending field in an [`Invalid`]. Receivers
@@ -36,8 +36,8 @@
 use iceoryx2::prelude::ZeroCopySend;
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
 
-use crate::services::Topic;
 use crate::state::{RigidBodyState, Wrench};
+use crate::topics::Topic;
 
 /// Version of this contract; part of every type name and a service attribute.
 pub const CONTRACT_VERSION: u32 = 3;
@@ -69,26 +69,53 @@ pub mod limits {
 }
 
 /// Why a message was rejected; names the field.
-#[derive(Clone, Copy, Debug, PartialEq, thiserror::Error)]
+#[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Invalid {
-    #[error("{field} is not finite")]
-    NonFinite { field: &'static str },
-    #[error("{field} = {value} is out of range (limit {limit})")]
+    NonFinite {
+        field: &'static str,
+    },
     OutOfRange {
         field: &'static str,
         value: f64,
         limit: f64,
     },
-    #[error("{field} is not a unit quaternion (norm {norm})")]
-    NotUnitQuaternion { field: &'static str, norm: f64 },
-    #[error("{field} has the unknown value {value}")]
-    UnknownValue { field: &'static str, value: u32 },
-    #[error("{field} is inconsistent: {reason}")]
+    NotUnitQuaternion {
+        field: &'static str,
+        norm: f64,
+    },
+    UnknownValue {
+        field: &'static str,
+        value: u32,
+    },
     Inconsistent {
         field: &'static str,
         reason: &'static str,
     },
 }
+
+impl core::fmt::Display for Invalid {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match self {
+            Invalid::NonFinite { field } => write!(f, "{field} is not finite"),
+            Invalid::OutOfRange {
+                field,
+                value,
+                limit,
+            } => write!(f, "{field} = {value} is out of range (limit {limit})"),
+            Invalid::NotUnitQuaternion { field, norm } => {
+                write!(f, "{field} is not a unit quaternion (norm {norm})")
+            }
+            Invalid::UnknownValue { field, value } => {
+                write!(f, "{field} has the unknown value {value}")
+            }
+            Invalid::Inconsistent { field, reason } => {
+                write!(f, "{field} is inconsistent: {reason}")
+            }
+        }
+    }
+}
+
+impl std::error::Error for Invalid {}
 
 fn check_scalar(field: &'static str, value: f64, limit: f64) -> Result<(), Invalid> {
     if !value.is_finite() {
@@ -265,7 +292,7 @@ impl Header {
     }
 }
 
-/// What every message type offers the generic plumbing of [`crate::services`].
+/// What every message type offers the generic plumbing of the node runtime (`se3-node`).
 pub trait Message: ZeroCopySend + Copy + core::fmt::Debug + Send + 'static {
     /// The topic that carries this type.
     const TOPIC: Topic;
@@ -1146,5 +1173,17 @@ mod tests {
         assert_eq!(size_of::<ImuSample>(), 32 + 24 * 2 + 32 + 8 + 8);
         assert_eq!(size_of::<ActuatorCommand>(), 32 + 8 + 24 + 32 + 8 + 8 + 8);
         assert_eq!(size_of::<Status>() % 8, 0);
+    }
+
+    #[test]
+    fn only_the_command_topic_is_exclusive_among_process_topics() {
+        for t in Topic::ALL {
+            let q = t.qos();
+            assert!(q.max_buffer_size >= 8 && q.max_subscribers >= 4, "{t:?}");
+            assert!(q.max_buffer_size > q.history_size);
+        }
+        assert_eq!(Topic::Command.qos().max_publishers, 1);
+        // 4 s of 500 Hz data for the recorder.
+        assert!(Topic::Truth.qos().max_buffer_size >= 2 * RECORDER_WINDOW_TICKS as usize);
     }
 }

@@ -37,14 +37,14 @@
 //!
 //! No allocation after [`Estimator::new`]; no panics.
 
+use nalgebra::{Matrix3, Vector3};
+use se3_core::{RigidBodyState, so3};
+
 use crate::attitude;
 use crate::config::{EstimatorParams, MAX_DIVERGENCE_FIXES};
 use crate::position::{self, BIAS, Covariance, POS, ProcessNoise, StateVector, StepInput, VEL};
 use crate::ring::Ring;
 use crate::sensors::{AttitudeReading, ImuReading, PositionReading};
-use nalgebra::{Matrix3, Vector3};
-use se3_core::RigidBodyState;
-use se3_core::so3;
 
 /// Largest plausible angular rate on an axis, rad/s: the contract's limit (a 2000 °/s gyro).
 pub const MAX_GYRO_RAD_S: f64 = se3_core::msg::limits::ANGULAR_VELOCITY_RAD_S;

@@ -28,21 +28,21 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use iceoryx2::prelude::*;
-use se3_core::clock::{self, TimeBase, monotonic_ns};
 use se3_core::msg::{
     ClockMode, ImuSample, Mode, PoseFix, ProcessKind, Quaternion, StateEstimate, Status, Vec3,
     VehicleTruth, estimate_flags, imu_flags,
 };
-use se3_core::services::{
-    self, NodeContext, NodeError, PIPELINE_BUFFER, PeerWatch, SilenceWatch, StatusReporter,
-};
-use se3_core::tick::{MAX_TICK_JUMP, TickGate};
+use se3_core::time::{TimeBase, monotonic_ns};
+use se3_core::topics::{self, PIPELINE_BUFFER};
+use se3_node::context::{NodeContext, NodeError};
+use se3_node::ports::{PeerWatch, RateLimit, SilenceWatch, StatusReporter};
+use se3_node::tick::{MAX_TICK_JUMP, TickGate};
+use se3_node::{channel, timing};
 
 use crate::config::{EstimatorConfig, EstimatorKind, SensorConfig};
 use crate::deadline::{PoseDeadline, PoseEvent};
 use crate::filter::{Estimator, Health};
 use crate::sensors::{AttitudeReading, ImuReading, PositionReading, SensorModel};
-use se3_core::services::RateLimit;
 
 /// The sensor process's per-tick logic.
 pub struct SensorsCore {
@@ -417,24 +417,24 @@ where
     let cfg: SensorConfig = ctx.config.section("sensors")?;
     let mut core = SensorsCore::new(&cfg, ctx.run.seed, ctx.time)?;
     let instance = ctx.instance();
-    let node = services::create_node::<S>(&ctx.iceoryx, instance, ProcessKind::Sensors)?;
+    let node = channel::create_node::<S>(&ctx.iceoryx, instance, ProcessKind::Sensors)?;
     // In lockstep the sensors may be outside the loop (a `passthrough` estimator reads
     // the truth itself, and the plant waits only for the command): nothing then holds
     // the plant back for them, so they queue as much truth as the topic allows
     // (8192 ticks, ≈ 0.2 s of a lockstep run) instead of losing it after 64.
     let truth_buffer = match ctx.clock {
-        ClockMode::Lockstep => services::Topic::Truth.qos().max_buffer_size,
+        ClockMode::Lockstep => topics::Topic::Truth.qos().max_buffer_size,
         _ => PIPELINE_BUFFER,
     };
     let truth_in =
-        services::open_channel::<S, VehicleTruth>(&node, instance)?.inlet(truth_buffer)?;
-    let mut imu_out = services::open_channel::<S, ImuSample>(&node, instance)?
+        channel::open_channel::<S, VehicleTruth>(&node, instance)?.inlet(truth_buffer)?;
+    let mut imu_out = channel::open_channel::<S, ImuSample>(&node, instance)?
         .outlet()?
         .with_faults(&ctx.faults);
-    let mut pose_out = services::open_channel::<S, PoseFix>(&node, instance)?
+    let mut pose_out = channel::open_channel::<S, PoseFix>(&node, instance)?
         .outlet()?
         .with_faults(&ctx.faults);
-    let statuses = services::open_channel::<S, Status>(&node, instance)?;
+    let statuses = channel::open_channel::<S, Status>(&node, instance)?;
     let mut status = StatusReporter::new(
         statuses.outlet()?.with_faults(&ctx.faults),
         ProcessKind::Sensors,
@@ -443,12 +443,12 @@ where
     );
     let mut peers = PeerWatch::new(instance, Duration::from_millis(500));
     let mut silence = SilenceWatch::new(ctx.input_deadline());
-    let clock::PipelineTiming {
+    let timing::PipelineTiming {
         mut log,
         strategy,
         window,
         ..
-    } = clock::PipelineTiming::new(ctx, "sensors")?;
+    } = timing::PipelineTiming::new(ctx, "sensors")?;
     tracing::info!(instance, ideal = cfg.ideal, seed = ctx.run.seed, clock = %ctx.clock, wait = strategy.as_str(), "se3-sensors ready: truth -> imu, pose");
     status.publish_now()?;
     while !shutdown.load(Ordering::Relaxed) {
@@ -512,11 +512,11 @@ where
     let cfg: EstimatorConfig = ctx.config.section("estimator")?;
     let mut core = EstimatorCore::new(&cfg, ctx.time)?;
     let instance = ctx.instance();
-    let node = services::create_node::<S>(&ctx.iceoryx, instance, ProcessKind::Estimator)?;
-    let mut estimate_out = services::open_channel::<S, StateEstimate>(&node, instance)?
+    let node = channel::create_node::<S>(&ctx.iceoryx, instance, ProcessKind::Estimator)?;
+    let mut estimate_out = channel::open_channel::<S, StateEstimate>(&node, instance)?
         .outlet()?
         .with_faults(&ctx.faults);
-    let statuses = services::open_channel::<S, Status>(&node, instance)?;
+    let statuses = channel::open_channel::<S, Status>(&node, instance)?;
     let mut status = StatusReporter::new(
         statuses.outlet()?.with_faults(&ctx.faults),
         ProcessKind::Estimator,
@@ -525,12 +525,12 @@ where
     );
     let mut peers = PeerWatch::new(instance, Duration::from_millis(500));
     let mut silence = SilenceWatch::new(ctx.input_deadline());
-    let clock::PipelineTiming {
+    let timing::PipelineTiming {
         mut log,
         strategy,
         window,
         ..
-    } = clock::PipelineTiming::new(ctx, "estimator")?;
+    } = timing::PipelineTiming::new(ctx, "estimator")?;
     tracing::info!(
         instance,
         wait = strategy.as_str(),
@@ -542,7 +542,7 @@ where
     status.publish_now()?;
     if core.is_passthrough() {
         let truth_in =
-            services::open_channel::<S, VehicleTruth>(&node, instance)?.inlet(PIPELINE_BUFFER)?;
+            channel::open_channel::<S, VehicleTruth>(&node, instance)?.inlet(PIPELINE_BUFFER)?;
         while !shutdown.load(Ordering::Relaxed) {
             if truth_in.wait_with(strategy, &window, Duration::from_millis(50))? {
                 tracing::warn!("the truth publisher (se3-plant) died");
@@ -583,9 +583,9 @@ where
         }
     } else {
         let imu_in =
-            services::open_channel::<S, ImuSample>(&node, instance)?.inlet(PIPELINE_BUFFER)?;
+            channel::open_channel::<S, ImuSample>(&node, instance)?.inlet(PIPELINE_BUFFER)?;
         let pose_in =
-            services::open_channel::<S, PoseFix>(&node, instance)?.inlet(PIPELINE_BUFFER)?;
+            channel::open_channel::<S, PoseFix>(&node, instance)?.inlet(PIPELINE_BUFFER)?;
         let pose_back = |event: Option<PoseEvent>| {
             if let Some(PoseEvent::Back { after_ns }) = event {
                 tracing::info!("pose fixes are back after {:.0} ms", after_ns as f64 * 1e-6);

@@ -16,15 +16,15 @@
 //! Sampling happens at calls: a rate above the call rate yields one sample per call, and at
 //! most one delayed fix is released per call (call at least at the position rate).
 
-use crate::config::SensorParams;
-use crate::ring::Ring;
 use nalgebra::{Matrix3, Vector3};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rand_chacha::rand_core::SeedableRng;
 use rand_distr::StandardNormal;
-use se3_core::RigidBodyState;
-use se3_core::so3;
+use se3_core::{RigidBodyState, so3};
+
+use crate::config::SensorParams;
+use crate::ring::Ring;
 
 /// Tolerance on simulated times when deciding whether a sample or a release is due, s.
 pub const TIME_EPS_S: f64 = 1e-9;

@@ -28,7 +28,7 @@ use std::time::{Duration, Instant};
 
 use mavlink::dialects::common::MavMessage;
 use se3_core::msg::{ActuatorCommand, Header};
-use se3_core::services::{FailsafeMode, ResolvedConfig, RunSection};
+use se3_node::config::{FailsafeMode, ResolvedConfig, RunSection};
 use se3_plant::node::PlantCore;
 use serde::Deserialize;
 

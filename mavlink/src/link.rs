@@ -33,9 +33,9 @@ use mavlink::dialects::common::{
     MavType,
 };
 use nalgebra::Vector3;
-use se3_core::clock::TimeBase;
-use se3_core::driver::{ClockFault, DeviceClock, EpochError, Reanchor, TickEpoch};
 use se3_core::msg::{ImuSample, PoseFix, VehicleTruth, imu_flags, limits};
+use se3_core::time::TimeBase;
+use se3_node::driver::{ClockFault, DeviceClock, EpochError, Reanchor, TickEpoch};
 use se3_plant::Allocation;
 
 use crate::config::{Geodetic, LocalOrigin, MavlinkParams, PoseSource};
@@ -852,7 +852,7 @@ mod tests {
             assert_eq!(c.on_sensor(&sensor(k)).expect("sensor").tick, k);
         }
         // 250 ms stalled: the stream goes on at device tick 625.
-        let confirm = u64::from(se3_core::driver::REANCHOR_CONFIRM);
+        let confirm = u64::from(se3_node::driver::REANCHOR_CONFIRM);
         for k in 625..625 + confirm - 1 {
             c.on_state(&state(k, 489_000)).expect("state");
             assert!(matches!(
@@ -877,12 +877,12 @@ mod tests {
         // The new epoch goes to the epoch file (it changed), and a driver
         // restarted from it maps the resent step to the same tick.
         let path = std::env::temp_dir().join(format!("se3-link-{}-reanchor", std::process::id()));
-        let mut file = se3_core::driver::EpochFile::new(&path);
+        let mut file = se3_node::driver::EpochFile::new(&path);
         let mut old = core(MavlinkConfig::default());
         old.on_sensor(&sensor(0)).expect("sensor");
         assert_eq!(file.keep(old.epoch()), Ok(true));
         assert_eq!(file.keep(c.epoch()), Ok(true), "re-anchored: written again");
-        let saved = se3_core::driver::EpochFile::new(&path)
+        let saved = se3_node::driver::EpochFile::new(&path)
             .load()
             .expect("load")
             .expect("an epoch");

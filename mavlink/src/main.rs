@@ -7,9 +7,9 @@ use std::process::ExitCode;
 
 use clap::Parser;
 use iceoryx2::prelude::ipc;
-use se3_core::driver::DriverArgs;
 use se3_core::msg::ProcessKind;
-use se3_core::process::{self, NodeArgs};
+use se3_node::driver::DriverArgs;
+use se3_node::process::{self, NodeArgs};
 
 /// The se3-mavlink driver of the se3 stack.
 #[derive(Debug, Parser)]

@@ -38,10 +38,11 @@ use std::time::Duration;
 
 use iceoryx2::prelude::*;
 use mavlink::dialects::common::{COMMAND_LONG_DATA, MavCmd, MavMessage};
-use se3_core::clock::monotonic_ns;
-use se3_core::driver::{DriverArgs, DriverPorts, EpochFile};
 use se3_core::msg::{ClockMode, Mode};
-use se3_core::services::{NodeContext, NodeError, RateLimit};
+use se3_core::time::monotonic_ns;
+use se3_node::context::{NodeContext, NodeError};
+use se3_node::driver::{DriverArgs, DriverPorts, EpochFile};
+use se3_node::ports::RateLimit;
 
 use crate::config::{MavlinkConfig, MavlinkParams};
 use crate::link::{self, LinkCore, SensorError, Silence};
@@ -85,7 +86,7 @@ struct Driver<S: Service> {
 /// if it had mapped a sample; without one the run starts at tick 0.
 fn resume(core: &mut LinkCore, file: &mut EpochFile, args: &DriverArgs) -> Result<(), NodeError> {
     let failed =
-        |e: se3_core::driver::EpochError| NodeError::Runtime(format!("cannot resume the run: {e}"));
+        |e: se3_node::driver::EpochError| NodeError::Runtime(format!("cannot resume the run: {e}"));
     match file.load().map_err(failed)? {
         Some(epoch) => {
             core.resume(epoch, args.recorded_tick).map_err(failed)?;

@@ -4,7 +4,7 @@
 //! Tick `k` is the state at `t_k = k · dt`. The command derived from truth `k`
 //! is applied, zero-order held, over `[t_k, t_k+1]`, exactly as `se3 sim`:
 //! - `--realtime` (default): ticks on absolute `CLOCK_MONOTONIC` deadlines
-//!   every `dt` ([`se3_core::clock::PeriodicTimer`], timer slack 1 ns). At
+//!   every `dt` ([`se3_node::timer::PeriodicTimer`], timer slack 1 ns). At
 //!   each deadline the newest command received so far is applied over the
 //!   period that just ended and truth `k+1` is published; if that command is
 //!   not the one of tick `k` (the chain was slower than a period) it counts as
@@ -32,17 +32,19 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use iceoryx2::prelude::*;
-use se3_core::clock::{
-    self, PeriodicTimer, TimeBase, TimingLog, WaitStrategy, WaitWindow, monotonic_ns,
-};
 use se3_core::msg::{
     ActuatorCommand, ClockMode, ControlCommand, Mode, ProcessKind, RunControl, Status,
     VehicleTruth, truth_flags,
 };
-use se3_core::services::{
-    self, FailsafeMode, NodeContext, NodeError, PIPELINE_BUFFER, PeerWatch, StatusReporter,
-};
+use se3_core::time::{TimeBase, monotonic_ns};
+use se3_core::topics::PIPELINE_BUFFER;
 use se3_core::{RigidBodyState, Wrench};
+use se3_node::config::{self, FailsafeMode};
+use se3_node::context::{NodeContext, NodeError};
+use se3_node::latency::{self, TimingLog, WaitStrategy, WaitWindow};
+use se3_node::ports::{self, PeerWatch, StatusReporter};
+use se3_node::timer::{self, PeriodicTimer};
+use se3_node::{channel, os, timing};
 
 use crate::config::{ActuatorConfig, DisturbanceConfig, PlantConfig, PlantParams, VehicleConfig};
 use crate::plant::{Plant, StepReport};
@@ -63,7 +65,7 @@ impl Default for PlantSection {
 }
 
 /// The plant configuration from the tables `[vehicle]`, `[actuator]`, `[disturbance]`, `[plant]`.
-pub fn plant_params(cfg: &services::ResolvedConfig) -> Result<PlantParams, NodeError> {
+pub fn plant_params(cfg: &config::ResolvedConfig) -> Result<PlantParams, NodeError> {
     let vehicle: VehicleConfig = cfg.section("vehicle")?;
     let actuator: ActuatorConfig = cfg.section("actuator")?;
     let disturbance: DisturbanceConfig = cfg.section("disturbance")?;
@@ -194,8 +196,8 @@ impl PlantCore {
 
 /// Ports and bookkeeping of the running node.
 struct Io<S: Service> {
-    truth_out: services::Outlet<S, VehicleTruth>,
-    command_in: services::Inlet<S, ActuatorCommand>,
+    truth_out: ports::Outlet<S, VehicleTruth>,
+    command_in: ports::Inlet<S, ActuatorCommand>,
     status: StatusReporter<S>,
     peers: PeerWatch,
     /// Publish stamp of the last truth, ns.
@@ -221,7 +223,7 @@ impl<S: Service> Io<S> {
         &mut self,
         node: &Node<S>,
         core: &PlantCore,
-        stats: Option<clock::TickStats>,
+        stats: Option<timer::TickStats>,
     ) -> Result<(), NodeError> {
         if self.command_in.clear_events()? {
             tracing::warn!("the command publisher (se3-controller) died");
@@ -275,11 +277,11 @@ where
     let initial = ctx.run.initial_state()?;
     let mut core = PlantCore::new(params, initial, ctx.time, ctx.stack.failsafe)?;
     let instance = ctx.instance();
-    let node = services::create_node::<S>(&ctx.iceoryx, instance, ProcessKind::Plant)?;
-    let truth = services::open_channel::<S, VehicleTruth>(&node, instance)?;
-    let commands = services::open_channel::<S, ActuatorCommand>(&node, instance)?;
-    let statuses = services::open_channel::<S, Status>(&node, instance)?;
-    let controls = services::open_channel::<S, RunControl>(&node, instance)?;
+    let node = channel::create_node::<S>(&ctx.iceoryx, instance, ProcessKind::Plant)?;
+    let truth = channel::open_channel::<S, VehicleTruth>(&node, instance)?;
+    let commands = channel::open_channel::<S, ActuatorCommand>(&node, instance)?;
+    let statuses = channel::open_channel::<S, Status>(&node, instance)?;
+    let controls = channel::open_channel::<S, RunControl>(&node, instance)?;
     let mut io = Io {
         truth_out: truth.outlet()?.with_faults(&ctx.faults),
         command_in: commands.inlet(PIPELINE_BUFFER)?,
@@ -351,7 +353,7 @@ fn stop<S: Service>(io: &mut Io<S>) -> Result<(), NodeError> {
 
 /// Waits for `Start` on the control topic; false if stopped meanwhile.
 fn wait_for_start<S: Service>(
-    control_in: &services::Inlet<S, RunControl>,
+    control_in: &ports::Inlet<S, RunControl>,
     io: &mut Io<S>,
     node: &Node<S>,
     core: &PlantCore,
@@ -381,13 +383,13 @@ fn run_realtime<S: Service>(
 where
     iceoryx2::port::listener::Listener<S>: FileDescriptorBased,
 {
-    clock::set_timer_slack_ns(1);
-    let lat = clock::latency_params(&ctx.config)?;
-    let mut log = TimingLog::new(&lat, "plant", clock::PLANT_COLUMNS);
+    os::set_timer_slack_ns(1);
+    let lat = timing::latency_params(&ctx.config)?;
+    let mut log = TimingLog::new(&lat, "plant", latency::PLANT_COLUMNS);
     let sched = if lat.realtime {
-        clock::apply_latency_scheduling(&lat, "plant")
+        latency::apply_latency_scheduling(&lat, "plant")
     } else {
-        let rt = clock::try_realtime(ctx.stack.plant_realtime_priority, ctx.stack.lock_memory);
+        let rt = os::try_realtime(ctx.stack.plant_realtime_priority, ctx.stack.lock_memory);
         if ctx.stack.plant_realtime_priority > 0 && !rt.fifo {
             tracing::warn!(
                 "SCHED_FIFO {} refused; ticking at normal priority",
@@ -396,9 +398,9 @@ where
         }
         format!(
             "{}, mlockall {}{}",
-            clock::scheduling_policy(),
+            se3_node::os::scheduling_policy(),
             rt.memory_locked,
-            clock::apply_placement(&lat, "plant")
+            latency::apply_placement(&lat, "plant")
         )
     };
     // The tick's wait (`lat.wait`) and the command's (blocks under a hybrid
@@ -498,7 +500,7 @@ fn take_commands<S: Service>(
     k: u64,
     command: &mut Option<ActuatorCommand>,
     last_command_ns: &mut u64,
-    row: &mut [u64; clock::TIMING_COLUMNS],
+    row: &mut [u64; latency::TIMING_COLUMNS],
 ) -> Result<(), NodeError> {
     while let Some(c) = io.command_in.take()? {
         if c.header.tick == k && row[4] == 0 {
@@ -529,12 +531,12 @@ fn run_lockstep<S: Service>(
     core: &mut PlantCore,
     io: &mut Io<S>,
     last_tick: u64,
-    recorder: Option<&services::Inlet<S, RunControl>>,
+    recorder: Option<&ports::Inlet<S, RunControl>>,
     shutdown: &AtomicBool,
 ) -> Result<(), NodeError> {
     let timeout_ns = ctx.stack.lockstep_timeout.as_nanos() as u64;
     let mut late = 0u64;
-    let mut pace = services::RecorderPace::default();
+    let mut pace = ports::RecorderPace::default();
     io.publish_truth(core)?;
     while core.tick() < last_tick && !shutdown.load(Ordering::Relaxed) {
         let k = core.tick();

@@ -7,7 +7,7 @@ use std::time::Duration;
 
 use iceoryx2::prelude::ipc;
 use se3_core::msg::{Mode, ProcessKind, Status};
-use se3_core::services;
+use se3_node::channel;
 
 use crate::stack;
 
@@ -55,10 +55,10 @@ impl Monitor {
         let newest = vehicle_tick.clone();
         let (ready_tx, ready_rx) = std::sync::mpsc::channel();
         let thread = std::thread::spawn(move || {
-            let cfg = services::iceoryx_config(Some(&stack::prefix_of(&name))).expect("prefix");
-            let node = services::create_node::<ipc::Service>(&cfg, &name, ProcessKind::Other)
+            let cfg = channel::iceoryx_config(Some(&stack::prefix_of(&name))).expect("prefix");
+            let node = channel::create_node::<ipc::Service>(&cfg, &name, ProcessKind::Other)
                 .expect("monitor node");
-            let inlet = services::open_channel::<ipc::Service, Status>(&node, &name)
+            let inlet = channel::open_channel::<ipc::Service, Status>(&node, &name)
                 .expect("status")
                 .inlet(256)
                 .expect("status subscriber");

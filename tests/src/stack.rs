@@ -181,8 +181,8 @@ pub fn iceoryx_files(prefix: &str) -> Vec<String> {
 pub fn pid_of(prefix: &str, instance: &str, kind: se3_core::msg::ProcessKind) -> Option<i32> {
     use iceoryx2::node::NodeView;
     use iceoryx2::prelude::*;
-    let cfg = se3_core::services::iceoryx_config(Some(prefix)).ok()?;
-    let want = se3_core::services::node_name_string(instance, kind);
+    let cfg = se3_node::channel::iceoryx_config(Some(prefix)).ok()?;
+    let want = se3_core::names::node_name_string(instance, kind);
     let mut pid = None;
     Node::<ipc::Service>::list(&cfg, |state| {
         if let NodeState::Alive(view) = &state

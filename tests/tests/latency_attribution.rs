@@ -86,7 +86,7 @@ fn an_injected_controller_delay_shows_in_its_hop_and_end_to_end_only() {
 /// for an input that comes from another CPU (what each process reports it got).
 #[test]
 fn the_placement_pins_each_process_and_hybrid_polls_only_across_cpus() {
-    let cpus = se3_core::clock::allowed_cpus();
+    let cpus = se3_node::os::allowed_cpus();
     let (first, last) = (cpus[0], cpus[cpus.len() - 1]);
     let run = |placement| {
         let args = LatencyArgs {

@@ -17,7 +17,7 @@
 //! to the run's duration and the controller ends in `running`. Without state
 //! messages the driver names the missing message in a warning and counts a
 //! deadline miss. A single bogus stamp amid a healthy stream is a unit test
-//! of `DeviceClock` (core/src/driver.rs).
+//! of `DeviceClock` (node/src/driver.rs).
 //!
 //! Realtime on a shared 2-vCPU machine: the bounds are on counts (ticks
 //! missing near the gap's length, a handful of refused messages), never on
@@ -34,10 +34,12 @@ use std::time::{Duration, Instant};
 use iceoryx2::prelude::ipc;
 use mavlink::dialects::common::{HIL_ACTUATOR_CONTROLS_DATA, HilSensorUpdatedFlags, MavMessage};
 use se3_core::msg::{ActuatorCommand, Header, Mode, ProcessKind, Status};
-use se3_core::services::{self, FailsafeMode, Inlet, ResolvedConfig};
 use se3_mavlink::config::MavlinkConfig;
 use se3_mavlink::sim::{self, SimMotors};
 use se3_mavlink::transport::{Link, Received};
+use se3_node::channel;
+use se3_node::config::{FailsafeMode, ResolvedConfig};
+use se3_node::ports::Inlet;
 use se3_plant::node::PlantCore;
 use se3_tests::stack;
 
@@ -225,10 +227,10 @@ struct ControllerWatch {
 
 impl ControllerWatch {
     fn open(prefix: &str, instance: &str) -> Self {
-        let cfg = services::iceoryx_config(Some(prefix)).expect("iceoryx config");
-        let node = services::create_node::<ipc::Service>(&cfg, instance, ProcessKind::Other)
-            .expect("node");
-        let status = services::open_channel::<ipc::Service, Status>(&node, instance)
+        let cfg = channel::iceoryx_config(Some(prefix)).expect("iceoryx config");
+        let node =
+            channel::create_node::<ipc::Service>(&cfg, instance, ProcessKind::Other).expect("node");
+        let status = channel::open_channel::<ipc::Service, Status>(&node, instance)
             .expect("status")
             .inlet(256)
             .expect("inlet");

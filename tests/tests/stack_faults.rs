@@ -9,8 +9,9 @@
 use std::time::{Duration, Instant};
 
 use se3_core::msg::ProcessKind;
-use se3_tests::monitor;
-use se3_tests::stack;
+use se3_core::names;
+use se3_node::channel;
+use se3_tests::{monitor, stack};
 
 #[test]
 fn sigint_to_the_launcher_stops_every_child_and_leaves_no_shared_memory() {
@@ -169,14 +170,14 @@ fn a_second_controller_is_refused_while_the_first_commands() {
     let name = stack::unique(tag);
     // The controller's node exists a moment before its command publisher: wait
     // for the publisher, or the second controller could take the topic first.
-    let cfg = se3_core::services::iceoryx_config(Some(&stack::prefix_of(&name))).expect("config");
-    let node = se3_core::services::create_node::<iceoryx2::prelude::ipc::Service>(
+    let cfg = se3_node::channel::iceoryx_config(Some(&stack::prefix_of(&name))).expect("config");
+    let node = se3_node::channel::create_node::<iceoryx2::prelude::ipc::Service>(
         &cfg,
         &name,
         se3_core::msg::ProcessKind::Other,
     )
     .expect("node");
-    let commands = se3_core::services::open_channel::<
+    let commands = se3_node::channel::open_channel::<
         iceoryx2::prelude::ipc::Service,
         se3_core::msg::ActuatorCommand,
     >(&node, &name)
@@ -470,14 +471,14 @@ fn policy_of_thread_named(name: &str) -> Option<i32> {
 #[test]
 fn a_killed_peer_is_reported_and_cleaned_up_by_the_idle_peer_watch_thread() {
     use iceoryx2::prelude::*;
-    use se3_core::services::{self, PeerEvent, PeerWatch};
+    use se3_node::ports::PeerEvent;
+    use se3_node::ports::PeerWatch;
     let _serial = stack::exclusive();
     stack::ensure_binaries();
     let name = stack::unique("peerwatch");
     let prefix = stack::prefix_of(&name);
-    let cfg = services::iceoryx_config(Some(&prefix)).expect("config");
-    let node =
-        services::create_node::<ipc::Service>(&cfg, &name, ProcessKind::Other).expect("node");
+    let cfg = channel::iceoryx_config(Some(&prefix)).expect("config");
+    let node = channel::create_node::<ipc::Service>(&cfg, &name, ProcessKind::Other).expect("node");
     // A controller with no estimator: it creates its node and waits.
     let mut peer = std::process::Command::new(stack::bin_dir().join("se3-controller"))
         .args(["--instance", &name, "--iceoryx-prefix", &prefix])
@@ -515,7 +516,7 @@ fn a_killed_peer_is_reported_and_cleaned_up_by_the_idle_peer_watch_thread() {
         events,
         [PeerEvent::Died {
             kind: ProcessKind::Controller,
-            node: services::node_name_string(&name, ProcessKind::Controller),
+            node: names::node_name_string(&name, ProcessKind::Controller),
             pid,
         }]
     );

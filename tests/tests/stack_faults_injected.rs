@@ -1,5 +1,5 @@
 //! Fault injection on the real processes (the `[faults]` table makes
-//! the publishing process corrupt its own messages, see `se3_core::faults`),
+//! the publishing process corrupt its own messages, see `se3_node::faults`),
 //! and stalled processes (SIGSTOP/SIGCONT) in realtime:
 //!
 //! - NaN and garbage on every topic: every receiver rejects and counts them,
@@ -18,8 +18,8 @@
 
 use std::time::Duration;
 
-use se3_core::clock::monotonic_ns;
 use se3_core::msg::{Mode, ProcessKind, command_flags};
+use se3_core::time::monotonic_ns;
 use se3_tests::monitor::Monitor;
 use se3_tests::stack;
 use se3_tools::run::RunOutcome;

@@ -40,7 +40,8 @@ use std::time::{Duration, Instant};
 
 use iceoryx2::prelude::ipc;
 use se3_core::msg::{ProcessKind, Status};
-use se3_core::services::{self, Inlet};
+use se3_node::channel;
+use se3_node::ports::Inlet;
 use se3_tests::stack;
 use se3_tools::run::RunOutcome;
 
@@ -233,10 +234,10 @@ struct DriverWatch {
 
 impl DriverWatch {
     fn open(prefix: &str, instance: &str) -> Self {
-        let cfg = services::iceoryx_config(Some(prefix)).expect("iceoryx config");
-        let node = services::create_node::<ipc::Service>(&cfg, instance, ProcessKind::Other)
-            .expect("node");
-        let status = services::open_channel::<ipc::Service, Status>(&node, instance)
+        let cfg = channel::iceoryx_config(Some(prefix)).expect("iceoryx config");
+        let node =
+            channel::create_node::<ipc::Service>(&cfg, instance, ProcessKind::Other).expect("node");
+        let status = channel::open_channel::<ipc::Service, Status>(&node, instance)
             .expect("status")
             .inlet(256)
             .expect("inlet");

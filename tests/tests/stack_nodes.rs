@@ -10,11 +10,12 @@ use iceoryx2::prelude::ipc;
 use se3_core::msg::{
     ActuatorCommand, ProcessKind, StateEstimate, Status, VehicleTruth, estimate_flags,
 };
-use se3_core::services::{self, NodeContext, NodeOptions};
+use se3_node::context::{NodeContext, NodeOptions};
+use se3_node::{channel, logging, ports};
 use se3_tests::stack;
 
 fn context(tag: &str, kind: ProcessKind, extra: &str) -> (NodeContext, String) {
-    services::init_process_logging();
+    logging::init_process_logging();
     let name = stack::unique(tag);
     let text = format!(
         "[stack]\ninstance = \"{name}\"\niceoryx_prefix = \"{}\"\n[run]\nduration_s = 2.0\n{extra}",
@@ -33,7 +34,7 @@ fn context(tag: &str, kind: ProcessKind, extra: &str) -> (NodeContext, String) {
 }
 
 fn status_of(
-    inlet: &services::Inlet<ipc::Service, Status>,
+    inlet: &ports::Inlet<ipc::Service, Status>,
     kind: ProcessKind,
     want: impl Fn(&Status) -> bool,
 ) -> Status {
@@ -57,16 +58,16 @@ fn a_nan_estimate_is_rejected_counted_and_never_turned_into_a_command() {
     let (c, s) = (ctx.clone(), stop.clone());
     let controller = std::thread::spawn(move || se3_controller::node::run::<ipc::Service>(&c, &s));
 
-    let node = services::create_node::<ipc::Service>(&ctx.iceoryx, &name, ProcessKind::Other)
+    let node = channel::create_node::<ipc::Service>(&ctx.iceoryx, &name, ProcessKind::Other)
         .expect("node");
     let est_ch =
-        services::open_channel::<ipc::Service, StateEstimate>(&node, &name).expect("estimate");
+        channel::open_channel::<ipc::Service, StateEstimate>(&node, &name).expect("estimate");
     let mut estimates = est_ch.outlet().expect("estimate publisher");
-    let commands = services::open_channel::<ipc::Service, ActuatorCommand>(&node, &name)
+    let commands = channel::open_channel::<ipc::Service, ActuatorCommand>(&node, &name)
         .expect("command")
         .inlet(64)
         .expect("command subscriber");
-    let statuses = services::open_channel::<ipc::Service, Status>(&node, &name)
+    let statuses = channel::open_channel::<ipc::Service, Status>(&node, &name)
         .expect("status")
         .inlet(64)
         .expect("status sub");
@@ -118,18 +119,18 @@ fn a_nan_command_is_rejected_by_the_plant_and_the_truth_stays_finite() {
     let mut ctx = ctx;
     ctx.stack.command_timeout = Duration::from_secs(1);
     let stop = Arc::new(AtomicBool::new(false));
-    let node = services::create_node::<ipc::Service>(&ctx.iceoryx, &name, ProcessKind::Other)
+    let node = channel::create_node::<ipc::Service>(&ctx.iceoryx, &name, ProcessKind::Other)
         .expect("node");
     // Subscribe before the plant starts ticking.
-    let truth = services::open_channel::<ipc::Service, VehicleTruth>(&node, &name)
+    let truth = channel::open_channel::<ipc::Service, VehicleTruth>(&node, &name)
         .expect("truth")
         .inlet(8192)
         .expect("truth subscriber");
-    let mut commands = services::open_channel::<ipc::Service, ActuatorCommand>(&node, &name)
+    let mut commands = channel::open_channel::<ipc::Service, ActuatorCommand>(&node, &name)
         .expect("command")
         .outlet()
         .expect("command publisher");
-    let statuses = services::open_channel::<ipc::Service, Status>(&node, &name)
+    let statuses = channel::open_channel::<ipc::Service, Status>(&node, &name)
         .expect("status")
         .inlet(256)
         .expect("status sub");

@@ -10,7 +10,8 @@ use std::os::unix::net::UnixDatagram;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 
-use se3_core::clock::{allowed_cpus, monotonic_ns, pin_to_cpu};
+use se3_core::time::monotonic_ns;
+use se3_node::os::{allowed_cpus, pin_to_cpu};
 
 /// Mean one-way time of `n` blocking round trips, ping on `a`, pong on `b`, µs.
 fn blocking(n: u64, a: usize, b: usize) -> std::io::Result<f64> {

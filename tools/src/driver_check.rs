@@ -25,7 +25,8 @@ use se3_core::msg::{
     ActuatorCommand, ControlCommand, ImuSample, Mode, PoseFix, ProcessKind, RunControl, Status,
     VehicleTruth, command_flags, imu_flags,
 };
-use se3_core::services::{self, PIPELINE_BUFFER, Topic};
+use se3_core::topics::{PIPELINE_BUFFER, Topic};
+use se3_node::{channel, config, logging, ports, shm};
 use serde::Serialize;
 
 use crate::cli::ScenarioArgs;
@@ -138,7 +139,7 @@ fn remove_stale_domains() {
     dead.sort_unstable();
     dead.dedup();
     for pid in dead {
-        let n = services::remove_shm_files(&format!("{OWN_DOMAIN}{pid}_"), |_| true);
+        let n = shm::remove_shm_files(&format!("{OWN_DOMAIN}{pid}_"), |_| true);
         tracing::info!(
             "removed {n} shared-memory file(s) left by driver-check pid {pid}, which is gone"
         );
@@ -178,8 +179,8 @@ impl std::ops::DerefMut for DriverChild {
 /// the resolved config is removed and the check's iceoryx2 domain too, once
 /// the driver is gone.
 pub fn run(args: &DriverCheckArgs, shutdown: &AtomicBool) -> Result<Report> {
-    services::quiet_iceoryx_logs();
-    se3_core::process::defer_stop();
+    logging::quiet_iceoryx_logs();
+    se3_node::process::defer_stop();
     remove_stale_domains();
     resolve::remove_stale_run_files();
     let instance = args
@@ -188,7 +189,7 @@ pub fn run(args: &DriverCheckArgs, shutdown: &AtomicBool) -> Result<Report> {
         .unwrap_or_else(|| format!("dc{}", std::process::id()));
     let prefix = format!("se3{}_", instance.replace('-', "_"));
     let report = check(args, shutdown, &instance, &prefix);
-    services::remove_domain_if_unused(&prefix);
+    shm::remove_domain_if_unused(&prefix);
     report
 }
 
@@ -234,20 +235,20 @@ fn check(
     let g = resolved.scenario.vehicle.gravity_m_s2;
     let buffer_s = resolved.estimator.buffer_length_s;
 
-    let iox = services::iceoryx_config(Some(&prefix))?;
-    let node = services::create_node::<ipc::Service>(&iox, &instance, ProcessKind::Launcher)?;
-    let imu_ch = services::open_channel::<ipc::Service, ImuSample>(&node, &instance)?;
-    let pose_ch = services::open_channel::<ipc::Service, PoseFix>(&node, &instance)?;
-    let cmd_ch = services::open_channel::<ipc::Service, ActuatorCommand>(&node, &instance)?;
+    let iox = channel::iceoryx_config(Some(&prefix))?;
+    let node = channel::create_node::<ipc::Service>(&iox, &instance, ProcessKind::Launcher)?;
+    let imu_ch = channel::open_channel::<ipc::Service, ImuSample>(&node, &instance)?;
+    let pose_ch = channel::open_channel::<ipc::Service, PoseFix>(&node, &instance)?;
+    let cmd_ch = channel::open_channel::<ipc::Service, ActuatorCommand>(&node, &instance)?;
     let imu_in = imu_ch.inlet(Topic::Imu.qos().max_buffer_size)?;
     let pose_in = pose_ch.inlet(PIPELINE_BUFFER)?;
-    let truth_in = services::open_channel::<ipc::Service, VehicleTruth>(&node, &instance)?
+    let truth_in = channel::open_channel::<ipc::Service, VehicleTruth>(&node, &instance)?
         .inlet(Topic::Truth.qos().max_buffer_size)?;
-    let status_in = services::open_channel::<ipc::Service, Status>(&node, &instance)?
+    let status_in = channel::open_channel::<ipc::Service, Status>(&node, &instance)?
         .inlet(Topic::Status.qos().max_buffer_size)?;
     let mut command_out = cmd_ch.outlet()?;
     let mut control_out =
-        services::open_channel::<ipc::Service, RunControl>(&node, &instance)?.outlet()?;
+        channel::open_channel::<ipc::Service, RunControl>(&node, &instance)?.outlet()?;
 
     let (exe, extra) = args
         .driver
@@ -510,8 +511,8 @@ fn check(
         .zip(outage_started)
         .map(|(e, s)| e.saturating_duration_since(s));
     let failsafe_wrench = match stack.failsafe {
-        services::FailsafeMode::Hover => mass * g,
-        services::FailsafeMode::MotorsOff => 0.0,
+        config::FailsafeMode::Hover => mass * g,
+        config::FailsafeMode::MotorsOff => 0.0,
     };
     let applied = if seen.truths == 0 {
         "no truth published: the applied wrench is not observable".to_string()
@@ -575,7 +576,7 @@ fn finish(args: &DriverCheckArgs, duration_s: f64, rules: Vec<RuleResult>) -> Re
     }
 }
 
-fn check_imu(imu: &ImuSample, time: &se3_core::clock::TimeBase, seen: &mut Seen) {
+fn check_imu(imu: &ImuSample, time: &se3_core::time::TimeBase, seen: &mut Seen) {
     let k = imu.header.tick;
     seen.imu += 1;
     match seen.last_imu_tick {
@@ -601,7 +602,7 @@ fn check_imu(imu: &ImuSample, time: &se3_core::clock::TimeBase, seen: &mut Seen)
 
 /// Statuses of the driver: counts, kind, failsafe transitions during the outage.
 fn drain_status(
-    status_in: &services::Inlet<ipc::Service, Status>,
+    status_in: &ports::Inlet<ipc::Service, Status>,
     seen: &mut Seen,
     outage: Option<(Instant, bool)>,
     running: bool,

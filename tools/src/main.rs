@@ -116,7 +116,7 @@ struct MonteCarloArgs {
 fn main() -> ExitCode {
     // First, before any thread starts: SIGINT/SIGTERM/SIGHUP are taken by one thread that
     // knows which signal came (until a subcommand has started something, it exits at once).
-    let stop = match se3_core::process::stop_on_signals() {
+    let stop = match se3_node::process::stop_on_signals() {
         Ok(stop) => stop,
         Err(e) => {
             eprintln!("se3: error: cannot take the stop signals: {e}");
@@ -132,7 +132,7 @@ fn main() -> ExitCode {
     };
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
-        .with_ansi(se3_core::services::stderr_colour())
+        .with_ansi(se3_node::logging::stderr_colour())
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
                 .unwrap_or_else(|_| default_filter.into()),
@@ -166,7 +166,7 @@ fn main() -> ExitCode {
 
 /// The stop flag of a command that ends on its own after a signal (closing
 /// its recording or its subscriptions) instead of being ended at once.
-fn deferred(stop: &se3_core::process::Stop) -> &std::sync::atomic::AtomicBool {
+fn deferred(stop: &se3_node::process::Stop) -> &std::sync::atomic::AtomicBool {
     stop.defer();
     stop.flag()
 }
@@ -387,7 +387,7 @@ fn run_montecarlo(a: MonteCarloArgs, shutdown: &std::sync::atomic::AtomicBool) -
     if stack.interrupted {
         eprintln!(
             "\nse3 montecarlo: {}; {} of {} starts flew",
-            se3_core::process::stop_description(),
+            se3_node::process::stop_description(),
             stack.flown,
             stack.starts
         );

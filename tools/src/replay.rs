@@ -25,9 +25,9 @@ use se3_controller::node::ControllerCore;
 use se3_core::msg::{
     self, ActuatorCommand, Header, ImuSample, PoseFix, StateEstimate, VehicleTruth, command_flags,
 };
-use se3_core::services::{ResolvedConfig, RunSection};
 use se3_estimator::config::EstimatorConfig;
 use se3_estimator::node::EstimatorCore;
+use se3_node::config::{ResolvedConfig, RunSection};
 use serde::Serialize;
 
 use crate::cli::{ControllerChoice, ScenarioArgs};

@@ -13,9 +13,9 @@
 //! | `[montecarlo]`  | [`MonteCarloConfig`]                  | `se3 montecarlo`        |
 //! | `[sensors]`     | [`se3_estimator::config::SensorConfig`] | `se3-sensors` (stack) |
 //! | `[estimator]`   | [`se3_estimator::config::EstimatorConfig`] | `se3-estimator` (stack) |
-//! | `[stack]`       | [`se3_core::services::StackConfig`]   | every process (stack)   |
+//! | `[stack]`       | [`se3_node::config::StackConfig`]   | every process (stack)   |
 //! | `[failsafe]`    | [`se3_controller::ladder::FailsafeConfig`] | `se3-controller` (stack) |
-//! | `[faults]`      | [`se3_core::faults::FaultsConfig`]    | every process (tests only) |
+//! | `[faults]`      | [`se3_node::faults::FaultsConfig`]    | every process (tests only) |
 //!
 //! Parsing is strict: an unknown or misspelled key anywhere is an error that
 //! names it. Every key has a documented default; the defaults together are the
@@ -25,10 +25,9 @@
 use std::path::Path;
 
 use nalgebra::{Matrix3, Vector3};
+use se3_controller::reference::PAPER_PRINTED_ATTITUDE;
 use se3_core::{RigidBodyState, so3};
 use serde::Deserialize;
-
-use se3_controller::reference::PAPER_PRINTED_ATTITUDE;
 
 /// A problem with a scenario file, naming the file and the field.
 #[derive(Debug, thiserror::Error)]
@@ -253,9 +252,9 @@ pub struct Scenario {
     pub montecarlo: MonteCarloConfig,
     pub sensors: se3_estimator::config::SensorConfig,
     pub estimator: se3_estimator::config::EstimatorConfig,
-    pub stack: se3_core::services::StackConfig,
+    pub stack: se3_node::config::StackConfig,
     pub failsafe: se3_controller::ladder::FailsafeConfig,
-    pub faults: se3_core::faults::FaultsConfig,
+    pub faults: se3_node::faults::FaultsConfig,
     /// `[mavlink]`: the se3-mavlink driver's table, checked by the driver itself
     /// when it starts (`stack.plant = "mavlink"`).
     pub mavlink: toml::Table,

@@ -19,7 +19,10 @@ use iceoryx2::prelude::{CallbackProgression, MessagingPattern, Service, ipc};
 use se3_core::msg::{
     ActuatorCommand, ImuSample, Message, PoseFix, ProcessKind, StateEstimate, Status, VehicleTruth,
 };
-use se3_core::services::{self, Inlet, Topic};
+use se3_core::names;
+use se3_core::topics::{self, Topic};
+use se3_node::ports::{self, Inlet};
+use se3_node::{channel, logging};
 use serde::Serialize;
 
 use crate::record::attach::parse_topic;
@@ -94,10 +97,10 @@ struct Attached {
 }
 
 fn attach(t: &Target) -> Result<Attached> {
-    services::quiet_iceoryx_logs();
-    services::validate_instance(&t.instance)?;
-    let cfg = services::iceoryx_config(t.iceoryx_prefix.as_deref())?;
-    let node = services::create_node::<ipc::Service>(&cfg, &t.instance, ProcessKind::Other)?;
+    logging::quiet_iceoryx_logs();
+    names::validate_instance(&t.instance)?;
+    let cfg = channel::iceoryx_config(t.iceoryx_prefix.as_deref())?;
+    let node = channel::create_node::<ipc::Service>(&cfg, &t.instance, ProcessKind::Other)?;
     Ok(Attached {
         cfg,
         prefix: t.iceoryx_prefix.clone(),
@@ -108,7 +111,7 @@ fn attach(t: &Target) -> Result<Attached> {
 
 impl Attached {
     fn exists(&self, topic: Topic) -> Result<bool> {
-        let name = services::service_name(&self.instance, topic)?;
+        let name = names::service_name(&self.instance, topic)?;
         ipc::Service::does_exist(&name, &self.cfg, MessagingPattern::PublishSubscribe)
             .map_err(|e| anyhow::anyhow!("cannot look up {}: {e:?}", name.as_str()))
     }
@@ -120,7 +123,7 @@ impl Attached {
             anyhow::bail!(
                 "no topic {} (service {}): is a stack running with --instance {}{}?",
                 topic.name(),
-                services::service_name_string(&self.instance, topic),
+                names::service_name_string(&self.instance, topic),
                 self.instance,
                 match &self.prefix {
                     Some(p) => format!(" and --iceoryx-prefix {p}"),
@@ -133,7 +136,7 @@ impl Attached {
     /// The alive nodes of the instance: (name, pid).
     fn nodes(&self) -> Vec<(String, u32)> {
         let mut v = Vec::new();
-        let prefix = format!("{}/{}/", services::SERVICE_ROOT, self.instance);
+        let prefix = format!("{}/{}/", topics::SERVICE_ROOT, self.instance);
         let _ = Node::<ipc::Service>::list(&self.cfg, |state| {
             if let NodeState::Alive(view) = state
                 && let Some(d) = view.details()
@@ -241,7 +244,7 @@ struct Taken {
 
 fn polled<M: Message>(a: &Attached) -> Result<Inlet<ipc::Service, M>> {
     let max = M::TOPIC.qos().max_buffer_size;
-    Ok(services::open_channel::<ipc::Service, M>(&a.node, &a.instance)?.polled_inlet(max)?)
+    Ok(channel::open_channel::<ipc::Service, M>(&a.node, &a.instance)?.polled_inlet(max)?)
 }
 
 impl AnyInlet {
@@ -283,7 +286,7 @@ impl AnyInlet {
         }
     }
 
-    fn counters(&self) -> services::InletCounters {
+    fn counters(&self) -> ports::InletCounters {
         match self {
             AnyInlet::Truth(i) => i.counters(),
             AnyInlet::Imu(i) => i.counters(),
@@ -498,7 +501,7 @@ fn type_label(t: Topic) -> &'static str {
 }
 
 fn counts<M: Message>(a: &Attached) -> Result<(usize, usize)> {
-    let ch = services::open_channel::<ipc::Service, M>(&a.node, &a.instance)?;
+    let ch = channel::open_channel::<ipc::Service, M>(&a.node, &a.instance)?;
     Ok((ch.publishers(), ch.subscribers()))
 }
 
@@ -540,7 +543,7 @@ pub fn topics(args: &TopicsArgs, shutdown: &AtomicBool) -> Result<i32> {
         let ours = usize::from(measured.contains(t));
         rows.push(TopicInfo {
             topic: t.name().to_string(),
-            service: services::service_name_string(&a.instance, *t),
+            service: names::service_name_string(&a.instance, *t),
             message_type: type_label(*t).to_string(),
             publishers,
             subscribers: subscribers.saturating_sub(ours),

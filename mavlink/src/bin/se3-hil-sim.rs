@@ -41,7 +41,7 @@ fn seconds(name: &str, s: f64) -> Result<Duration, String> {
 }
 
 fn main() -> ExitCode {
-    se3_core::services::init_process_logging();
+    se3_node::logging::init_process_logging();
     let a = Args::parse();
     let args = match (
         seconds("connect-timeout-s", a.connect_timeout_s),

@@ -1,5 +1,5 @@
 //! `se3-sim-driver`: the project's plant and sensor models in ONE process,
-//! written with the driver kit (`se3_core::driver`) as a driver author would
+//! written with the driver kit (`se3_node::driver`) as a driver author would
 //! write a hardware driver. It is the reference driver of the kit: `se3 run
 //! --plant target/release/se3-sim-driver` flies the stack through it, and
 //! `se3 driver-check` is tested against it.
@@ -23,13 +23,14 @@ use std::time::Duration;
 
 use clap::Parser;
 use iceoryx2::prelude::*;
-use se3_core::clock::{PeriodicTimer, monotonic_ns};
-use se3_core::driver::{DriverError, DriverPorts};
 use se3_core::msg::{ClockMode, Mode, ProcessKind};
-use se3_core::process::{self, NodeArgs};
-use se3_core::services::{NodeContext, NodeError};
+use se3_core::time::monotonic_ns;
 use se3_estimator::config::SensorConfig;
 use se3_estimator::node::SensorsCore;
+use se3_node::context::{NodeContext, NodeError};
+use se3_node::driver::{DriverError, DriverPorts};
+use se3_node::process::{self, NodeArgs};
+use se3_node::timer::PeriodicTimer;
 use se3_plant::node::{PlantCore, plant_params};
 
 /// A rule of the driver contract to break on purpose (tests of `se3 driver-check`).

@@ -21,7 +21,7 @@ pub const WARMUP_TICKS: u64 = 25;
 /// A tick lateness above this is counted as a host stall (the VM was descheduled).
 pub const STALL_NS: u64 = 1_000_000;
 
-/// One process's log as written by `se3_core::clock::TimingLog`.
+/// One process's log as written by `se3_node::latency::TimingLog`.
 #[derive(Clone, Debug, Default)]
 pub struct TimingLog {
     pub info: String,

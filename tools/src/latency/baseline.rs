@@ -20,9 +20,12 @@ use std::time::Duration;
 
 use anyhow::{Context, Result};
 use iceoryx2::prelude::*;
-use se3_core::clock::{self, LatencyParams, PeriodicTimer, WaitStrategy, WaitWindow, monotonic_ns};
 use se3_core::msg::{Header, Invalid, Message, ProcessKind, VehicleTruth};
-use se3_core::services::{self, PIPELINE_BUFFER, Topic};
+use se3_core::time::monotonic_ns;
+use se3_core::topics::{PIPELINE_BUFFER, Topic};
+use se3_node::latency::{self, LatencyParams, WaitStrategy, WaitWindow};
+use se3_node::timer::PeriodicTimer;
+use se3_node::{channel, os, ports};
 
 use super::analysis::LatencyHist;
 
@@ -154,7 +157,7 @@ pub fn run_all(setup: &BaselineSetup, progress: &(dyn Fn(&str) + Sync)) -> Resul
     std::thread::scope(|s| {
         s.spawn(|| -> Result<Baselines> {
             let mut out = Baselines {
-                scheduling: clock::apply_latency_scheduling(&setup.latency, "plant"),
+                scheduling: latency::apply_latency_scheduling(&setup.latency, "plant"),
                 ..Default::default()
             };
             progress("baseline 1/3: iceoryx2 ping-pong (500 Hz, then hot)");
@@ -171,11 +174,11 @@ pub fn run_all(setup: &BaselineSetup, progress: &(dyn Fn(&str) + Sync)) -> Resul
 }
 
 fn iceoryx_pingpong(setup: &BaselineSetup, out: &mut Baselines) -> Result<()> {
-    let cfg = services::iceoryx_config(Some(&setup.iceoryx_prefix))?;
-    let node = services::create_node::<ipc::Service>(&cfg, &setup.instance, ProcessKind::Other)?;
+    let cfg = channel::iceoryx_config(Some(&setup.iceoryx_prefix))?;
+    let node = channel::create_node::<ipc::Service>(&cfg, &setup.instance, ProcessKind::Other)?;
     let (ping_i, pong_i) = pair_instances(&setup.instance);
-    let ping_ch = services::open_channel::<ipc::Service, PingMsg>(&node, &ping_i)?;
-    let pong_ch = services::open_channel::<ipc::Service, PingMsg>(&node, &pong_i)?;
+    let ping_ch = channel::open_channel::<ipc::Service, PingMsg>(&node, &ping_i)?;
+    let pong_ch = channel::open_channel::<ipc::Service, PingMsg>(&node, &pong_i)?;
     let mut ping_out = ping_ch.outlet()?;
     let pong_in = pong_ch.inlet(PIPELINE_BUFFER)?;
     let peer = Peer(
@@ -256,7 +259,7 @@ fn iceoryx_pingpong(setup: &BaselineSetup, out: &mut Baselines) -> Result<()> {
 }
 
 fn round_trip(
-    pong_in: &services::Inlet<ipc::Service, PingMsg>,
+    pong_in: &ports::Inlet<ipc::Service, PingMsg>,
     strategy: WaitStrategy,
     window: &WaitWindow,
     sent: Header,
@@ -291,13 +294,13 @@ fn pair_instances(instance: &str) -> (String, String) {
 
 /// `se3 latency --role pong`: answers every ping until told to stop (or 30 s of silence).
 pub fn pong(instance: &str, prefix: &str, latency: &LatencyParams, period_ns: u64) -> Result<()> {
-    clock::apply_latency_scheduling(latency, "sensors");
-    let cfg = services::iceoryx_config(Some(prefix))?;
-    let node = services::create_node::<ipc::Service>(&cfg, instance, ProcessKind::Other)?;
+    latency::apply_latency_scheduling(latency, "sensors");
+    let cfg = channel::iceoryx_config(Some(prefix))?;
+    let node = channel::create_node::<ipc::Service>(&cfg, instance, ProcessKind::Other)?;
     let (ping_i, pong_i) = pair_instances(instance);
     let ping_in =
-        services::open_channel::<ipc::Service, PingMsg>(&node, &ping_i)?.inlet(PIPELINE_BUFFER)?;
-    let mut pong_out = services::open_channel::<ipc::Service, PingMsg>(&node, &pong_i)?.outlet()?;
+        channel::open_channel::<ipc::Service, PingMsg>(&node, &ping_i)?.inlet(PIPELINE_BUFFER)?;
+    let mut pong_out = channel::open_channel::<ipc::Service, PingMsg>(&node, &pong_i)?.outlet()?;
     let cadence = WaitWindow::new(latency, period_ns);
     let hot = WaitWindow {
         period_ns: 0,
@@ -380,7 +383,7 @@ fn uds_recv(
         if now < until {
             // `ppoll`, µs-exact, as the stack's inlets: the socket's own receive
             // timeout (SO_RCVTIMEO) is rounded up to whole jiffies (4 ms at HZ=250).
-            clock::wait_readable_raw(sock.as_raw_fd(), until - now);
+            os::wait_readable_raw(sock.as_raw_fd(), until - now);
         }
         poll_until(monotonic_ns(), buf)
     };
@@ -492,7 +495,7 @@ fn uds_pingpong(setup: &BaselineSetup, out: &mut Baselines) -> Result<()> {
 
 /// `se3 latency --role uds-pong`.
 pub fn uds_pong(instance: &str, latency: &LatencyParams, period_ns: u64) -> Result<()> {
-    clock::apply_latency_scheduling(latency, "sensors");
+    latency::apply_latency_scheduling(latency, "sensors");
     let (ping_path, pong_path) = socket_paths(instance);
     let sock = bind(&pong_path)?;
     sock.connect(&ping_path)

@@ -4,7 +4,7 @@
 //! 1. Runs the stack in realtime for `--duration` (the launcher of `se3 run`,
 //!    progress line included) with a `[latency]` table in the resolved file:
 //!    every node then waits with `--wait`, takes `--rt` scheduling, and logs
-//!    one row of `CLOCK_MONOTONIC` stamps per message (`se3_core::clock::TimingLog`).
+//!    one row of `CLOCK_MONOTONIC` stamps per message (`se3_node::latency::TimingLog`).
 //! 2. Joins the logs by tick ([`analysis`]): per hop (wake-up + compute), end
 //!    to end (truth `k` published → command `k` received by the plant), tick
 //!    lateness, deadline misses, sequence gaps, negative/absurd latencies.
@@ -22,14 +22,15 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
+use analysis::{HOP_NAMES, LatencyHist, StackTiming, Stats, TimingLog};
 use anyhow::{Context, Result};
-use se3_core::clock::{self, LatencyConfig, Placement, WaitStrategy};
+use baseline::{BaselineSetup, Baselines};
+use se3_node::latency::{LatencyConfig, Placement, WaitStrategy};
+use se3_node::os;
 use serde::Serialize;
 
 use crate::cli::ScenarioArgs;
 use crate::run::{self, RunArgs, RunOutcome};
-use analysis::{HOP_NAMES, LatencyHist, StackTiming, Stats, TimingLog};
-use baseline::{BaselineSetup, Baselines};
 
 /// `--wait`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -169,7 +170,7 @@ impl LatencyArgs {
     /// `--cpus`, or the CPUs this process may run on.
     fn cpus(&self) -> Vec<usize> {
         if self.cpus.is_empty() {
-            clock::allowed_cpus()
+            os::allowed_cpus()
         } else {
             self.cpus.clone()
         }
@@ -337,10 +338,7 @@ impl Load {
 
     /// CPU time the hogs have used so far, s.
     fn cpu_seconds(&self) -> f64 {
-        self.threads
-            .iter()
-            .map(clock::other_thread_cpu_seconds)
-            .sum()
+        self.threads.iter().map(os::other_thread_cpu_seconds).sum()
     }
 }
 
@@ -424,23 +422,23 @@ pub fn measure(args: &LatencyArgs, shutdown: &AtomicBool) -> Result<Measurement>
         }
     );
     // The launcher (this thread: supervision, recording, progress) follows the placement too.
-    let allowed = clock::allowed_cpus();
+    let allowed = os::allowed_cpus();
     let launcher_cpu = params.cpu_of("launcher");
     if let Some(c) = launcher_cpu
-        && !clock::pin_to_cpu(c)
+        && !os::pin_to_cpu(c)
     {
         eprintln!("se3 latency: cannot pin the launcher to CPU {c}; it runs unpinned");
     }
     // The launcher's CPU: this process's (its loop and its peer-watch thread), less the hogs'.
     let launcher_cpu_s =
-        || clock::process_cpu_seconds() - load.as_ref().map_or(0.0, Load::cpu_seconds);
+        || os::process_cpu_seconds() - load.as_ref().map_or(0.0, Load::cpu_seconds);
     let launcher_cpu0 = launcher_cpu_s();
     let launched_at = std::time::Instant::now();
     let outcome = run::launch_with(&run_args, Some(&cfg), shutdown);
     let launcher_cpu_percent =
         100.0 * (launcher_cpu_s() - launcher_cpu0) / launched_at.elapsed().as_secs_f64();
     if launcher_cpu.is_some() {
-        clock::set_allowed_cpus(&allowed);
+        os::set_allowed_cpus(&allowed);
     }
     let outcome = outcome?;
     anyhow::ensure!(
@@ -737,7 +735,7 @@ pub fn render_table(r: &LatencyReport) -> String {
 
 /// `se3 latency`: returns the exit code.
 pub fn main(args: LatencyArgs, shutdown: &AtomicBool) -> Result<i32> {
-    se3_core::services::quiet_iceoryx_logs();
+    se3_node::logging::quiet_iceoryx_logs();
     if let Some(role) = args.role {
         let params = args.latency_config(None).validate()?;
         let instance = args

@@ -48,7 +48,7 @@ use anyhow::{Context, Result};
 use se3_controller::flatness::ReferenceSample;
 use se3_core::RigidBodyState;
 use se3_core::msg::{command_flags, truth_flags};
-use se3_core::services::PlantChoice;
+use se3_node::config::PlantChoice;
 use serde::Serialize;
 
 use super::{Report, RunOutcome, Start, StructuralLimits};
@@ -489,7 +489,7 @@ pub fn run(
         r0,
         dt: lp.dt,
         expected_ticks: lp.ticks + 1,
-        cpus: se3_core::clock::allowed_cpus(),
+        cpus: se3_node::os::allowed_cpus(),
     };
     let total = starts.len();
     let results = super::work_pool(

@@ -16,7 +16,10 @@ use iceoryx2::prelude::{Service, ipc};
 use se3_core::msg::{
     ActuatorCommand, ImuSample, Message, PoseFix, ProcessKind, StateEstimate, Status, VehicleTruth,
 };
-use se3_core::services::{self, Inlet, Topic};
+use se3_core::names;
+use se3_core::topics::Topic;
+use se3_node::ports::Inlet;
+use se3_node::{channel, error, logging};
 
 use super::{QueuePolicy, RecordOptions, Recording, RecordingReport, Sample, Tap};
 
@@ -77,13 +80,13 @@ fn polled<S: Service, M: Message>(
     node: &Node<S>,
     instance: &str,
     want: bool,
-) -> Result<Option<Inlet<S, M>>, services::ContractError> {
+) -> Result<Option<Inlet<S, M>>, error::ContractError> {
     if !want {
         return Ok(None);
     }
     let max = M::TOPIC.qos().max_buffer_size;
     Ok(Some(
-        services::open_channel::<S, M>(node, instance)?.polled_inlet(max)?,
+        channel::open_channel::<S, M>(node, instance)?.polled_inlet(max)?,
     ))
 }
 
@@ -92,7 +95,7 @@ impl<S: Service> Inlets<S> {
         node: &Node<S>,
         instance: &str,
         want: impl Fn(Topic) -> bool,
-    ) -> Result<Self, services::ContractError> {
+    ) -> Result<Self, error::ContractError> {
         Ok(Self {
             truth: polled(node, instance, want(Topic::Truth))?,
             imu: polled(node, instance, want(Topic::Imu))?,
@@ -105,7 +108,7 @@ impl<S: Service> Inlets<S> {
 
     /// Hands everything queued to `tap`, in tick order of the loop (truth,
     /// pose, imu, estimate, command, status); returns how many messages.
-    pub fn drain(&self, tap: &Tap) -> Result<u64, services::ContractError> {
+    pub fn drain(&self, tap: &Tap) -> Result<u64, error::ContractError> {
         let mut n = 0;
         macro_rules! take_all {
             ($inlet:expr, $variant:ident) => {
@@ -245,14 +248,14 @@ pub fn view(
 }
 
 fn attach(a: &Attach<'_>, shutdown: &AtomicBool) -> Result<RecordingReport> {
-    services::quiet_iceoryx_logs();
+    logging::quiet_iceoryx_logs();
     if let Some(d) = a.duration {
         anyhow::ensure!(
             d.is_finite() && d > 0.0,
             "--duration must be a positive number of seconds, got {d}"
         );
     }
-    services::validate_instance(a.instance)?;
+    names::validate_instance(a.instance)?;
     let (scenario_text, scenario) = match a.config {
         Some(p) => read_scenario(p)?,
         None => match find_resolved_config(a.instance) {
@@ -269,8 +272,8 @@ fn attach(a: &Attach<'_>, shutdown: &AtomicBool) -> Result<RecordingReport> {
             None => (String::new(), None),
         },
     };
-    let iox = services::iceoryx_config(a.iceoryx_prefix)?;
-    let node = services::create_node::<ipc::Service>(&iox, a.instance, ProcessKind::Other)
+    let iox = channel::iceoryx_config(a.iceoryx_prefix)?;
+    let node = channel::create_node::<ipc::Service>(&iox, a.instance, ProcessKind::Other)
         .context("cannot attach to the stack")?;
     let topics = a.topics.clone();
     let opts = RecordOptions {

@@ -34,7 +34,7 @@ use std::thread::JoinHandle;
 use anyhow::{Context as _, Result};
 use foxglove::{Channel, Context, McapCompression, McapWriteOptions, WebSocketServer};
 use se3_core::msg::{ActuatorCommand, ImuSample, PoseFix, StateEstimate, Status, VehicleTruth};
-use se3_core::services::Topic;
+use se3_core::topics::Topic;
 use serde::Serialize;
 
 use crate::scenario::Scenario;
@@ -321,7 +321,7 @@ fn unix_minus_monotonic_ns() -> i128 {
     let unix = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_nanos() as i128);
-    unix - i128::from(se3_core::clock::monotonic_ns())
+    unix - i128::from(se3_core::time::monotonic_ns())
 }
 
 /// The machine, for the metadata: kernel, CPU model and count.

@@ -18,7 +18,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use se3_core::msg::ProcessKind;
-use se3_core::services::PlantChoice;
+use se3_node::config::PlantChoice;
 
 /// The processes of the simulated stack, in start order (the plant last: it waits for the start anyway).
 pub const STACK: [ProcessKind; 4] = [

@@ -42,18 +42,20 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
+use children::{Children, Launch};
 use iceoryx2::prelude::ipc;
-use se3_core::clock::monotonic_ns;
+use recorder::{EXTRA_CSV_HEADER, Recorder};
+use resolve::{Overrides, Resolved};
 use se3_core::msg::{ControlCommand, Mode, ProcessKind, RunControl};
-use se3_core::services::{self, PeerWatch, PlantChoice};
+use se3_core::time::monotonic_ns;
+use se3_node::config::PlantChoice;
+use se3_node::ports::PeerWatch;
+use se3_node::{channel, error, logging, shm};
 use serde::Serialize;
 
 use crate::cli::{self, ScenarioArgs};
 use crate::metrics::{CSV_HEADER, Summary};
 use crate::sim::Loop;
-use children::{Children, Launch};
-use recorder::{EXTRA_CSV_HEADER, Recorder};
-use resolve::{Overrides, Resolved};
 
 /// Longest run the recorder keeps in memory, ticks.
 pub const MAX_RECORDED_TICKS: u64 = 1_800_000;
@@ -432,10 +434,10 @@ pub fn launch(args: &RunArgs, shutdown: &AtomicBool) -> Result<RunOutcome> {
 /// wait strategy, scheduling, timing logs, injected delay).
 pub fn launch_with(
     args: &RunArgs,
-    latency: Option<&se3_core::clock::LatencyConfig>,
+    latency: Option<&se3_node::latency::LatencyConfig>,
     shutdown: &AtomicBool,
 ) -> Result<RunOutcome> {
-    services::quiet_iceoryx_logs();
+    logging::quiet_iceoryx_logs();
     let overrides = Overrides {
         seed: args.seed,
         instance: args.instance.clone(),
@@ -508,13 +510,13 @@ pub fn launch_with(
 
     // From here on there is something to stop and clean up: a stop signal
     // sets `shutdown` instead of ending the process.
-    se3_core::process::defer_stop();
+    se3_node::process::defer_stop();
     resolve::remove_stale_run_files();
     // Dropped after every iceoryx2 object below: removes the domain's
     // `global_mgmt` file of a run's own prefix once no node is left.
     let _domain = DomainCleanup(resolved.stack.iceoryx_prefix.clone());
-    let iox = services::iceoryx_config(resolved.stack.iceoryx_prefix.as_deref())?;
-    let node = services::create_node::<ipc::Service>(&iox, &instance, ProcessKind::Launcher)?;
+    let iox = channel::iceoryx_config(resolved.stack.iceoryx_prefix.as_deref())?;
+    let node = channel::create_node::<ipc::Service>(&iox, &instance, ProcessKind::Launcher)?;
     // Clean up what killed processes of an earlier run left behind, and refuse a live instance.
     let mut peers = PeerWatch::new(&instance, Duration::from_millis(200));
     peers.poll_now(&node, |e| {
@@ -530,7 +532,7 @@ pub fn launch_with(
     let recording = start_recording(args, &resolved, &node, &mut rec)?;
     let channels = Connections::open(&node, &instance)?;
     let mut control_out =
-        services::open_channel::<ipc::Service, RunControl>(&node, &instance)?.outlet()?;
+        channel::open_channel::<ipc::Service, RunControl>(&node, &instance)?.outlet()?;
 
     let config_path = resolve::resolved_path(&instance);
     // A driver that may be restarted keeps its tick epoch next to the config.
@@ -705,7 +707,7 @@ pub fn launch_with(
                 break;
             }
             if shutdown.load(Ordering::Relaxed) {
-                failures.push(se3_core::process::stop_description());
+                failures.push(se3_node::process::stop_description());
                 exit_code = EXIT_INTERRUPTED;
                 break;
             }
@@ -1066,13 +1068,13 @@ impl std::fmt::Display for ProcessReport {
 
 /// Removes the `global_mgmt` file of the iceoryx2 domain `stack.iceoryx_prefix`
 /// (`None`: iceoryx2's shared default, never touched) when dropped, if no node
-/// of the domain is left ([`services::remove_domain_if_unused`]).
+/// of the domain is left ([`shm::remove_domain_if_unused`]).
 struct DomainCleanup(Option<String>);
 
 impl Drop for DomainCleanup {
     fn drop(&mut self) {
         if let Some(prefix) = &self.0
-            && services::remove_domain_if_unused(prefix)
+            && shm::remove_domain_if_unused(prefix)
         {
             tracing::debug!("removed the iceoryx2 domain {prefix}");
         }
@@ -1122,26 +1124,26 @@ impl HeartbeatWatch {
 
 /// Handles on every pub-sub service, to see who is connected.
 struct Connections {
-    truth: services::Channel<ipc::Service, se3_core::msg::VehicleTruth>,
-    imu: services::Channel<ipc::Service, se3_core::msg::ImuSample>,
-    pose: services::Channel<ipc::Service, se3_core::msg::PoseFix>,
-    estimate: services::Channel<ipc::Service, se3_core::msg::StateEstimate>,
-    command: services::Channel<ipc::Service, se3_core::msg::ActuatorCommand>,
-    control: services::Channel<ipc::Service, RunControl>,
+    truth: channel::Channel<ipc::Service, se3_core::msg::VehicleTruth>,
+    imu: channel::Channel<ipc::Service, se3_core::msg::ImuSample>,
+    pose: channel::Channel<ipc::Service, se3_core::msg::PoseFix>,
+    estimate: channel::Channel<ipc::Service, se3_core::msg::StateEstimate>,
+    command: channel::Channel<ipc::Service, se3_core::msg::ActuatorCommand>,
+    control: channel::Channel<ipc::Service, RunControl>,
 }
 
 impl Connections {
     fn open(
         node: &iceoryx2::node::Node<ipc::Service>,
         instance: &str,
-    ) -> Result<Self, services::ContractError> {
+    ) -> Result<Self, error::ContractError> {
         Ok(Self {
-            truth: services::open_channel(node, instance)?,
-            imu: services::open_channel(node, instance)?,
-            pose: services::open_channel(node, instance)?,
-            estimate: services::open_channel(node, instance)?,
-            command: services::open_channel(node, instance)?,
-            control: services::open_channel(node, instance)?,
+            truth: channel::open_channel(node, instance)?,
+            imu: channel::open_channel(node, instance)?,
+            pose: channel::open_channel(node, instance)?,
+            estimate: channel::open_channel(node, instance)?,
+            command: channel::open_channel(node, instance)?,
+            control: channel::open_channel(node, instance)?,
         })
     }
 

@@ -10,8 +10,9 @@ use se3_core::msg::{
     ActuatorCommand, ImuSample, PoseFix, ProcessKind, StateEstimate, Status, VehicleTruth,
     command_flags, truth_flags,
 };
-use se3_core::services::{self, Inlet, InletCounters};
-use se3_core::so3;
+use se3_core::{so3, topics};
+use se3_node::ports::{Inlet, InletCounters};
+use se3_node::{channel, error};
 
 use crate::metrics::{self, SummaryBuilder, TickRecord};
 use crate::record::{Sample, Tap};
@@ -105,18 +106,18 @@ impl<S: Service> Recorder<S> {
         node: &Node<S>,
         instance: &str,
         last_tick: u64,
-    ) -> Result<Self, services::ContractError> {
+    ) -> Result<Self, error::ContractError> {
         let n = last_tick as usize + 1;
-        let max = |t: services::Topic| t.qos().max_buffer_size;
+        let max = |t: topics::Topic| t.qos().max_buffer_size;
         Ok(Self {
-            truth_in: services::open_channel::<S, VehicleTruth>(node, instance)?
-                .polled_inlet(max(services::Topic::Truth))?,
-            estimate_in: services::open_channel::<S, StateEstimate>(node, instance)?
-                .polled_inlet(max(services::Topic::Estimate))?,
-            command_in: services::open_channel::<S, ActuatorCommand>(node, instance)?
-                .polled_inlet(max(services::Topic::Command))?,
-            status_in: services::open_channel::<S, Status>(node, instance)?
-                .polled_inlet(max(services::Topic::Status))?,
+            truth_in: channel::open_channel::<S, VehicleTruth>(node, instance)?
+                .polled_inlet(max(topics::Topic::Truth))?,
+            estimate_in: channel::open_channel::<S, StateEstimate>(node, instance)?
+                .polled_inlet(max(topics::Topic::Estimate))?,
+            command_in: channel::open_channel::<S, ActuatorCommand>(node, instance)?
+                .polled_inlet(max(topics::Topic::Command))?,
+            status_in: channel::open_channel::<S, Status>(node, instance)?
+                .polled_inlet(max(topics::Topic::Status))?,
             truths: vec![None; n],
             estimates: vec![None; n],
             commands: vec![None; n],
@@ -140,34 +141,34 @@ impl<S: Service> Recorder<S> {
         node: &Node<S>,
         instance: &str,
         tap: Tap,
-    ) -> Result<(), services::ContractError> {
-        let max = |t: services::Topic| t.qos().max_buffer_size;
+    ) -> Result<(), error::ContractError> {
+        let max = |t: topics::Topic| t.qos().max_buffer_size;
         self.imu_in = Some(
-            services::open_channel::<S, ImuSample>(node, instance)?
-                .polled_inlet(max(services::Topic::Imu))?,
+            channel::open_channel::<S, ImuSample>(node, instance)?
+                .polled_inlet(max(topics::Topic::Imu))?,
         );
         self.pose_in = Some(
-            services::open_channel::<S, PoseFix>(node, instance)?
-                .polled_inlet(max(services::Topic::Pose))?,
+            channel::open_channel::<S, PoseFix>(node, instance)?
+                .polled_inlet(max(topics::Topic::Pose))?,
         );
         self.tap = Some(tap);
         Ok(())
     }
 
     /// Stops sending to the tap; returns the recorder's own losses per topic.
-    pub fn detach_tap(&mut self) -> Vec<(services::Topic, u64)> {
+    pub fn detach_tap(&mut self) -> Vec<(topics::Topic, u64)> {
         self.tap = None;
         let mut lost = vec![
-            (services::Topic::Truth, self.truth_in.counters().lost),
-            (services::Topic::Estimate, self.estimate_in.counters().lost),
-            (services::Topic::Command, self.command_in.counters().lost),
-            (services::Topic::Status, self.status_in.counters().lost),
+            (topics::Topic::Truth, self.truth_in.counters().lost),
+            (topics::Topic::Estimate, self.estimate_in.counters().lost),
+            (topics::Topic::Command, self.command_in.counters().lost),
+            (topics::Topic::Status, self.status_in.counters().lost),
         ];
         if let Some(i) = &self.imu_in {
-            lost.push((services::Topic::Imu, i.counters().lost));
+            lost.push((topics::Topic::Imu, i.counters().lost));
         }
         if let Some(i) = &self.pose_in {
-            lost.push((services::Topic::Pose, i.counters().lost));
+            lost.push((topics::Topic::Pose, i.counters().lost));
         }
         lost
     }
@@ -203,7 +204,7 @@ impl<S: Service> Recorder<S> {
 
     /// Takes everything queued.
     /// The inlets are polled (no listener): publishers send the recorder no wake-ups.
-    pub fn drain(&mut self) -> Result<(), services::ContractError> {
+    pub fn drain(&mut self) -> Result<(), error::ContractError> {
         while let Some(t) = self.truth_in.take()? {
             self.offer(Sample::Truth(t));
             self.store_truth(t);
@@ -247,7 +248,7 @@ impl<S: Service> Recorder<S> {
             self.offer(Sample::Status(s));
             if let Ok(kind) = s.process_kind() {
                 self.statuses[slot(kind)] = Some(s);
-                self.status_rx_ns[slot(kind)] = se3_core::clock::monotonic_ns();
+                self.status_rx_ns[slot(kind)] = se3_core::time::monotonic_ns();
             }
         }
         Ok(())

@@ -10,10 +10,11 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
-#[cfg(test)]
-use se3_core::services::StackConfig;
-use se3_core::services::{RunSection, StackParams};
 use se3_estimator::config::{EstimatorConfig, EstimatorKind, SensorConfig};
+use se3_node::config::RunSection;
+#[cfg(test)]
+use se3_node::config::StackConfig;
+use se3_node::config::StackParams;
 
 use crate::cli::{ControllerChoice, ScenarioArgs};
 use crate::scenario::Scenario;
@@ -299,10 +300,10 @@ mod tests {
         };
         let r = resolve_text("[sensors]\nideal = true\n", "t", &a, &o).expect("valid");
         let text = toml::to_string(&r.table).expect("toml");
-        let back = se3_core::services::ResolvedConfig::parse(&text, "back").expect("parse");
+        let back = se3_node::config::ResolvedConfig::parse(&text, "back").expect("parse");
         let run: RunSection = back.section("run").expect("run");
         assert_eq!((run.duration_s, run.seed), (2.5, 9));
-        assert_eq!(r.stack.plant, se3_core::services::PlantChoice::Mavlink);
+        assert_eq!(r.stack.plant, se3_node::config::PlantChoice::Mavlink);
         let stack: StackConfig = back.section("stack").expect("stack");
         assert_eq!(stack.instance, "x1");
         let c: se3_controller::config::ControllerConfig =

@@ -10,7 +10,7 @@
 //! [supervisor.per_process]  # optional: a policy per process
 //! controller = "on_failure"
 //! driver = "on_failure"     # only a resumable driver (below)
-//! driver_resumable = false  # a driver at a path takes the kit's --resume (se3_core::driver::DriverArgs)
+//! driver_resumable = false  # a driver at a path takes the kit's --resume (se3_node::driver::DriverArgs)
 //! ```
 //!
 //! `policy` and `--restart N` (short for `policy = "on_failure"`,
@@ -27,7 +27,7 @@ use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
 use se3_core::msg::ProcessKind;
-use se3_core::services::PlantChoice;
+use se3_node::config::PlantChoice;
 use serde::{Deserialize, Serialize};
 
 /// When a dead child is started again.
@@ -98,7 +98,7 @@ pub enum SupervisorError {
     #[error(
         "supervisor.per_process.driver: the driver {0} is not declared resumable; set \
          supervisor.driver_resumable = true if it takes the driver kit's --epoch-file, --resume and \
-         --recorded-tick (se3_core::driver::DriverArgs)"
+         --recorded-tick (se3_node::driver::DriverArgs)"
     )]
     NotResumable(String),
     #[error("supervisor.{field} must be in [0, 600000] ms, got {value}")]

@@ -14,13 +14,14 @@ use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
-
-use super::{ContractError, EVENT_PUBLISHER_DEAD};
-use crate::clock::monotonic_ns;
-use crate::msg::{
+use se3_core::msg::{
     ClockMode, ControlCommand, Header, Invalid, Message, Mode, ProcessKind, RECORDER_WINDOW_TICKS,
     RunControl, Status,
 };
+use se3_core::time::monotonic_ns;
+use se3_core::topics::EVENT_PUBLISHER_DEAD;
+
+use crate::error::ContractError;
 
 /// Lockstep pacing by the launcher's recording: the vehicle process (plant or
 /// driver) stays within [`RECORDER_WINDOW_TICKS`] of the newest `Progress`
@@ -309,7 +310,7 @@ impl<S: Service, M: Message> Inlet<S, M> {
             std::thread::sleep(timeout);
             return Ok(false);
         };
-        crate::clock::wait_readable(listener.file_descriptor(), timeout.as_nanos() as u64);
+        crate::os::wait_readable(listener.file_descriptor(), timeout.as_nanos() as u64);
         self.clear_events()
     }
 
@@ -322,14 +323,14 @@ impl<S: Service, M: Message> Inlet<S, M> {
     /// Consumes the wake-ups; returns true if a dead publisher was reported.
     pub fn wait_with(
         &self,
-        strategy: crate::clock::WaitStrategy,
-        window: &crate::clock::WaitWindow,
+        strategy: crate::latency::WaitStrategy,
+        window: &crate::latency::WaitWindow,
         timeout: std::time::Duration,
     ) -> Result<bool, ContractError>
     where
         Listener<S>: FileDescriptorBased,
     {
-        use crate::clock::WaitStrategy;
+        use crate::latency::WaitStrategy;
         use std::time::Duration;
         match strategy {
             WaitStrategy::Event => self.wait_precise(timeout),
@@ -714,7 +715,7 @@ impl PeerWatch {
         let thread = std::thread::Builder::new()
             .name("se3-peer-watch".into())
             .spawn(move || {
-                crate::clock::set_idle_priority();
+                crate::os::set_idle_priority();
                 let mut reported: Vec<String> = Vec::new();
                 // A listing the loop has not taken yet: its deaths go with the next one.
                 let mut pending: Option<Listing> = None;
@@ -792,14 +793,14 @@ fn list_instance<S: Service>(
         match state {
             NodeState::Alive(view) => {
                 if let Some(d) = view.details()
-                    && let Some(kind) = super::kind_of_node(instance, d.name().as_str())
+                    && let Some(kind) = se3_core::names::kind_of_node(instance, d.name().as_str())
                 {
                     listing.alive[kind as usize % 8] = true;
                 }
             }
             NodeState::Dead(view) => {
                 if let Some(d) = view.details()
-                    && let Some(kind) = super::kind_of_node(instance, d.name().as_str())
+                    && let Some(kind) = se3_core::names::kind_of_node(instance, d.name().as_str())
                 {
                     let name = d.name().as_str().to_string();
                     if !reported.contains(&name) {

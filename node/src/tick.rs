@@ -1,8 +1,9 @@
 //! Tick order at a node's input: every stream carries the truth tick it
 //! derives from, and a node handles each tick once, in increasing order.
 
-use crate::clock::monotonic_ns;
-use crate::services::RateLimit;
+use se3_core::time::monotonic_ns;
+
+use crate::ports::RateLimit;
 
 /// A forward jump of more than this many ticks (0.2 s at 500 Hz) is believed
 /// only when the next sample continues from it.

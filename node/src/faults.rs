@@ -1,7 +1,7 @@
 //! Test-only fault injection: a *real* process publishes bad data on its own
 //! topic. The streams admit one publisher each, so an external injector
 //! cannot; instead the `[faults]` table of the resolved scenario tells the
-//! publishing process's [`Outlet`](crate::services::Outlet) to corrupt
+//! publishing process's [`Outlet`](crate::ports::Outlet) to corrupt
 //! matching messages just before it sends them (outside the control law and
 //! the node loops).
 //!
@@ -24,20 +24,21 @@
 //! | `past_time`   | the same, backwards (saturating at 0): a sample from the far past |
 //! | `saturated_accel` | `imu` only: every accelerometer axis at the contract's full scale, `+limits::SPECIFIC_FORCE_M_S2` (160 m/s²), as a 16 g accelerometer that clips; the message stays valid, so only the estimator's own consistency checks can catch it |
 //!
-//! [`NodeContext::new`](crate::services::NodeContext::new) reads the table,
+//! [`NodeContext::new`](crate::context::NodeContext::new) reads the table,
 //! keeps the entries for its process kind and logs every one at `warn`
 //! ([`plan_from_config`]); each node's outlets take the entries of their topic
-//! with [`Outlet::with_faults`](crate::services::Outlet::with_faults). Without
+//! with [`Outlet::with_faults`](crate::ports::Outlet::with_faults). Without
 //! a `[faults]` table the plan is empty and an outlet holds `None`: one branch
 //! per message.
 
-use serde::{Deserialize, Serialize};
-
-use crate::msg::{
+use se3_core::msg::{
     ActuatorCommand, ImuSample, Message, PoseFix, ProcessKind, Quaternion, RunControl,
     StateEstimate, Status, Vec3, VehicleTruth, imu_flags,
 };
-use crate::services::{ConfigError, ResolvedConfig, Topic};
+use se3_core::topics::Topic;
+use serde::{Deserialize, Serialize};
+
+use crate::config::{ConfigError, ResolvedConfig};
 
 /// What an injected fault does to a message.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -271,8 +272,8 @@ impl FaultPlan {
 
 /// Reads `[faults]` of `config` and returns the entries of process `kind`
 /// (empty without a `[faults]` table), logging each at `warn`. The plan
-/// lives in the process's [`crate::services::NodeContext`]; outlets take
-/// theirs with [`crate::services::Outlet::with_faults`].
+/// lives in the process's [`crate::context::NodeContext`]; outlets take
+/// theirs with [`crate::ports::Outlet::with_faults`].
 pub fn plan_from_config(
     config: &ResolvedConfig,
     kind: ProcessKind,
@@ -416,7 +417,7 @@ fn corrupt<M: Message>(
         FaultKind::Garbage => garbage(any, rng),
         FaultKind::SaturatedAccel => {
             if let Some(i) = any.downcast_mut::<ImuSample>() {
-                let full_scale = crate::msg::limits::SPECIFIC_FORCE_M_S2;
+                let full_scale = se3_core::msg::limits::SPECIFIC_FORCE_M_S2;
                 i.accel_m_s2 = Vec3::new(full_scale, full_scale, full_scale);
             }
         }
@@ -514,7 +515,8 @@ fn garbage(any: &mut dyn std::any::Any, r: &mut SplitMix64) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::msg::{Header, Mode};
+    use se3_core::msg::Header;
+    use se3_core::msg::Mode;
 
     fn plan(text: &str) -> Result<FaultPlan, ConfigError> {
         let cfg = ResolvedConfig::parse(text, "test").expect("toml");
@@ -592,7 +594,7 @@ mod tests {
         let n = 20_000;
         let refused = |out: Vec<(u64, bool)>| out.iter().filter(|(_, ok)| !ok).count() as u64;
         let mut truth = VehicleTruth::default();
-        truth.set_state(&crate::RigidBodyState::at_rest());
+        truth.set_state(&se3_core::RigidBodyState::at_rest());
         assert_eq!(truth.validate(), Ok(()));
         assert_eq!(refused(send(&mut every(Topic::Truth), |_| truth, n)), n);
         assert_eq!(refused(send(&mut every(Topic::Imu), good_imu, n)), n);
@@ -676,7 +678,7 @@ mod tests {
         ))
         .expect("valid");
         let mut inj = p.injector(Topic::Imu).expect("imu");
-        let full_scale = crate::msg::limits::SPECIFIC_FORCE_M_S2;
+        let full_scale = se3_core::msg::limits::SPECIFIC_FORCE_M_S2;
         for k in 0..10u64 {
             let mut m = good_imu(k);
             let (mut tick, mut t_ns) = (k, k * 2_000_000);

@@ -21,7 +21,7 @@
 //! - [`DriverArgs`]: the driver's own command line (`--wait-for-start`, and
 //!   for a restart by `se3 run`: `--epoch-file`, `--resume`, `--recorded-tick`).
 //!
-//! A driver binary calls `se3_core::process::main(ProcessKind::Driver, args,
+//! A driver binary calls `crate::process::main(ProcessKind::Driver, args,
 //! driver.launched(), node_loop)`, so it takes the command line every node
 //! takes and `se3 run --plant <path>` can start it.
 //!
@@ -37,18 +37,20 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use iceoryx2::prelude::*;
-
-use crate::clock::{TimeBase, monotonic_ns};
-use crate::msg::{
+use se3_core::msg::{
     ActuatorCommand, ControlCommand, Header, ImuSample, Invalid, Message, Mode, PoseFix,
     ProcessKind, RECORDER_WINDOW_TICKS, RunControl, Status, VehicleTruth,
 };
-use crate::services::{
-    self, ContractError, FailsafeMode, Inlet, NodeContext, NodeError, Outlet, PIPELINE_BUFFER,
-    PeerWatch, RateLimit, RecorderPace, StatusReporter, Topic,
-};
+use se3_core::time::{TimeBase, monotonic_ns};
+use se3_core::topics::{PIPELINE_BUFFER, Topic};
+use se3_core::{STANDARD_GRAVITY, Wrench};
+
+use crate::channel;
+use crate::config::FailsafeMode;
+use crate::context::{NodeContext, NodeError};
+use crate::error::ContractError;
+use crate::ports::{Inlet, Outlet, PeerWatch, RateLimit, RecorderPace, StatusReporter};
 use crate::tick::MAX_TICK_JUMP;
-use crate::{STANDARD_GRAVITY, Wrench};
 
 /// What a driver did wrong, or what failed underneath it.
 #[derive(Debug, thiserror::Error)]
@@ -679,7 +681,7 @@ impl<S: Service> DriverPorts<S> {
         hover_thrust_n: f64,
     ) -> Result<Self, NodeError> {
         let instance = ctx.instance();
-        let node = services::create_node::<S>(&ctx.iceoryx, instance, ProcessKind::Driver)?;
+        let node = channel::create_node::<S>(&ctx.iceoryx, instance, ProcessKind::Driver)?;
         // A driver that replaces a dead one (a restart) finds its publishers
         // still registered until some node cleans them up: do it now, or the
         // single-publisher topics refuse this process.
@@ -687,33 +689,33 @@ impl<S: Service> DriverPorts<S> {
         peers.poll_now(&node, |e| {
             tracing::info!("cleaned up after a dead peer: {e}")
         });
-        let imu_out = services::open_channel::<S, ImuSample>(&node, instance)?
+        let imu_out = channel::open_channel::<S, ImuSample>(&node, instance)?
             .outlet()?
             .with_faults(&ctx.faults);
-        let pose_out = services::open_channel::<S, PoseFix>(&node, instance)?
+        let pose_out = channel::open_channel::<S, PoseFix>(&node, instance)?
             .outlet()?
             .with_faults(&ctx.faults);
         let truth_out = if publish_truth {
             Some(
-                services::open_channel::<S, VehicleTruth>(&node, instance)?
+                channel::open_channel::<S, VehicleTruth>(&node, instance)?
                     .outlet()?
                     .with_faults(&ctx.faults),
             )
         } else {
             None
         };
-        let command_in = services::open_channel::<S, ActuatorCommand>(&node, instance)?
-            .inlet(PIPELINE_BUFFER)?;
-        let control_in = services::open_channel::<S, RunControl>(&node, instance)?.inlet(8)?;
+        let command_in =
+            channel::open_channel::<S, ActuatorCommand>(&node, instance)?.inlet(PIPELINE_BUFFER)?;
+        let control_in = channel::open_channel::<S, RunControl>(&node, instance)?.inlet(8)?;
         let status = StatusReporter::new(
-            services::open_channel::<S, Status>(&node, instance)?
+            channel::open_channel::<S, Status>(&node, instance)?
                 .outlet()?
                 .with_faults(&ctx.faults),
             ProcessKind::Driver,
             ctx.clock,
             ctx.stack.status_period,
         );
-        let lockstep = ctx.clock == crate::msg::ClockMode::Lockstep;
+        let lockstep = ctx.clock == se3_core::msg::ClockMode::Lockstep;
         let timeout = if lockstep {
             ctx.stack.lockstep_timeout
         } else {
@@ -1040,7 +1042,7 @@ impl<S: Service> DriverPorts<S> {
     }
 
     /// Lockstep under a launcher: waits until the recorder is within
-    /// [`crate::msg::RECORDER_WINDOW_TICKS`] of `tick`, so the recording loses nothing.
+    /// [`se3_core::msg::RECORDER_WINDOW_TICKS`] of `tick`, so the recording loses nothing.
     /// After a resume, the tick the launcher had recorded is known: within a
     /// window of it there is nothing to wait for (and the launcher sends its
     /// next `Progress` only once this process publishes).

@@ -6,8 +6,9 @@ use std::process::ExitCode;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use crate::msg::ProcessKind;
-use crate::services::{NodeContext, NodeError, NodeOptions, exit_code};
+use se3_core::msg::ProcessKind;
+
+use crate::context::{NodeContext, NodeError, NodeOptions, exit_code};
 
 /// The command line of every node process (normally filled in by `se3 run`).
 #[derive(Clone, Debug, clap::Args)]
@@ -47,8 +48,8 @@ pub fn main(
     wait_for_start: bool,
     node: impl FnOnce(&NodeContext, &AtomicBool) -> Result<(), NodeError>,
 ) -> ExitCode {
-    crate::services::init_process_logging();
-    if args.die_with_parent && !crate::clock::die_with_parent(libc::SIGTERM) {
+    crate::logging::init_process_logging();
+    if args.die_with_parent && !crate::os::die_with_parent(libc::SIGTERM) {
         tracing::warn!("cannot arrange to die with the parent");
     }
     let opts = NodeOptions {

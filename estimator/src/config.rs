@@ -535,7 +535,7 @@ impl EstimatorConfig {
                     "estimator.accel_saturation_m_s2",
                     self.accel_saturation_m_s2,
                     0.0,
-                    crate::filter::MAX_ACCEL_M_S2,
+                    se3_core::msg::limits::SPECIFIC_FORCE_M_S2,
                 )?;
                 if v == 0.0 {
                     return Err(ConfigError::NotPositive {

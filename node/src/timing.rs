@@ -9,12 +9,9 @@ use crate::latency::{
 };
 
 /// The `[latency]` table of a node's resolved file, validated.
-pub fn latency_params(
-    cfg: &ResolvedConfig,
-) -> Result<LatencyParams, NodeError> {
+pub fn latency_params(cfg: &ResolvedConfig) -> Result<LatencyParams, NodeError> {
     let c: LatencyConfig = cfg.section("latency")?;
-    c.validate()
-        .map_err(|e| NodeError::Config(e.to_string()))
+    c.validate().map_err(|e| NodeError::Config(e.to_string()))
 }
 
 /// How a pipeline node (sensors, estimator, controller) waits for its input
@@ -31,10 +28,7 @@ pub struct PipelineTiming {
 impl PipelineTiming {
     /// Reads `[latency]`, applies its scheduling to this process (`process`
     /// names it in logs) and prepares the timing log.
-    pub fn new(
-        ctx: &NodeContext,
-        process: &str,
-    ) -> Result<Self, NodeError> {
+    pub fn new(ctx: &NodeContext, process: &str) -> Result<Self, NodeError> {
         let params = latency_params(&ctx.config)?;
         let mut log = TimingLog::new(&params, process, PIPELINE_COLUMNS);
         let sched = apply_latency_scheduling(&params, process);

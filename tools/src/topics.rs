@@ -12,7 +12,7 @@ use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use anyhow::Result;
+use anyhow::{Context as _, Result};
 use iceoryx2::config::Config;
 use iceoryx2::node::{Node, NodeState, NodeView};
 use iceoryx2::prelude::{CallbackProgression, MessagingPattern, Service, ipc};
@@ -25,7 +25,6 @@ use se3_node::ports::{self, Inlet};
 use se3_node::{channel, logging};
 use serde::Serialize;
 
-use crate::record::attach::parse_topic;
 use crate::record::schema;
 
 /// Which stack: instance and iceoryx2 prefix.
@@ -588,6 +587,20 @@ pub fn topics(args: &TopicsArgs, shutdown: &AtomicBool) -> Result<i32> {
         }
     }
     Ok(0)
+}
+
+/// A topic name as on the command line.
+pub fn parse_topic(s: &str) -> Result<Topic> {
+    Topic::ALL
+        .iter()
+        .copied()
+        .find(|t| t.name() == s.trim())
+        .with_context(|| {
+            format!(
+                "unknown topic {s:?}: one of {}",
+                Topic::ALL.map(Topic::name).join(", ")
+            )
+        })
 }
 
 #[cfg(test)]

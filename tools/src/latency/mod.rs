@@ -761,7 +761,14 @@ pub fn main(args: LatencyArgs, shutdown: &AtomicBool) -> Result<i32> {
         eprintln!("se3 latency: report written to {}", path.display());
     }
     if let Some(dir) = &args.plots {
-        plots::write_all(dir, &m)?;
+        plots::write_all(
+            dir,
+            &plots::PlotInput {
+                timing: &m.timing,
+                baselines: m.baselines.as_ref(),
+                command: &m.report.command,
+            },
+        )?;
         eprintln!("se3 latency: plots written to {}", dir.display());
     }
     Ok(0)

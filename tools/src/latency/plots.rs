@@ -7,8 +7,16 @@ use std::path::Path;
 use anyhow::{Context, Result};
 use plotters::prelude::*;
 
-use super::Measurement;
-use super::analysis::LatencyHist;
+use super::analysis::{LatencyHist, StackTiming};
+use super::baseline::Baselines;
+
+/// What the plots are drawn from: the stack's series, the bare-transport baselines when
+/// measured, and the command that produced them (the caption).
+pub struct PlotInput<'a> {
+    pub timing: &'a StackTiming,
+    pub baselines: Option<&'a Baselines>,
+    pub command: &'a str,
+}
 
 const SIZE: (u32, u32) = (1400, 900);
 
@@ -27,7 +35,7 @@ fn density(h: &LatencyHist) -> Vec<(f64, f64)> {
         .collect()
 }
 
-fn draw_hists(path: &Path, m: &Measurement) -> Result<(), Box<dyn std::error::Error>> {
+fn draw_hists(path: &Path, m: &PlotInput) -> Result<(), Box<dyn std::error::Error>> {
     let root = BitMapBackend::new(path, SIZE).into_drawing_area();
     root.fill(&WHITE)?;
     let mut series: Vec<(String, &LatencyHist)> = m
@@ -37,17 +45,14 @@ fn draw_hists(path: &Path, m: &Measurement) -> Result<(), Box<dyn std::error::Er
         .map(|h| (h.name.to_string(), &h.total))
         .collect();
     series.push(("end to end".into(), &m.timing.end_to_end));
-    if let Some(b) = &m.baselines {
+    if let Some(b) = m.baselines {
         series.push(("bare iceoryx2 hop 500 Hz".into(), &b.iceoryx_cadence));
         series.push(("bare iceoryx2 hop hot".into(), &b.iceoryx_hot));
         series.push(("bare UDS hop 500 Hz".into(), &b.uds_cadence));
     }
     let mut chart = ChartBuilder::on(&root)
         .margin(15)
-        .caption(
-            format!("se3 latency: {} ", m.report.command),
-            ("sans-serif", 24),
-        )
+        .caption(format!("se3 latency: {} ", m.command), ("sans-serif", 24))
         .x_label_area_size(45)
         .y_label_area_size(70)
         .build_cartesian_2d(
@@ -77,7 +82,7 @@ fn draw_hists(path: &Path, m: &Measurement) -> Result<(), Box<dyn std::error::Er
     Ok(())
 }
 
-fn draw_jitter(path: &Path, m: &Measurement) -> Result<(), Box<dyn std::error::Error>> {
+fn draw_jitter(path: &Path, m: &PlotInput) -> Result<(), Box<dyn std::error::Error>> {
     let root = BitMapBackend::new(path, SIZE).into_drawing_area();
     root.fill(&WHITE)?;
     let panels = root.split_evenly((2, 1));
@@ -116,7 +121,7 @@ fn draw_jitter(path: &Path, m: &Measurement) -> Result<(), Box<dyn std::error::E
 }
 
 /// Writes both PNGs into `dir`.
-pub fn write_all(dir: &Path, m: &Measurement) -> Result<()> {
+pub fn write_all(dir: &Path, m: &PlotInput) -> Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     draw_hists(&dir.join("latency_histograms.png"), m)
         .map_err(|e| anyhow::anyhow!("cannot draw the histograms: {e}"))?;

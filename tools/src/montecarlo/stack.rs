@@ -1,6 +1,6 @@
 //! `se3 montecarlo --stack`: the same starts flown through the real processes.
 //!
-//! Every start of the in-process experiment ([`super::starts`]: the same seeds, the
+//! Every start of the in-process experiment ([`super::in_process::starts`]: the same seeds, the
 //! two upside-down starts) is flown by `se3-plant`, `se3-sensors`, `se3-estimator`
 //! and `se3-controller` in lockstep, with the scenario's sensors, delays, actuator
 //! limits and motor lag, through [`crate::run::launch`] called from worker threads:
@@ -12,7 +12,7 @@
 //! false`, the model-matched mass), which the launcher resolves as for `se3 run`.
 //!
 //! The outcome of a run is computed from the stack's per-tick truth, command and
-//! reference by the same function as in-process ([`super::outcome_of`]), so the two
+//! reference by the same function as in-process ([`super::in_process::outcome_of`]), so the two
 //! reports have the same fields. A run whose flight failed (a runaway beyond 100 m,
 //! which `se3 run` exits 6 for) is an outcome like any other, with its failures
 //! listed; a run whose stack did not start or whose process died is counted as not
@@ -51,7 +51,10 @@ use se3_core::msg::{command_flags, truth_flags};
 use se3_node::config::PlantChoice;
 use serde::Serialize;
 
-use super::{Report, RunOutcome, Start, StructuralLimits};
+use super::in_process::{
+    self, Report, RunOutcome, Start, StructuralLimits, initial_state, outcome_of, run_scenario,
+    structural_limits, work_pool,
+};
 use crate::cli::{ControllerChoice, ScenarioArgs};
 use crate::metrics::{SummaryBuilder, TickRecord};
 use crate::run::recorder::ExtraRecord;
@@ -271,7 +274,7 @@ pub fn state_difference(a: &RigidBodyState, b: &RigidBodyState) -> f64 {
 }
 
 /// A stack run's outcome from its rows (truth, command and reference per tick, and
-/// the stack's flags), as [`super::outcome_of`] computes it in-process. A run whose
+/// the stack's flags), as [`super::in_process::outcome_of`] computes it in-process. A run whose
 /// rows stop before the end of its duration has not converged.
 #[allow(clippy::too_many_arguments)]
 pub fn outcome_from_rows(
@@ -294,7 +297,7 @@ pub fn outcome_from_rows(
         );
     }
     let summary = summary.finish(0.0);
-    let mut outcome = super::outcome_of(scenario, start, x0, r0, records, &summary, limits);
+    let mut outcome = outcome_of(scenario, start, x0, r0, records, &summary, limits);
     let complete = records
         .last()
         .is_some_and(|r| r.t >= mc.duration_s - 0.5 * dt);
@@ -320,7 +323,7 @@ struct Shared<'a> {
     exp: &'a Experiment<'a>,
     /// The scenario with the stack's convergence threshold.
     judged: &'a Scenario,
-    /// The scenario a run flies ([`super::run_scenario`]).
+    /// The scenario a run flies ([`super::in_process::run_scenario`]).
     limits: StructuralLimits,
     r0: ReferenceSample,
     dt: f64,
@@ -345,7 +348,7 @@ impl Shared<'_> {
         let exp = self.exp;
         let pid = std::process::id() % 1_000_000;
         let instance = format!("mc{pid}r{index}");
-        let x0 = super::initial_state(exp.scenario, start, self.r0.rho_r[0]);
+        let x0 = initial_state(exp.scenario, start, self.r0.rho_r[0]);
         let mut run = StackRun {
             start,
             status: RunStatus::Failed,
@@ -450,14 +453,14 @@ pub fn run(
     let mut judged = exp.scenario.clone();
     judged.montecarlo.converged_epsilon = stack_converged_epsilon(exp.scenario);
     let scenario = &judged;
-    let sc = super::run_scenario(scenario);
+    let sc = run_scenario(scenario);
     let lp = Loop::new(&sc)?;
-    let limits = super::structural_limits(&lp, sc.vehicle.mass_kg)?;
+    let limits = structural_limits(&lp, sc.vehicle.mass_kg)?;
     let r0 = lp.reference(0.0)?;
     // Refuse what every run would fail on before starting any: the first run's
     // file, resolved as the launcher will.
     if let Some(&first) = starts.first() {
-        let x0 = super::initial_state(scenario, first, r0.rho_r[0]);
+        let x0 = initial_state(scenario, first, r0.rho_r[0]);
         let table = run_table(exp.base, scenario, &x0, None)?;
         let text = toml::to_string(&table).context("cannot serialise a run's scenario")?;
         let resolved = resolve::resolve_text(
@@ -492,7 +495,7 @@ pub fn run(
         cpus: se3_node::os::allowed_cpus(),
     };
     let total = starts.len();
-    let results = super::work_pool(
+    let results = work_pool(
         total,
         exp.parallel,
         shutdown,
@@ -541,7 +544,7 @@ pub fn run(
             .filter(|r| r.status == RunStatus::Flown && !r.failures.is_empty())
             .count(),
         runs_per_s: flown as f64 / wall.max(1e-9),
-        report: super::report(scenario, seed, outcomes, wall),
+        report: in_process::report(scenario, seed, outcomes, wall),
         stack_runs,
     })
 }
@@ -723,7 +726,7 @@ mod tests {
         let text = resolve::DEFAULT_STACK_CONFIG;
         let base: toml::Table = toml::from_str(text).expect("stack.toml");
         let scenario = Scenario::from_toml(text, "stack.toml").expect("valid");
-        let x0 = super::super::initial_state(
+        let x0 = super::super::in_process::initial_state(
             &scenario,
             Start::Random { seed: 5 },
             Vector3::new(0.0, 0.0, 0.0),
@@ -793,9 +796,10 @@ mod tests {
         let mut scenario = Scenario::from_toml("", "paper").expect("paper");
         scenario.montecarlo.duration_s = 1.0;
         scenario.montecarlo.converged_epsilon = 0.1;
-        let sc = super::super::run_scenario(&scenario);
+        let sc = super::super::in_process::run_scenario(&scenario);
         let lp = Loop::new(&sc).expect("loop");
-        let limits = super::super::structural_limits(&lp, sc.vehicle.mass_kg).expect("limits");
+        let limits =
+            super::super::in_process::structural_limits(&lp, sc.vehicle.mass_kg).expect("limits");
         let r0 = lp.reference(0.0).expect("r0");
         let x0 = RigidBodyState::at_rest();
         let dt = 0.25;

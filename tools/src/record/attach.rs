@@ -21,7 +21,11 @@ use se3_core::topics::Topic;
 use se3_node::ports::Inlet;
 use se3_node::{channel, error, logging};
 
-use super::{QueuePolicy, RecordOptions, Recording, RecordingReport, Sample, Tap};
+use super::writer::{
+    DEFAULT_QUEUE, QueuePolicy, RecordOptions, Recording, RecordingReport, Sample, Tap,
+    run_metadata,
+};
+use crate::topics::parse_topic;
 
 /// `se3 record` arguments.
 #[derive(Clone, Debug, clap::Args)]
@@ -50,20 +54,6 @@ pub struct RecordArgs {
     /// Print the report as one JSON object on stdout.
     #[arg(long)]
     pub json: bool,
-}
-
-/// A topic name as on the command line.
-pub fn parse_topic(s: &str) -> Result<Topic> {
-    Topic::ALL
-        .iter()
-        .copied()
-        .find(|t| t.name() == s.trim())
-        .with_context(|| {
-            format!(
-                "unknown topic {s:?}: one of {}",
-                Topic::ALL.map(Topic::name).join(", ")
-            )
-        })
 }
 
 /// The polled subscribers of a recorder, one per wanted topic.
@@ -279,10 +269,10 @@ fn attach(a: &Attach<'_>, shutdown: &AtomicBool) -> Result<RecordingReport> {
     let opts = RecordOptions {
         file: a.file.clone(),
         foxglove: a.foxglove.clone(),
-        queue: super::DEFAULT_QUEUE,
+        queue: DEFAULT_QUEUE,
         policy: QueuePolicy::Drop,
         scenario,
-        metadata: super::run_metadata(&scenario_text, a.instance, "attached", a.source),
+        metadata: run_metadata(&scenario_text, a.instance, "attached", a.source),
         topics: topics.clone(),
     };
     let want = |t: Topic| topics.as_ref().is_none_or(|v| v.contains(&t));

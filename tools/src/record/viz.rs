@@ -21,7 +21,7 @@ use nalgebra::Vector3 as V3;
 use se3_core::msg::{self, ActuatorCommand, StateEstimate, VehicleTruth};
 use se3_core::so3;
 
-use super::Channels;
+use super::channels::Channels;
 use super::schema;
 use crate::scenario::Scenario;
 use crate::sim::Loop;

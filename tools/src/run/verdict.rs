@@ -19,7 +19,7 @@
 //! never arrived", a silent vehicle, ...) are failures too: any line in
 //! `failures` makes the run failed.
 
-use super::RunSummary;
+use super::summary::RunSummary;
 
 /// Largest share of the run's ticks that may lack a recorded truth or command
 /// (a restarted controller costs a few ticks, a 100 kHz rate the machine

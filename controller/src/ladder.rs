@@ -277,6 +277,61 @@ impl Ladder {
     }
 }
 
+/// The ladder's command clock. While the ladder commands, no estimate says which tick it
+/// is: the controller commands every tick of its own clock, extrapolated from the last
+/// accepted estimate, `k = k_e + ⌊(now − t_e) / dt⌋` (`t_e` when that estimate arrived),
+/// never ahead of the plant (which published tick `k` before its estimate could exist)
+/// and never a tick already commanded.
+#[derive(Clone, Copy, Debug)]
+pub struct CommandClock {
+    dt_ns: u64,
+    /// The last accepted estimate: (tick, seq, receive time, ns).
+    last_estimate: Option<(u64, u64, u64)>,
+    /// The newest tick commanded (by the law or the ladder).
+    last_command_tick: Option<u64>,
+}
+
+impl CommandClock {
+    /// A clock with tick period `dt_ns` (at least 1 ns).
+    pub fn new(dt_ns: u64) -> Self {
+        Self {
+            dt_ns: dt_ns.max(1),
+            last_estimate: None,
+            last_command_tick: None,
+        }
+    }
+
+    /// The law commanded `tick` for the estimate `seq` that arrived at `received_ns`.
+    pub fn on_estimate(&mut self, tick: u64, seq: u64, received_ns: u64) {
+        self.last_estimate = Some((tick, seq, received_ns));
+        self.last_command_tick = Some(self.last_command_tick.map_or(tick, |c| c.max(tick)));
+    }
+
+    /// The tick of the last accepted estimate (0 before the first).
+    pub fn last_estimate_tick(&self) -> u64 {
+        self.last_estimate.map_or(0, |e| e.0)
+    }
+
+    /// When the next tick of the clock falls (`None` before the first estimate).
+    pub fn next_tick_ns(&self) -> Option<u64> {
+        let (k_e, _, t_e) = self.last_estimate?;
+        let next_k = self.last_command_tick.map_or(k_e, |c| c.max(k_e)) + 1;
+        Some(t_e.saturating_add((next_k - k_e).saturating_mul(self.dt_ns)))
+    }
+
+    /// The tick to command at `now_ns` and the seq of the last estimate, if that tick
+    /// has not been commanded yet (it is then counted as commanded).
+    pub fn due(&mut self, now_ns: u64) -> Option<(u64, u64)> {
+        let (k_e, seq_e, t_e) = self.last_estimate?;
+        let k = k_e + now_ns.saturating_sub(t_e) / self.dt_ns;
+        if self.last_command_tick.is_some_and(|c| k <= c) {
+            return None;
+        }
+        self.last_command_tick = Some(k);
+        Some((k, seq_e))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -431,5 +486,29 @@ mod tests {
             (2.5, 3.0),
             "the rest at its default"
         );
+    }
+
+    #[test]
+    fn the_command_clock_extrapolates_ticks_from_the_last_estimate_and_never_repeats_one() {
+        let dt = 2 * MS;
+        let mut c = CommandClock::new(dt);
+        assert_eq!(
+            (c.due(S), c.next_tick_ns()),
+            (None, None),
+            "no estimate yet"
+        );
+        c.on_estimate(100, 7, S);
+        assert_eq!(c.last_estimate_tick(), 100);
+        assert_eq!(c.next_tick_ns(), Some(S + dt), "tick 101 one period later");
+        assert_eq!(c.due(S + dt / 2), None, "tick 100 was commanded by the law");
+        assert_eq!(c.due(S + dt), Some((101, 7)));
+        assert_eq!(c.due(S + dt + 1), None, "tick 101 is not commanded twice");
+        assert_eq!(c.next_tick_ns(), Some(S + 2 * dt));
+        // A late poll jumps to the tick of its time, never ahead of it.
+        assert_eq!(c.due(S + 5 * dt + dt / 2), Some((105, 7)));
+        // A fresh estimate for an older tick than commanded keeps the newest commanded.
+        c.on_estimate(103, 9, S + 6 * dt);
+        assert_eq!(c.due(S + 6 * dt + dt), None, "tick 104 <= 105 already sent");
+        assert_eq!(c.due(S + 6 * dt + 3 * dt), Some((106, 9)));
     }
 }

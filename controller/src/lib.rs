@@ -35,6 +35,7 @@
 
 pub mod any;
 pub mod config;
+pub mod core;
 pub mod flatness;
 pub mod ladder;
 pub mod law;

@@ -12,6 +12,8 @@
 //!   fixes fused at their measurement time by buffer and replay (PX4 EKF2-style).
 //! - [`attitude`], [`position`]: the math of the two parts as free functions.
 //! - [`deadline`]: the deadline on the `pose` input (no fix for `estimator.pose_deadline_s`).
+//! - [`core`]: the per-message logic of the two processes ([`core::SensorsCore`],
+//!   [`core::EstimatorCore`]); [`node`]: their wiring on the node scaffold.
 //! - [`ring`]: the fixed-capacity ring buffer behind the delay line and the replay history.
 //!
 //! A hardware driver replaces plant + [`SensorModel`] by publishing the same readings
@@ -21,6 +23,7 @@
 mod alloc_counter;
 pub mod attitude;
 pub mod config;
+pub mod core;
 pub mod deadline;
 pub mod filter;
 pub mod node;

@@ -16,7 +16,7 @@
 //! without an answer.
 //!
 //! The scenario is read as the plant reads it: `[vehicle]`, `[actuator]`,
-//! `[disturbance]`, `[plant]` through `se3_plant::node::plant_params`, the
+//! `[disturbance]`, `[plant]` through `se3_plant::core::plant_params`, the
 //! time base and initial state from `[run]` (a resolved file), or, in a plain
 //! scenario file, from `[sim]` and `[initial]` with the launcher's rule (the
 //! attitude projected onto SO(3)).
@@ -29,7 +29,7 @@ use std::time::{Duration, Instant};
 use mavlink::dialects::common::MavMessage;
 use se3_core::msg::{ActuatorCommand, Header};
 use se3_node::config::{FailsafeMode, ResolvedConfig, RunSection};
-use se3_plant::node::PlantCore;
+use se3_plant::core::PlantCore;
 use serde::Deserialize;
 
 use crate::config::MavlinkConfig;
@@ -157,7 +157,7 @@ pub fn run(args: &SimArgs, shutdown: &AtomicBool) -> Result<SimSummary, String> 
     };
     let mav: MavlinkConfig = cfg.section("mavlink").map_err(|e| e.to_string())?;
     let params = mav.validate().map_err(|e| e.to_string())?;
-    let plant = se3_plant::node::plant_params(&cfg).map_err(|e| e.to_string())?;
+    let plant = se3_plant::core::plant_params(&cfg).map_err(|e| e.to_string())?;
     let run = run_section(&cfg)?;
     let time = run.validate().map_err(|e| e.to_string())?;
     if !time.dt_ns.is_multiple_of(1000) {

@@ -45,11 +45,11 @@ use se3_core::time::{TimeBase, monotonic_ns};
 use se3_core::topics::{PIPELINE_BUFFER, Topic};
 use se3_core::{STANDARD_GRAVITY, Wrench};
 
-use crate::channel;
 use crate::config::FailsafeMode;
 use crate::context::{NodeContext, NodeError};
 use crate::error::ContractError;
-use crate::ports::{Inlet, Outlet, PeerWatch, RateLimit, RecorderPace, StatusReporter};
+use crate::ports::{Inlet, Outlet, RateLimit, RecorderPace};
+use crate::scaffold::Scaffold;
 use crate::tick::MAX_TICK_JUMP;
 
 /// What a driver did wrong, or what failed underneath it.
@@ -634,7 +634,7 @@ impl CommandWatchdog {
 
 /// The stack side of a driver process.
 pub struct DriverPorts<S: Service> {
-    node: Node<S>,
+    sc: Scaffold<S>,
     time: TimeBase,
     lockstep: bool,
     wait_for_start: bool,
@@ -643,8 +643,6 @@ pub struct DriverPorts<S: Service> {
     truth_out: Option<Outlet<S, VehicleTruth>>,
     command_in: Inlet<S, ActuatorCommand>,
     control_in: Inlet<S, RunControl>,
-    status: StatusReporter<S>,
-    peers: PeerWatch,
     watchdog: CommandWatchdog,
     /// The newest command not newer than the current tick, and when it arrived.
     command: Option<(ActuatorCommand, u64)>,
@@ -680,41 +678,20 @@ impl<S: Service> DriverPorts<S> {
         publish_truth: bool,
         hover_thrust_n: f64,
     ) -> Result<Self, NodeError> {
-        let instance = ctx.instance();
-        let node = channel::create_node::<S>(&ctx.iceoryx, instance, ProcessKind::Driver)?;
+        let mut sc = Scaffold::<S>::new(ctx, ProcessKind::Driver)?;
         // A driver that replaces a dead one (a restart) finds its publishers
         // still registered until some node cleans them up: do it now, or the
         // single-publisher topics refuse this process.
-        let mut peers = PeerWatch::new(instance, Duration::from_millis(500));
-        peers.poll_now(&node, |e| {
-            tracing::info!("cleaned up after a dead peer: {e}")
-        });
-        let imu_out = channel::open_channel::<S, ImuSample>(&node, instance)?
-            .outlet()?
-            .with_faults(&ctx.faults);
-        let pose_out = channel::open_channel::<S, PoseFix>(&node, instance)?
-            .outlet()?
-            .with_faults(&ctx.faults);
+        sc.clean_up_dead_peers();
+        let imu_out = sc.outlet::<ImuSample>()?;
+        let pose_out = sc.outlet::<PoseFix>()?;
         let truth_out = if publish_truth {
-            Some(
-                channel::open_channel::<S, VehicleTruth>(&node, instance)?
-                    .outlet()?
-                    .with_faults(&ctx.faults),
-            )
+            Some(sc.outlet::<VehicleTruth>()?)
         } else {
             None
         };
-        let command_in =
-            channel::open_channel::<S, ActuatorCommand>(&node, instance)?.inlet(PIPELINE_BUFFER)?;
-        let control_in = channel::open_channel::<S, RunControl>(&node, instance)?.inlet(8)?;
-        let status = StatusReporter::new(
-            channel::open_channel::<S, Status>(&node, instance)?
-                .outlet()?
-                .with_faults(&ctx.faults),
-            ProcessKind::Driver,
-            ctx.clock,
-            ctx.stack.status_period,
-        );
+        let command_in = sc.inlet::<ActuatorCommand>(PIPELINE_BUFFER)?;
+        let control_in = sc.inlet::<RunControl>(8)?;
         let lockstep = ctx.clock == se3_core::msg::ClockMode::Lockstep;
         let timeout = if lockstep {
             ctx.stack.lockstep_timeout
@@ -722,7 +699,7 @@ impl<S: Service> DriverPorts<S> {
             ctx.stack.command_timeout
         };
         let mut ports = Self {
-            node,
+            sc,
             time: ctx.time,
             lockstep,
             wait_for_start: ctx.wait_for_start,
@@ -731,8 +708,6 @@ impl<S: Service> DriverPorts<S> {
             truth_out,
             command_in,
             control_in,
-            status,
-            peers,
             watchdog: CommandWatchdog::new(timeout, ctx.stack.failsafe, hover_thrust_n),
             command: None,
             early: None,
@@ -747,7 +722,7 @@ impl<S: Service> DriverPorts<S> {
             reanchors: 0,
             reanchor_log: RateLimit::new(1_000_000_000),
         };
-        ports.status.publish_now()?;
+        ports.sc.status.publish_now()?;
         Ok(ports)
     }
 
@@ -761,7 +736,7 @@ impl<S: Service> DriverPorts<S> {
     }
 
     pub fn node(&self) -> &Node<S> {
-        &self.node
+        &self.sc.node
     }
 
     /// Outgoing messages refused by validation so far.
@@ -848,7 +823,7 @@ impl<S: Service> DriverPorts<S> {
     /// plant's re-anchored schedule counts them).
     pub fn reanchored(&mut self, r: &Reanchor) {
         self.reanchors += 1;
-        let s = &mut self.status.status;
+        let s = &mut self.sc.status.status;
         s.skipped_deadlines = s.skipped_deadlines.saturating_add(r.missing_ticks);
         if let Some(suppressed) = self.reanchor_log.allow(monotonic_ns()) {
             tracing::warn!(
@@ -891,7 +866,7 @@ impl<S: Service> DriverPorts<S> {
     /// Validates and publishes the IMU sample of tick `tick` (sample time `tick · dt`).
     pub fn publish_imu(&mut self, tick: u64, mut imu: ImuSample) -> Result<Header, DriverError> {
         let t = self.checked(&mut imu, tick)?;
-        (self.status.tick, self.status.sample_time_ns) = (tick, t);
+        (self.sc.status.tick, self.sc.status.sample_time_ns) = (tick, t);
         Ok(self.imu_out.publish(imu, tick, t)?)
     }
 
@@ -1022,16 +997,16 @@ impl<S: Service> DriverPorts<S> {
         match applied.transition {
             Some(true) => {
                 tracing::warn!(
-                    tick = self.status.tick,
+                    tick = self.sc.status.tick,
                     "no fresh command: entering the driver failsafe (thrust {:.3} N, zero torque)",
                     applied.wrench.f
                 );
-                self.status.status.failsafe_entries = self.watchdog.entries;
+                self.sc.status.status.failsafe_entries = self.watchdog.entries;
                 self.set_mode(Mode::Failsafe)?;
             }
             Some(false) => {
                 tracing::info!(
-                    tick = self.status.tick,
+                    tick = self.sc.status.tick,
                     "commands resumed: leaving the failsafe"
                 );
                 self.set_mode(Mode::Running)?;
@@ -1062,54 +1037,47 @@ impl<S: Service> DriverPorts<S> {
             tracing::warn!("the command publisher (se3-controller) died");
         }
         let c = self.command_in.counters();
-        let s = &mut self.status.status;
+        let s = &mut self.sc.status.status;
         (s.received, s.rejected, s.lost) = (
             c.received,
             c.rejected.saturating_add(self.device_rejected),
             c.lost,
         );
         s.published = self.imu_out.published();
-        let now = monotonic_ns();
-        self.status.maybe_publish(now)?;
-        self.peers
-            .poll(&self.node, |e| tracing::warn!("peer lost: {e}"));
-        Ok(())
+        Ok(self.sc.keep_alive(monotonic_ns())?)
     }
 
     pub fn mode(&self) -> Mode {
-        self.status.mode()
+        self.sc.status.mode()
     }
 
     /// Sets and publishes the status mode (`finished` after the run's duration,
     /// `failsafe` for a failsafe of the driver's own, ...).
     pub fn set_mode(&mut self, mode: Mode) -> Result<(), DriverError> {
-        Ok(self.status.set_mode(mode)?)
+        Ok(self.sc.status.set_mode(mode)?)
     }
 
     /// Counters of the status heartbeat the driver owns (e.g. `late`, `deadline_misses`).
     pub fn status_mut(&mut self) -> &mut Status {
-        &mut self.status.status
+        &mut self.sc.status.status
     }
 
     /// The last status (`stopped`), then the summary line.
     pub fn stop(&mut self) -> Result<(), DriverError> {
         self.housekeeping()?;
-        self.status.publish_stopped()?;
-        let s = self.status.status;
-        tracing::info!(
-            imu = s.published,
-            received = s.received,
-            rejected = s.rejected,
-            lost = s.lost,
-            outgoing_rejected = self.outgoing_rejected,
-            failsafe_entries = s.failsafe_entries,
-            truth_not_repeated = self.truth_not_repeated,
-            device_rejected = self.device_rejected,
-            reanchors = self.reanchors,
-            ticks_skipped = s.skipped_deadlines,
-            "driver stopped"
+        let s = self.sc.status.status;
+        let details = format!(
+            ", imu {}, outgoing rejected {}, failsafe entries {}, truth not repeated {}, \
+             device rejected {}, re-anchors {}, ticks skipped {}",
+            s.published,
+            self.outgoing_rejected,
+            s.failsafe_entries,
+            self.truth_not_repeated,
+            self.device_rejected,
+            self.reanchors,
+            s.skipped_deadlines
         );
-        Ok(())
+        Ok(self.sc.finish(None, &details)?)
     }
 }
 

@@ -8,6 +8,8 @@
 //!   contract version) with [`error::ContractError`]; [`ports`]: the typed ports
 //!   (validated inlets and outlets, status reporting, peer and silence watching,
 //!   the recorder's pace); [`tick`]: tick order at a node's input.
+//! - [`scaffold`]: what every node loop is built on (node, heartbeat, peer watch, stop
+//!   summary) and the loop of a pipeline stage ([`scaffold::run_stage`]).
 //! - [`driver`]: the kit a hardware or external-simulator driver is written with.
 //! - [`faults`]: test-only fault injection at the publishing outlet (`[faults]`).
 //! - [`os`]: scheduling, affinity, CPU time and waits; [`timer`]: the periodic
@@ -26,6 +28,7 @@ pub mod logging;
 pub mod os;
 pub mod ports;
 pub mod process;
+pub mod scaffold;
 pub mod shm;
 pub mod tick;
 pub mod timer;

@@ -18,6 +18,7 @@
 
 pub mod actuator;
 pub mod config;
+pub mod core;
 pub mod dynamics;
 pub mod integrator;
 pub mod node;

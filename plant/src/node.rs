@@ -33,173 +33,25 @@ use std::time::Duration;
 
 use iceoryx2::prelude::*;
 use se3_core::msg::{
-    ActuatorCommand, ClockMode, ControlCommand, Mode, ProcessKind, RunControl, Status,
-    VehicleTruth, truth_flags,
+    ActuatorCommand, ClockMode, ControlCommand, Mode, ProcessKind, RunControl, VehicleTruth,
 };
-use se3_core::time::{TimeBase, monotonic_ns};
+use se3_core::time::monotonic_ns;
 use se3_core::topics::PIPELINE_BUFFER;
-use se3_core::{RigidBodyState, Wrench};
-use se3_node::config::{self, FailsafeMode};
 use se3_node::context::{NodeContext, NodeError};
+use se3_node::driver::CommandWatchdog;
 use se3_node::latency::{self, TimingLog, WaitStrategy, WaitWindow};
-use se3_node::ports::{self, PeerWatch, StatusReporter};
+use se3_node::ports;
+use se3_node::scaffold::Scaffold;
 use se3_node::timer::{self, PeriodicTimer};
-use se3_node::{channel, os, timing};
+use se3_node::{os, timing};
 
-use crate::config::{ActuatorConfig, DisturbanceConfig, PlantConfig, PlantParams, VehicleConfig};
-use crate::plant::{Plant, StepReport};
-
-/// `[plant]` of the scenario file (the integrator's substeps).
-#[derive(Clone, Debug, serde::Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct PlantSection {
-    pub substeps: u32,
-}
-
-impl Default for PlantSection {
-    fn default() -> Self {
-        Self {
-            substeps: PlantConfig::default().substeps,
-        }
-    }
-}
-
-/// The plant configuration from the tables `[vehicle]`, `[actuator]`, `[disturbance]`, `[plant]`.
-pub fn plant_params(cfg: &config::ResolvedConfig) -> Result<PlantParams, NodeError> {
-    let vehicle: VehicleConfig = cfg.section("vehicle")?;
-    let actuator: ActuatorConfig = cfg.section("actuator")?;
-    let disturbance: DisturbanceConfig = cfg.section("disturbance")?;
-    let plant: PlantSection = cfg.section("plant")?;
-    PlantConfig {
-        vehicle,
-        actuator,
-        disturbance,
-        substeps: plant.substeps,
-    }
-    .validate()
-    .map_err(|e| NodeError::Config(e.to_string()))
-}
-
-/// The plant's per-tick logic, no I/O.
-pub struct PlantCore {
-    plant: Plant,
-    time: TimeBase,
-    tick: u64,
-    failsafe_wrench: Wrench,
-    /// What the step that ended at the current tick did (`None` at tick 0).
-    last_report: Option<StepReport>,
-    last_flags: u32,
-    applied: Option<(u64, u64)>,
-    /// Steps whose command was not derived from the previous tick.
-    pub stale_commands: u64,
-}
-
-impl PlantCore {
-    pub fn new(
-        params: PlantParams,
-        initial: RigidBodyState,
-        time: TimeBase,
-        failsafe: FailsafeMode,
-    ) -> Result<Self, NodeError> {
-        let vehicle = *params.vehicle();
-        let plant = Plant::try_new(params, initial)
-            .map_err(|e| NodeError::Config(format!("initial state: {e}")))?;
-        let failsafe_wrench = match failsafe {
-            FailsafeMode::Hover => Wrench {
-                f: vehicle.mass() * vehicle.gravity(),
-                tau: nalgebra::Vector3::zeros(),
-            },
-            FailsafeMode::MotorsOff => Wrench::zero(),
-        };
-        Ok(Self {
-            plant,
-            time,
-            tick: 0,
-            failsafe_wrench,
-            last_report: None,
-            last_flags: 0,
-            applied: None,
-            stale_commands: 0,
-        })
-    }
-
-    /// The current tick (the truth about to be, or just, published).
-    pub fn tick(&self) -> u64 {
-        self.tick
-    }
-
-    pub fn failsafe_wrench(&self) -> Wrench {
-        self.failsafe_wrench
-    }
-
-    pub fn state(&self) -> &RigidBodyState {
-        self.plant.state()
-    }
-
-    /// The truth message of the current tick (header stamped by the outlet).
-    pub fn truth(&self) -> VehicleTruth {
-        let mut m = VehicleTruth::default();
-        m.set_state(self.plant.state());
-        let (achieved, rotors, specific_force) = match &self.last_report {
-            Some(r) => (r.achieved, r.rotor_thrusts, r.specific_force_body),
-            None => {
-                let rotors = self.plant.rotor_thrusts();
-                let w = self.plant.mixer().wrench(&rotors);
-                let sf = crate::dynamics::specific_force_body(
-                    self.plant.params().vehicle(),
-                    &w,
-                    self.plant.disturbance(),
-                    &self.plant.state().r,
-                );
-                (w, rotors, sf)
-            }
-        };
-        m.achieved_thrust_n = achieved.f;
-        m.achieved_torque_nm = achieved.tau.into();
-        m.rotor_thrusts_n = rotors;
-        m.specific_force_body_m_s2 = specific_force.into();
-        m.flags = self.last_flags;
-        (m.applied_command_seq, m.applied_command_tick) =
-            self.applied.unwrap_or((u64::MAX, u64::MAX));
-        m
-    }
-
-    /// Advances one tick under `command` (the failsafe wrench when `None`).
-    pub fn step(&mut self, command: Option<&ActuatorCommand>) -> &StepReport {
-        let mut flags = 0;
-        let wrench = match command {
-            Some(c) => {
-                if c.header.tick != self.tick {
-                    self.stale_commands += 1;
-                    flags |= truth_flags::STALE_COMMAND;
-                }
-                self.applied = Some((c.header.seq, c.header.tick));
-                c.wrench()
-            }
-            None => {
-                flags |= truth_flags::FAILSAFE;
-                self.failsafe_wrench
-            }
-        };
-        let report = self.plant.step(&wrench, self.time.dt_s);
-        if report.command_rejected {
-            flags |= truth_flags::COMMAND_REJECTED;
-        }
-        if report.saturation.any() {
-            flags |= truth_flags::SATURATED;
-        }
-        self.last_flags = flags;
-        self.tick += 1;
-        self.last_report.insert(report)
-    }
-}
+use crate::core::{PlantCore, plant_params};
 
 /// Ports and bookkeeping of the running node.
 struct Io<S: Service> {
+    sc: Scaffold<S>,
     truth_out: ports::Outlet<S, VehicleTruth>,
     command_in: ports::Inlet<S, ActuatorCommand>,
-    status: StatusReporter<S>,
-    peers: PeerWatch,
     /// Publish stamp of the last truth, ns.
     last_truth_ns: u64,
     /// Realtime: commands for a tick the plant has not reached (a bad clock
@@ -212,16 +64,15 @@ impl<S: Service> Io<S> {
         let k = core.tick();
         let sent = self
             .truth_out
-            .publish(core.truth(), k, core.time.time_ns(k))?;
+            .publish(core.truth(), k, core.time().time_ns(k))?;
         self.last_truth_ns = sent.publish_time_ns;
-        self.status.tick = k;
-        self.status.sample_time_ns = core.time.time_ns(k);
+        self.sc.status.tick = k;
+        self.sc.status.sample_time_ns = core.time().time_ns(k);
         Ok(())
     }
 
     fn housekeeping(
         &mut self,
-        node: &Node<S>,
         core: &PlantCore,
         stats: Option<timer::TickStats>,
     ) -> Result<(), NodeError> {
@@ -229,7 +80,7 @@ impl<S: Service> Io<S> {
             tracing::warn!("the command publisher (se3-controller) died");
         }
         let c = self.command_in.counters();
-        let s = &mut self.status.status;
+        let s = &mut self.sc.status.status;
         (s.received, s.rejected, s.lost) = (c.received, c.rejected + self.future_commands, c.lost);
         s.published = self.truth_out.published();
         s.stale_commands = core.stale_commands;
@@ -237,32 +88,29 @@ impl<S: Service> Io<S> {
             (s.late, s.skipped_deadlines) = (t.late, t.overruns);
             (s.max_latency_ns, s.sum_latency_ns) = (t.max_latency_ns, t.sum_latency_ns);
         }
-        let now = monotonic_ns();
-        self.status.maybe_publish(now)?;
-        self.peers.poll(node, |e| tracing::warn!("peer lost: {e}"));
-        Ok(())
+        Ok(self.sc.keep_alive(monotonic_ns())?)
     }
 
     fn enter_failsafe(&mut self, core: &PlantCore, why: &str) -> Result<(), NodeError> {
-        if self.status.mode() != Mode::Failsafe {
-            self.status.status.failsafe_entries += 1;
+        if self.sc.status.mode() != Mode::Failsafe {
+            self.sc.status.status.failsafe_entries += 1;
             let w = core.failsafe_wrench();
             tracing::warn!(
                 tick = core.tick(),
                 "{why}: entering the failsafe (thrust {:.3} N, zero torque)",
                 w.f
             );
-            self.status.set_mode(Mode::Failsafe)?;
+            self.sc.status.set_mode(Mode::Failsafe)?;
         }
         Ok(())
     }
 
     fn leave_failsafe(&mut self, core: &PlantCore) -> Result<(), NodeError> {
-        if self.status.mode() == Mode::Failsafe {
+        if self.sc.status.mode() == Mode::Failsafe {
             tracing::info!(tick = core.tick(), "commands resumed: leaving the failsafe");
         }
-        if self.status.mode() != Mode::Running {
-            self.status.set_mode(Mode::Running)?;
+        if self.sc.status.mode() != Mode::Running {
+            self.sc.status.set_mode(Mode::Running)?;
         }
         Ok(())
     }
@@ -276,52 +124,39 @@ where
     let params = plant_params(&ctx.config)?;
     let initial = ctx.run.initial_state()?;
     let mut core = PlantCore::new(params, initial, ctx.time, ctx.stack.failsafe)?;
-    let instance = ctx.instance();
-    let node = channel::create_node::<S>(&ctx.iceoryx, instance, ProcessKind::Plant)?;
-    let truth = channel::open_channel::<S, VehicleTruth>(&node, instance)?;
-    let commands = channel::open_channel::<S, ActuatorCommand>(&node, instance)?;
-    let statuses = channel::open_channel::<S, Status>(&node, instance)?;
-    let controls = channel::open_channel::<S, RunControl>(&node, instance)?;
+    let sc = Scaffold::<S>::new(ctx, ProcessKind::Plant)?;
     let mut io = Io {
-        truth_out: truth.outlet()?.with_faults(&ctx.faults),
-        command_in: commands.inlet(PIPELINE_BUFFER)?,
-        status: StatusReporter::new(
-            statuses.outlet()?.with_faults(&ctx.faults),
-            ProcessKind::Plant,
-            ctx.clock,
-            ctx.stack.status_period,
-        ),
-        peers: PeerWatch::new(instance, Duration::from_millis(500)),
+        truth_out: sc.outlet()?,
+        command_in: sc.inlet(PIPELINE_BUFFER)?,
+        sc,
         last_truth_ns: 0,
         future_commands: 0,
     };
-    let control_in = controls.inlet(8)?;
+    let control_in = io.sc.inlet::<RunControl>(8)?;
     let last_tick = ctx.last_tick();
     tracing::info!(
-        instance,
+        instance = ctx.instance(),
         clock = %ctx.clock,
         ticks = last_tick,
         dt_s = ctx.time.dt_s,
         failsafe = ?ctx.stack.failsafe,
         "se3-plant ready: command -> truth"
     );
-    io.status.publish_now()?;
-    if ctx.wait_for_start && !wait_for_start(&control_in, &mut io, &node, &core, shutdown)? {
-        return stop(&mut io);
+    io.sc.status.publish_now()?;
+    if ctx.wait_for_start && !wait_for_start(&control_in, &mut io, &core, shutdown)? {
+        return stop(io);
     }
-    io.status.set_mode(Mode::Running)?;
+    io.sc.status.set_mode(Mode::Running)?;
     match ctx.clock {
-        ClockMode::Realtime => run_realtime(ctx, &node, &mut core, &mut io, last_tick, shutdown)?,
+        ClockMode::Realtime => run_realtime(ctx, &mut core, &mut io, last_tick, shutdown)?,
         ClockMode::Lockstep => {
             // Paced by the launcher's recording only when a launcher started us.
             let recorder = ctx.wait_for_start.then_some(&control_in);
-            run_lockstep(
-                ctx, &node, &mut core, &mut io, last_tick, recorder, shutdown,
-            )?
+            run_lockstep(ctx, &mut core, &mut io, last_tick, recorder, shutdown)?
         }
     }
     if core.tick() >= last_tick {
-        io.status.set_mode(Mode::Finished)?;
+        io.sc.status.set_mode(Mode::Finished)?;
         tracing::info!(
             ticks = core.tick(),
             "duration reached: finished, idling until stopped"
@@ -329,33 +164,25 @@ where
         while !shutdown.load(Ordering::Relaxed) {
             io.command_in.wait(Duration::from_millis(50))?;
             while io.command_in.take()?.is_some() {}
-            io.housekeeping(&node, &core, None)?;
+            io.housekeeping(&core, None)?;
         }
     }
-    stop(&mut io)
+    stop(io)
 }
 
-fn stop<S: Service>(io: &mut Io<S>) -> Result<(), NodeError> {
-    io.status.publish_stopped()?;
-    let s = io.status.status;
-    tracing::info!(
-        ticks = s.published,
-        received = s.received,
-        rejected = s.rejected,
-        lost = s.lost,
-        late = s.late,
-        stale = s.stale_commands,
-        failsafe_entries = s.failsafe_entries,
-        "se3-plant stopped"
+fn stop<S: Service>(mut io: Io<S>) -> Result<(), NodeError> {
+    let s = io.sc.status.status;
+    let details = format!(
+        ", ticks {}, stale commands {}, failsafe entries {}",
+        s.published, s.stale_commands, s.failsafe_entries
     );
-    Ok(())
+    Ok(io.sc.finish(None, &details)?)
 }
 
 /// Waits for `Start` on the control topic; false if stopped meanwhile.
 fn wait_for_start<S: Service>(
     control_in: &ports::Inlet<S, RunControl>,
     io: &mut Io<S>,
-    node: &Node<S>,
     core: &PlantCore,
     shutdown: &AtomicBool,
 ) -> Result<bool, NodeError> {
@@ -367,14 +194,13 @@ fn wait_for_start<S: Service>(
                 return Ok(true);
             }
         }
-        io.housekeeping(node, core, None)?;
+        io.housekeeping(core, None)?;
     }
     Ok(false)
 }
 
 fn run_realtime<S: Service>(
     ctx: &NodeContext,
-    node: &Node<S>,
     core: &mut PlantCore,
     io: &mut Io<S>,
     last_tick: u64,
@@ -419,7 +245,12 @@ where
     // Stop waiting for the command this long before the deadline, so that the
     // tick itself is never delayed by a command wake-up.
     let guard_ns = 30_000u64.min(ctx.time.dt_ns / 4);
-    let timeout_ns = ctx.stack.command_timeout.as_nanos() as u64;
+    // The same watchdog a driver uses: a command older than the timeout is not applied.
+    let mut watchdog = CommandWatchdog::new(
+        ctx.stack.command_timeout,
+        ctx.stack.failsafe,
+        core.failsafe_wrench().f,
+    );
     let start = monotonic_ns();
     let mut timer = PeriodicTimer::new(
         start,
@@ -464,16 +295,16 @@ where
         )?;
         log.record(row);
         let age_ns = monotonic_ns().saturating_sub(last_command_ns);
-        let fresh = command.is_some() && age_ns <= timeout_ns;
-        if fresh {
-            io.leave_failsafe(core)?;
-        } else if age_ns > timeout_ns {
+        let decision = watchdog.check(command.as_ref(), age_ns);
+        let applied = command.as_ref().filter(|_| !decision.failsafe);
+        if decision.failsafe {
             io.enter_failsafe(
                 core,
                 &format!("no command for {:.1} ms", age_ns as f64 * 1e-6),
             )?;
+        } else if applied.is_some() {
+            io.leave_failsafe(core)?;
         }
-        let applied = if fresh { command.as_ref() } else { None };
         core.step(applied);
         io.publish_truth(core)?;
         row = [
@@ -484,9 +315,9 @@ where
             0,
             u64::MAX,
         ];
-        io.housekeeping(node, core, Some(timer.stats()))?;
+        io.housekeeping(core, Some(timer.stats()))?;
     }
-    io.housekeeping(node, core, Some(timer.stats()))?;
+    io.housekeeping(core, Some(timer.stats()))?;
     if let Err(e) = log.write() {
         tracing::warn!("cannot write the timing log: {e}");
     }
@@ -524,10 +355,8 @@ fn take_commands<S: Service>(
     Ok(())
 }
 
-#[allow(clippy::too_many_arguments)]
 fn run_lockstep<S: Service>(
     ctx: &NodeContext,
-    node: &Node<S>,
     core: &mut PlantCore,
     io: &mut Io<S>,
     last_tick: u64,
@@ -574,7 +403,7 @@ fn run_lockstep<S: Service>(
                 io.command_in.wait(Duration::from_millis(20))?;
             }
             if monotonic_ns().saturating_sub(published_ns) > 20_000_000 {
-                io.housekeeping(node, core, None)?;
+                io.housekeeping(core, None)?;
             }
         }
         if shutdown.load(Ordering::Relaxed) {
@@ -585,81 +414,12 @@ fn run_lockstep<S: Service>(
         }
         core.step(command.as_ref());
         io.publish_truth(core)?;
-        io.status.status.late = late;
+        io.sc.status.status.late = late;
         if core.tick().is_multiple_of(64) {
-            io.housekeeping(node, core, None)?;
+            io.housekeeping(core, None)?;
         }
     }
-    io.status.status.late = late;
-    io.housekeeping(node, core, None)?;
+    io.sc.status.status.late = late;
+    io.housekeeping(core, None)?;
     Ok(())
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use se3_core::msg::Header;
-
-    fn core(failsafe: FailsafeMode) -> PlantCore {
-        let params = PlantConfig::default().validate().expect("defaults");
-        PlantCore::new(
-            params,
-            RigidBodyState::at_rest(),
-            TimeBase::from_rate_hz(500.0),
-            failsafe,
-        )
-        .expect("core")
-    }
-
-    #[test]
-    fn tick_zero_reports_the_initial_hover_rotors() {
-        let c = core(FailsafeMode::Hover);
-        let t = c.truth();
-        assert_eq!(t.validate(), Ok(()));
-        let mg = 0.456 * 9.81;
-        assert!(
-            (t.achieved_thrust_n - mg).abs() < 1e-12,
-            "{}",
-            t.achieved_thrust_n
-        );
-        // Hover thrust at rest, level: the accelerometer reads -g along body z.
-        assert!((t.specific_force_body_m_s2.z + 9.81).abs() < 1e-12);
-        assert_eq!(t.applied_command_tick, u64::MAX);
-    }
-
-    #[test]
-    fn the_failsafe_applies_hover_thrust_or_nothing() {
-        let mut c = core(FailsafeMode::Hover);
-        c.step(None);
-        let t = c.truth();
-        assert!(t.has_flag(truth_flags::FAILSAFE));
-        assert!((t.achieved_thrust_n - 0.456 * 9.81).abs() < 1e-9);
-        // Hover thrust keeps the vehicle at rest.
-        assert!(c.state().rho.norm() < 1e-12);
-        let mut c = core(FailsafeMode::MotorsOff);
-        c.step(None);
-        assert_eq!(c.truth().achieved_thrust_n, 0.0);
-        assert!(c.state().nu.z > 0.0, "falls (NED z down)");
-    }
-
-    #[test]
-    fn a_command_of_an_older_tick_counts_as_stale() {
-        let mut c = core(FailsafeMode::Hover);
-        let cmd = ActuatorCommand {
-            header: Header {
-                tick: 0,
-                seq: 7,
-                ..Default::default()
-            },
-            thrust_n: 0.456 * 9.81,
-            ..Default::default()
-        };
-        c.step(Some(&cmd));
-        assert_eq!(c.stale_commands, 0);
-        assert_eq!(c.truth().applied_command_seq, 7);
-        c.step(Some(&cmd));
-        assert_eq!(c.stale_commands, 1);
-        assert!(c.truth().has_flag(truth_flags::STALE_COMMAND));
-        assert_eq!(c.tick(), 2);
-    }
 }

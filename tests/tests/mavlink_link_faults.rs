@@ -40,7 +40,7 @@ use se3_mavlink::transport::{Link, Received};
 use se3_node::channel;
 use se3_node::config::{FailsafeMode, ResolvedConfig};
 use se3_node::ports::Inlet;
-use se3_plant::node::PlantCore;
+use se3_plant::core::PlantCore;
 use se3_tests::stack;
 
 const DURATION_S: f64 = 4.0;
@@ -89,7 +89,7 @@ fn fake_simulator(
     let cfg = ResolvedConfig::load(config).expect("scenario");
     let mav: MavlinkConfig = cfg.section("mavlink").expect("[mavlink]");
     let params = mav.validate().expect("valid [mavlink]");
-    let plant = se3_plant::node::plant_params(&cfg).expect("plant params");
+    let plant = se3_plant::core::plant_params(&cfg).expect("plant params");
     let run = se3_mavlink::hil_sim::run_section(&cfg).expect("run section");
     let time = run.validate().expect("time base");
     let initial = run.initial_state().expect("initial state");

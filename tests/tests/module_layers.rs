@@ -197,7 +197,10 @@ fn no_module_uses_a_module_that_uses_it_back() {
         modules += edges.len();
         if let Some(cycle) = find_cycle(&edges) {
             let path: Vec<String> = cycle.iter().map(|m| show(m)).collect();
-            panic!("{c}: modules use each other in a cycle: {}", path.join(" -> "));
+            panic!(
+                "{c}: modules use each other in a cycle: {}",
+                path.join(" -> ")
+            );
         }
     }
     assert!(modules > 60, "only {modules} modules scanned");
@@ -218,8 +221,8 @@ fn the_cycle_check_finds_a_cycle_when_there_is_one() {
 
 #[test]
 fn the_contract_crate_depends_on_iceoryx2_nalgebra_serde_and_libc_only() {
-    let manifest = std::fs::read_to_string(workspace_root().join("core/Cargo.toml"))
-        .expect("core/Cargo.toml");
+    let manifest =
+        std::fs::read_to_string(workspace_root().join("core/Cargo.toml")).expect("core/Cargo.toml");
     let table: toml::Table = toml::from_str(&manifest).expect("valid TOML");
     let deps: BTreeSet<&str> = table
         .get("dependencies")

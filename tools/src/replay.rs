@@ -1,8 +1,8 @@
 //! `se3 replay FILE.mcap`: feeds a recording's `imu` and `pose` (the `truth`
 //! with a `passthrough` estimator) through the estimator's and the
 //! controller's pure cores, in-process, on the recorded time base, exactly as
-//! the node loops call them (`se3_estimator::node::EstimatorCore`,
-//! `se3_controller::node::ControllerCore`), and compares the new estimates
+//! the node loops call them (`se3_estimator::core::EstimatorCore`,
+//! `se3_controller::core::ControllerCore`), and compares the new estimates
 //! and commands with the recorded ones, tick by tick.
 //!
 //! Per IMU sample (in publish order): every recorded fix published at or
@@ -21,12 +21,12 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context as _, Result, bail};
 use prost_reflect::{DescriptorPool, DynamicMessage, Value};
-use se3_controller::node::ControllerCore;
+use se3_controller::core::ControllerCore;
 use se3_core::msg::{
     self, ActuatorCommand, Header, ImuSample, PoseFix, StateEstimate, VehicleTruth, command_flags,
 };
 use se3_estimator::config::EstimatorConfig;
-use se3_estimator::node::EstimatorCore;
+use se3_estimator::core::EstimatorCore;
 use se3_node::config::{ResolvedConfig, RunSection};
 use serde::Serialize;
 

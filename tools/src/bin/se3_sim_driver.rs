@@ -26,12 +26,12 @@ use iceoryx2::prelude::*;
 use se3_core::msg::{ClockMode, Mode, ProcessKind};
 use se3_core::time::monotonic_ns;
 use se3_estimator::config::SensorConfig;
-use se3_estimator::node::SensorsCore;
+use se3_estimator::core::SensorsCore;
 use se3_node::context::{NodeContext, NodeError};
 use se3_node::driver::{DriverError, DriverPorts};
 use se3_node::process::{self, NodeArgs};
 use se3_node::timer::PeriodicTimer;
-use se3_plant::node::{PlantCore, plant_params};
+use se3_plant::core::{PlantCore, plant_params};
 
 /// A rule of the driver contract to break on purpose (tests of `se3 driver-check`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]

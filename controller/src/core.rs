@@ -1,0 +1,320 @@
+//! The controller's per-estimate logic, no I/O: the reference at the estimate's tick,
+//! the configured law, the `HOLD` command until the estimator is initialised, and the
+//! commands of the failsafe ladder. The node ([`crate::node`]) wires it to the stack.
+
+use nalgebra::{Matrix3, Vector3};
+use se3_core::msg::{ActuatorCommand, StateEstimate, command_flags, estimate_flags};
+use se3_core::time::TimeBase;
+use se3_core::{Wrench, so3};
+use se3_node::config::ResolvedConfig;
+use se3_node::context::NodeError;
+use se3_node::tick::{MAX_TICK_JUMP, TickGate};
+
+use crate::any::AnyController;
+use crate::config::ControllerConfig;
+use crate::flatness;
+use crate::law::TrackingController;
+use crate::reference::{ReferenceConfig, Trajectory};
+
+/// The controller's per-message logic.
+pub struct ControllerCore {
+    law: AnyController,
+    trajectory: Box<dyn Trajectory>,
+    m_hat: f64,
+    j_hat: Matrix3<f64>,
+    g: f64,
+    time: TimeBase,
+    last_tick: Option<u64>,
+    ticks: TickGate,
+    /// Estimates for a tick not newer than one already handled.
+    pub late: u64,
+    /// Commands published as `HOLD`.
+    pub holds: u64,
+    /// Reference evaluations that failed (a `HOLD` was published instead).
+    pub reference_failures: u64,
+}
+
+impl ControllerCore {
+    /// Builds the law and the reference from `[controller]` and `[reference]`.
+    pub fn from_config(cfg: &ResolvedConfig, time: TimeBase) -> Result<Self, NodeError> {
+        let cc: ControllerConfig = cfg.section("controller")?;
+        let rc: ReferenceConfig = cfg.section("reference")?;
+        let law = cc.build().map_err(|e| NodeError::Config(e.to_string()))?;
+        let trajectory = rc.build().map_err(|e| NodeError::Config(e.to_string()))?;
+        let m_hat = cc.m_hat().map_err(|e| NodeError::Config(e.to_string()))?;
+        let j_hat = cc.j_hat().map_err(|e| NodeError::Config(e.to_string()))?;
+        let g = cc.g().map_err(|e| NodeError::Config(e.to_string()))?;
+        Ok(Self {
+            law,
+            trajectory,
+            m_hat,
+            j_hat,
+            g,
+            time,
+            last_tick: None,
+            ticks: TickGate::new(),
+            late: 0,
+            holds: 0,
+            reference_failures: 0,
+        })
+    }
+
+    /// Estimates refused as bogus jumps far ahead of the stream.
+    pub fn rejected_jumps(&self) -> u64 {
+        self.ticks.rejected_jumps
+    }
+
+    /// The run's time base.
+    pub fn time(&self) -> TimeBase {
+        self.time
+    }
+
+    pub fn law_name(&self) -> &'static str {
+        self.law.name()
+    }
+
+    /// Hover thrust of the controller's model, `m̂ g`, N.
+    pub fn hover_thrust_n(&self) -> f64 {
+        self.m_hat * self.g
+    }
+
+    /// A command of the failsafe ladder (flag `FAILSAFE`), for the wrench `w`
+    /// of the current rung; `estimate_seq` is that of the last estimate.
+    pub fn failsafe_command(&self, w: &Wrench, estimate_seq: u64) -> ActuatorCommand {
+        let mut cmd = ActuatorCommand {
+            flags: command_flags::FAILSAFE,
+            estimate_seq,
+            ..Default::default()
+        };
+        cmd.set_wrench(w);
+        cmd
+    }
+
+    /// Before the first estimate after a failsafe episode: the law steps by one
+    /// period on it (not by the gap), and `reset_law` clears its integrators.
+    pub fn resume(&mut self, reset_law: bool) {
+        self.last_tick = None;
+        if reset_law {
+            self.law.reset();
+        }
+    }
+
+    fn hold(&mut self) -> ActuatorCommand {
+        self.holds += 1;
+        ActuatorCommand {
+            thrust_n: self.m_hat * self.g,
+            torque_nm: Vector3::zeros().into(),
+            flags: command_flags::HOLD,
+            ..Default::default()
+        }
+    }
+
+    /// The command for a (validated) estimate; `None` if the estimate is not
+    /// newer than the last one handled. The law is stepped with
+    /// `dt = (k − k_prev) · dt`, exactly `dt` in a lossless run, as `se3 sim`.
+    pub fn on_estimate(&mut self, est: &StateEstimate) -> Option<ActuatorCommand> {
+        let k = est.header.tick;
+        if !self.ticks.accept(k, &mut self.late) {
+            return None;
+        }
+        if self.ticks.take_reverted() {
+            // The estimates of a bogus tick jump stepped the law with far-future
+            // references: start it over from this estimate.
+            tracing::warn!(
+                tick = k,
+                "the estimate stream went back from a bogus tick jump: the law restarts"
+            );
+            self.resume(true);
+        }
+        // Accepted ticks increase; after a (confirmed) jump, step the integrators
+        // by at most MAX_TICK_JUMP periods rather than by the whole gap.
+        let steps = self
+            .last_tick
+            .map_or(1, |last| k.saturating_sub(last).clamp(1, MAX_TICK_JUMP));
+        self.last_tick = Some(k);
+        let ready = est.flags & (estimate_flags::INITIALIZED | estimate_flags::PASSTHROUGH) != 0;
+        let t = self.time.time_s(k);
+        let reference = flatness::reference_sample(
+            &self.trajectory.flat_output(t),
+            t,
+            self.m_hat,
+            &self.j_hat,
+            self.g,
+        );
+        let mut cmd = match (ready, reference) {
+            (true, Ok(reference)) => {
+                let dt = self.time.dt_s * steps as f64;
+                let out = self.law.step(&est.state(), &reference, dt);
+                let mut cmd = ActuatorCommand::default();
+                cmd.set_wrench(&out.wrench);
+                cmd.attitude_error_rad = so3::angle(&out.diag.r_e);
+                if out.diag.thrust_floor_hit {
+                    cmd.flags |= command_flags::THRUST_FLOOR_HIT;
+                }
+                cmd
+            }
+            (false, _) => self.hold(),
+            (true, Err(_)) => {
+                self.reference_failures += 1;
+                self.hold()
+            }
+        };
+        cmd.estimate_seq = est.header.seq;
+        Some(cmd)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use se3_core::msg::Header;
+
+    fn core() -> ControllerCore {
+        let cfg = ResolvedConfig::default();
+        ControllerCore::from_config(&cfg, TimeBase::from_rate_hz(500.0)).expect("defaults")
+    }
+
+    fn estimate(tick: u64, flags: u32) -> StateEstimate {
+        let mut e = StateEstimate {
+            header: Header {
+                tick,
+                seq: tick,
+                ..Default::default()
+            },
+            flags,
+            ..Default::default()
+        };
+        e.set_state(&crate::reference::PaperTrajectory::vehicle_initial_state());
+        e
+    }
+
+    #[test]
+    fn an_initialized_estimate_gives_the_laws_command() {
+        let mut c = core();
+        let cmd = c
+            .on_estimate(&estimate(0, estimate_flags::INITIALIZED))
+            .expect("command");
+        assert_eq!(cmd.validate(), Ok(()));
+        assert!(!cmd.has_flag(command_flags::HOLD));
+        assert!(cmd.thrust_n > 0.0);
+        assert!(cmd.attitude_error_rad > 0.0);
+        assert_eq!(cmd.estimate_seq, 0);
+    }
+
+    #[test]
+    fn the_controller_holds_until_the_estimator_is_initialized() {
+        let mut c = core();
+        let cmd = c.on_estimate(&estimate(0, 0)).expect("command");
+        assert!(cmd.has_flag(command_flags::HOLD));
+        assert!((cmd.thrust_n - 0.48 * 9.81).abs() < 1e-12);
+        assert_eq!(Vector3::from(cmd.torque_nm), Vector3::zeros());
+        assert_eq!(c.holds, 1);
+    }
+
+    #[test]
+    fn failsafe_commands_are_flagged_valid_and_torque_free() {
+        let c = core();
+        let w = Wrench {
+            f: 0.9 * c.hover_thrust_n(),
+            tau: Vector3::zeros(),
+        };
+        let cmd = c.failsafe_command(&w, 41);
+        assert_eq!(cmd.validate(), Ok(()));
+        assert!(cmd.has_flag(command_flags::FAILSAFE));
+        assert!(!cmd.has_flag(command_flags::HOLD));
+        assert!((cmd.thrust_n - 0.9 * 0.48 * 9.81).abs() < 1e-12);
+        assert_eq!(cmd.estimate_seq, 41);
+        assert_eq!(Vector3::from(cmd.torque_nm), Vector3::zeros());
+    }
+
+    #[test]
+    fn a_bogus_tick_jump_undone_by_the_estimate_stream_restarts_the_law() {
+        let flags = estimate_flags::PASSTHROUGH;
+        let mut c = core();
+        for k in 0..200 {
+            c.on_estimate(&estimate(k, flags)).expect("command");
+        }
+        // Two estimates from a bad clock confirm a jump and step the law ...
+        assert!(c.on_estimate(&estimate(900_000, flags)).is_none(), "held");
+        assert!(c.on_estimate(&estimate(900_001, flags)).is_some());
+        // ... until the genuine stream goes on: the law starts over, like a fresh one.
+        assert!(c.on_estimate(&estimate(202, flags)).is_none(), "late");
+        let after = c.on_estimate(&estimate(203, flags)).expect("command");
+        let fresh = core().on_estimate(&estimate(203, flags)).expect("command");
+        assert_eq!(after.wrench(), fresh.wrench());
+    }
+
+    #[test]
+    fn resuming_after_motors_off_restarts_the_law_from_scratch() {
+        let flags = estimate_flags::PASSTHROUGH;
+        let mut flown = core();
+        for k in 0..200 {
+            flown.on_estimate(&estimate(k, flags)).expect("command");
+        }
+        let mut kept = core();
+        for k in 0..200 {
+            kept.on_estimate(&estimate(k, flags)).expect("command");
+        }
+        let mut fresh = core();
+        flown.resume(true);
+        kept.resume(false);
+        let after = estimate(250, flags);
+        let a = flown.on_estimate(&after).expect("command");
+        let b = fresh.on_estimate(&after).expect("command");
+        let c = kept.on_estimate(&after).expect("command");
+        assert_eq!(
+            a.thrust_n, b.thrust_n,
+            "reset: the same as a new controller"
+        );
+        assert_eq!(a.torque_nm, b.torque_nm);
+        assert_ne!(
+            c.thrust_n, b.thrust_n,
+            "kept: the integrators remember the flight"
+        );
+    }
+
+    #[test]
+    fn old_or_repeated_estimates_are_ignored_as_late() {
+        let mut c = core();
+        assert!(
+            c.on_estimate(&estimate(5, estimate_flags::PASSTHROUGH))
+                .is_some()
+        );
+        assert!(
+            c.on_estimate(&estimate(5, estimate_flags::PASSTHROUGH))
+                .is_none()
+        );
+        assert!(
+            c.on_estimate(&estimate(3, estimate_flags::PASSTHROUGH))
+                .is_none()
+        );
+        assert_eq!(c.late, 2);
+        assert!(
+            c.on_estimate(&estimate(6, estimate_flags::PASSTHROUGH))
+                .is_some()
+        );
+    }
+
+    #[test]
+    fn one_estimate_from_the_far_future_is_rejected_and_the_stream_goes_on() {
+        let mut c = core();
+        for k in 1..5 {
+            assert!(
+                c.on_estimate(&estimate(k, estimate_flags::PASSTHROUGH))
+                    .is_some()
+            );
+        }
+        assert!(
+            c.on_estimate(&estimate(u64::MAX / 2, estimate_flags::PASSTHROUGH))
+                .is_none()
+        );
+        for k in 5..10 {
+            let cmd = c
+                .on_estimate(&estimate(k, estimate_flags::PASSTHROUGH))
+                .expect("handled");
+            assert!(cmd.thrust_n.is_finite() && cmd.thrust_n > 0.0);
+        }
+        assert_eq!(c.ticks.rejected_jumps, 1);
+        assert_eq!(c.late, 0);
+    }
+}

@@ -1,0 +1,263 @@
+//! The node scaffold: what every process of the stack does around its own logic.
+//!
+//! - [`Scaffold`] owns the iceoryx2 node, the status heartbeat ([`StatusReporter`]) and
+//!   the peer watch ([`PeerWatch`]), opens the process's ports (outlets with the
+//!   test-only fault plan applied) and writes the stop summary. Every node loop (the
+//!   plant, the pipeline stages, the driver kit) is built on one.
+//! - [`Stage`] + [`run_stage`]: the whole loop of a pipeline stage, one input stream
+//!   driving it (sensors: truth; estimator: imu or truth; controller: estimate). The
+//!   loop waits for the input with the configured strategy, hands each sample to the
+//!   stage, logs the timing row of what it published, watches the input's silence,
+//!   reports the counters and keeps the heartbeat and the peer watch going. A stage
+//!   supplies only its pure core's wiring: what to do with a sample, what to report.
+
+use std::time::Duration;
+
+use iceoryx2::node::Node;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::prelude::*;
+use se3_core::msg::{Header, Message, ProcessKind, Status};
+use se3_core::time::monotonic_ns;
+
+use crate::channel::{self, Channel};
+use crate::context::{NodeContext, NodeError};
+use crate::error::ContractError;
+use crate::faults::FaultPlan;
+use crate::latency::{TimingLog, WaitStrategy, WaitWindow};
+use crate::ports::{Inlet, InletCounters, Outlet, PeerWatch, SilenceWatch, StatusReporter};
+use crate::timing::PipelineTiming;
+
+/// How often the peer watch lists the instance's nodes.
+pub const PEER_POLL_PERIOD: Duration = Duration::from_millis(500);
+
+/// The longest a stage waits for its input before it checks for silence and reports.
+pub const DEFAULT_WAIT: Duration = Duration::from_millis(50);
+
+/// A process's node with its heartbeat and peer watch.
+pub struct Scaffold<S: Service> {
+    pub node: Node<S>,
+    /// The heartbeat: the owner keeps its counters, mode, tick and sample time.
+    pub status: StatusReporter<S>,
+    peers: PeerWatch,
+    instance: String,
+    faults: FaultPlan,
+    kind: ProcessKind,
+}
+
+impl<S: Service> Scaffold<S> {
+    /// Creates node `se3/<instance>/<kind>` and its status outlet.
+    pub fn new(ctx: &NodeContext, kind: ProcessKind) -> Result<Self, NodeError> {
+        let instance = ctx.instance().to_string();
+        let node = channel::create_node::<S>(&ctx.iceoryx, &instance, kind)?;
+        let status_outlet = channel::open_channel::<S, Status>(&node, &instance)?
+            .outlet()?
+            .with_faults(&ctx.faults);
+        let status = StatusReporter::new(status_outlet, kind, ctx.clock, ctx.stack.status_period);
+        Ok(Self {
+            node,
+            status,
+            peers: PeerWatch::new(&instance, PEER_POLL_PERIOD),
+            instance,
+            faults: ctx.faults.clone(),
+            kind,
+        })
+    }
+
+    /// Cleans up after dead nodes of the instance at once (a process that replaces a
+    /// killed one: its predecessor's publishers stay registered until someone does, and
+    /// the single-publisher topics would refuse this process). Call before opening outlets.
+    pub fn clean_up_dead_peers(&mut self) {
+        self.peers.poll_now(&self.node, |e| {
+            tracing::info!("cleaned up after a dead peer: {e}")
+        });
+    }
+
+    pub fn instance(&self) -> &str {
+        &self.instance
+    }
+
+    /// The channel of message type `M` on this instance.
+    pub fn channel<M: Message>(&self) -> Result<Channel<S, M>, NodeError> {
+        Ok(channel::open_channel::<S, M>(&self.node, &self.instance)?)
+    }
+
+    /// A publisher of `M` (with the test-only fault plan of `[faults]`).
+    pub fn outlet<M: Message>(&self) -> Result<Outlet<S, M>, NodeError> {
+        Ok(self.channel::<M>()?.outlet()?.with_faults(&self.faults))
+    }
+
+    /// A subscriber of `M` with a queue of `buffer` samples and its wake-up listener.
+    pub fn inlet<M: Message>(&self, buffer: usize) -> Result<Inlet<S, M>, NodeError> {
+        Ok(self.channel::<M>()?.inlet(buffer)?)
+    }
+
+    /// Whether the peer watch last saw a node of `kind` alive.
+    pub fn peer_alive(&self, kind: ProcessKind) -> bool {
+        self.peers.is_alive(kind)
+    }
+
+    /// The heartbeat when it is due and the peer watch: once per loop iteration.
+    pub fn keep_alive(&mut self, now_ns: u64) -> Result<(), ContractError> {
+        self.status.maybe_publish(now_ns)?;
+        self.peers
+            .poll(&self.node, |e| tracing::warn!("peer lost: {e}"));
+        Ok(())
+    }
+
+    /// The end of a run: the `stopped` status, the timing log written (a warning if it
+    /// cannot be), and one line with the counters (`details`: the process's own, e.g.
+    /// `", holds 3"`).
+    pub fn finish(&mut self, log: Option<&TimingLog>, details: &str) -> Result<(), ContractError> {
+        self.status.publish_stopped()?;
+        if let Some(log) = log
+            && let Err(e) = log.write()
+        {
+            tracing::warn!("cannot write the timing log: {e}");
+        }
+        let s = &self.status.status;
+        tracing::info!(
+            received = s.received,
+            rejected = s.rejected,
+            lost = s.lost,
+            late = s.late,
+            "{} stopped{details}",
+            self.kind.executable()
+        );
+        Ok(())
+    }
+}
+
+/// A pipeline stage's wiring on the scaffold: its input stream, what it does with each
+/// sample and what it reports. The pure logic stays in the stage's core.
+pub trait Stage<S: Service> {
+    /// The stream whose samples drive the stage.
+    type Input: Message;
+
+    /// Who publishes the input, for warnings: `"se3-estimator (estimate)"`.
+    fn upstream(&self) -> &'static str;
+
+    /// The longest wait for the next input ([`DEFAULT_WAIT`]; shorter while time-driven work is due).
+    fn wait_timeout(&self, _now_ns: u64) -> Duration {
+        DEFAULT_WAIT
+    }
+
+    /// Clears the wake-ups of any further inputs the stage drains itself; true if one of
+    /// their publishers died.
+    fn clear_other_inputs(&mut self) -> Result<bool, NodeError> {
+        Ok(false)
+    }
+
+    /// A publisher of the stage's inputs died (after the warning).
+    fn on_upstream_dead(
+        &mut self,
+        _now_ns: u64,
+        _scaffold: &mut Scaffold<S>,
+    ) -> Result<(), NodeError> {
+        Ok(())
+    }
+
+    /// Before the input samples are taken (e.g. drain a secondary input).
+    fn before_inputs(&mut self, _scaffold: &mut Scaffold<S>) -> Result<(), NodeError> {
+        Ok(())
+    }
+
+    /// One valid input sample, received at `received_ns`: returns the header of what the
+    /// stage published for it (a row of the timing log), if anything.
+    fn on_input(
+        &mut self,
+        input: &Self::Input,
+        received_ns: u64,
+        scaffold: &mut Scaffold<S>,
+    ) -> Result<Option<Header>, NodeError>;
+
+    /// After the inputs are drained: time-driven work (the controller's failsafe ladder).
+    fn after_inputs(&mut self, _now_ns: u64, _scaffold: &mut Scaffold<S>) -> Result<(), NodeError> {
+        Ok(())
+    }
+
+    /// Fills the status counters (received, rejected, lost, late, published, …) from the
+    /// input's counters and the stage's own.
+    fn report(&self, input: &InletCounters, status: &mut Status);
+
+    /// The stage's own counters for the stop line, e.g. `", holds 3"`.
+    fn summary(&self) -> String {
+        String::new()
+    }
+}
+
+/// The wait of a pipeline stage and its timing log, from [`PipelineTiming`].
+pub struct StageTiming {
+    pub log: TimingLog,
+    pub strategy: WaitStrategy,
+    pub window: WaitWindow,
+}
+
+impl From<PipelineTiming> for StageTiming {
+    fn from(t: PipelineTiming) -> Self {
+        Self {
+            log: t.log,
+            strategy: t.strategy,
+            window: t.window,
+        }
+    }
+}
+
+/// Runs a pipeline stage until `shutdown` is set, then publishes the `stopped` status,
+/// writes the timing log and logs the stop line.
+pub fn run_stage<S, T>(
+    ctx: &NodeContext,
+    mut scaffold: Scaffold<S>,
+    input: Inlet<S, T::Input>,
+    mut stage: T,
+    timing: StageTiming,
+    shutdown: &std::sync::atomic::AtomicBool,
+) -> Result<(), NodeError>
+where
+    S: Service,
+    T: Stage<S>,
+    Listener<S>: FileDescriptorBased,
+{
+    use std::sync::atomic::Ordering;
+    let StageTiming {
+        mut log,
+        strategy,
+        window,
+    } = timing;
+    let mut silence = SilenceWatch::new(ctx.input_deadline());
+    scaffold.status.publish_now()?;
+    while !shutdown.load(Ordering::Relaxed) {
+        // `wait_with` consumes the input's wake-ups; true if its publisher died.
+        let timeout = stage.wait_timeout(monotonic_ns());
+        if input.wait_with(strategy, &window, timeout)? | stage.clear_other_inputs()? {
+            tracing::warn!("a publisher of {} died", stage.upstream());
+            stage.on_upstream_dead(monotonic_ns(), &mut scaffold)?;
+        }
+        stage.before_inputs(&mut scaffold)?;
+        while let Some(sample) = input.take()? {
+            let received_ns = input.last_receive_ns();
+            if let Some(sent) = stage.on_input(&sample, received_ns, &mut scaffold)? {
+                let h = sample.header();
+                log.record([
+                    h.tick,
+                    h.seq,
+                    h.publish_time_ns,
+                    received_ns,
+                    sent.publish_time_ns,
+                    sent.seq,
+                ]);
+                (scaffold.status.tick, scaffold.status.sample_time_ns) = (h.tick, h.sample_time_ns);
+            }
+        }
+        let now = monotonic_ns();
+        stage.after_inputs(now, &mut scaffold)?;
+        silence.check(
+            input.last_receive_ns(),
+            stage.upstream(),
+            &mut scaffold.status,
+        )?;
+        stage.report(&input.counters(), &mut scaffold.status.status);
+        scaffold.keep_alive(now)?;
+    }
+    let details = stage.summary();
+    Ok(scaffold.finish(Some(&log), &details)?)
+}

@@ -1,0 +1,232 @@
+//! The plant's per-tick logic, no I/O ([`PlantCore`]: the vehicle stepped under a command
+//! or the failsafe wrench, its truth message), and the plant configuration from the
+//! scenario's tables ([`plant_params`]). The node ([`crate::node`]), the simulator driver
+//! and the MAVLink HIL simulator are built on it.
+
+use se3_core::msg::{ActuatorCommand, VehicleTruth, truth_flags};
+use se3_core::time::TimeBase;
+use se3_core::{RigidBodyState, Wrench};
+use se3_node::config::{self, FailsafeMode};
+use se3_node::context::NodeError;
+
+use crate::config::{ActuatorConfig, DisturbanceConfig, PlantConfig, PlantParams, VehicleConfig};
+use crate::plant::{Plant, StepReport};
+
+/// `[plant]` of the scenario file (the integrator's substeps).
+#[derive(Clone, Debug, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PlantSection {
+    pub substeps: u32,
+}
+
+impl Default for PlantSection {
+    fn default() -> Self {
+        Self {
+            substeps: PlantConfig::default().substeps,
+        }
+    }
+}
+
+/// The plant configuration from the tables `[vehicle]`, `[actuator]`, `[disturbance]`, `[plant]`.
+pub fn plant_params(cfg: &config::ResolvedConfig) -> Result<PlantParams, NodeError> {
+    let vehicle: VehicleConfig = cfg.section("vehicle")?;
+    let actuator: ActuatorConfig = cfg.section("actuator")?;
+    let disturbance: DisturbanceConfig = cfg.section("disturbance")?;
+    let plant: PlantSection = cfg.section("plant")?;
+    PlantConfig {
+        vehicle,
+        actuator,
+        disturbance,
+        substeps: plant.substeps,
+    }
+    .validate()
+    .map_err(|e| NodeError::Config(e.to_string()))
+}
+
+/// The plant's per-tick logic, no I/O.
+pub struct PlantCore {
+    plant: Plant,
+    time: TimeBase,
+    tick: u64,
+    failsafe_wrench: Wrench,
+    /// What the step that ended at the current tick did (`None` at tick 0).
+    last_report: Option<StepReport>,
+    last_flags: u32,
+    applied: Option<(u64, u64)>,
+    /// Steps whose command was not derived from the previous tick.
+    pub stale_commands: u64,
+}
+
+impl PlantCore {
+    pub fn new(
+        params: PlantParams,
+        initial: RigidBodyState,
+        time: TimeBase,
+        failsafe: FailsafeMode,
+    ) -> Result<Self, NodeError> {
+        let vehicle = *params.vehicle();
+        let plant = Plant::try_new(params, initial)
+            .map_err(|e| NodeError::Config(format!("initial state: {e}")))?;
+        let failsafe_wrench = match failsafe {
+            FailsafeMode::Hover => Wrench {
+                f: vehicle.mass() * vehicle.gravity(),
+                tau: nalgebra::Vector3::zeros(),
+            },
+            FailsafeMode::MotorsOff => Wrench::zero(),
+        };
+        Ok(Self {
+            plant,
+            time,
+            tick: 0,
+            failsafe_wrench,
+            last_report: None,
+            last_flags: 0,
+            applied: None,
+            stale_commands: 0,
+        })
+    }
+
+    /// The run's time base.
+    pub fn time(&self) -> TimeBase {
+        self.time
+    }
+
+    /// The current tick (the truth about to be, or just, published).
+    pub fn tick(&self) -> u64 {
+        self.tick
+    }
+
+    pub fn failsafe_wrench(&self) -> Wrench {
+        self.failsafe_wrench
+    }
+
+    pub fn state(&self) -> &RigidBodyState {
+        self.plant.state()
+    }
+
+    /// The truth message of the current tick (header stamped by the outlet).
+    pub fn truth(&self) -> VehicleTruth {
+        let mut m = VehicleTruth::default();
+        m.set_state(self.plant.state());
+        let (achieved, rotors, specific_force) = match &self.last_report {
+            Some(r) => (r.achieved, r.rotor_thrusts, r.specific_force_body),
+            None => {
+                let rotors = self.plant.rotor_thrusts();
+                let w = self.plant.mixer().wrench(&rotors);
+                let sf = crate::dynamics::specific_force_body(
+                    self.plant.params().vehicle(),
+                    &w,
+                    self.plant.disturbance(),
+                    &self.plant.state().r,
+                );
+                (w, rotors, sf)
+            }
+        };
+        m.achieved_thrust_n = achieved.f;
+        m.achieved_torque_nm = achieved.tau.into();
+        m.rotor_thrusts_n = rotors;
+        m.specific_force_body_m_s2 = specific_force.into();
+        m.flags = self.last_flags;
+        (m.applied_command_seq, m.applied_command_tick) =
+            self.applied.unwrap_or((u64::MAX, u64::MAX));
+        m
+    }
+
+    /// Advances one tick under `command` (the failsafe wrench when `None`).
+    pub fn step(&mut self, command: Option<&ActuatorCommand>) -> &StepReport {
+        let mut flags = 0;
+        let wrench = match command {
+            Some(c) => {
+                if c.header.tick != self.tick {
+                    self.stale_commands += 1;
+                    flags |= truth_flags::STALE_COMMAND;
+                }
+                self.applied = Some((c.header.seq, c.header.tick));
+                c.wrench()
+            }
+            None => {
+                flags |= truth_flags::FAILSAFE;
+                self.failsafe_wrench
+            }
+        };
+        let report = self.plant.step(&wrench, self.time.dt_s);
+        if report.command_rejected {
+            flags |= truth_flags::COMMAND_REJECTED;
+        }
+        if report.saturation.any() {
+            flags |= truth_flags::SATURATED;
+        }
+        self.last_flags = flags;
+        self.tick += 1;
+        self.last_report.insert(report)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use se3_core::msg::Header;
+
+    fn core(failsafe: FailsafeMode) -> PlantCore {
+        let params = PlantConfig::default().validate().expect("defaults");
+        PlantCore::new(
+            params,
+            RigidBodyState::at_rest(),
+            TimeBase::from_rate_hz(500.0),
+            failsafe,
+        )
+        .expect("core")
+    }
+
+    #[test]
+    fn tick_zero_reports_the_initial_hover_rotors() {
+        let c = core(FailsafeMode::Hover);
+        let t = c.truth();
+        assert_eq!(t.validate(), Ok(()));
+        let mg = 0.456 * 9.81;
+        assert!(
+            (t.achieved_thrust_n - mg).abs() < 1e-12,
+            "{}",
+            t.achieved_thrust_n
+        );
+        // Hover thrust at rest, level: the accelerometer reads -g along body z.
+        assert!((t.specific_force_body_m_s2.z + 9.81).abs() < 1e-12);
+        assert_eq!(t.applied_command_tick, u64::MAX);
+    }
+
+    #[test]
+    fn the_failsafe_applies_hover_thrust_or_nothing() {
+        let mut c = core(FailsafeMode::Hover);
+        c.step(None);
+        let t = c.truth();
+        assert!(t.has_flag(truth_flags::FAILSAFE));
+        assert!((t.achieved_thrust_n - 0.456 * 9.81).abs() < 1e-9);
+        // Hover thrust keeps the vehicle at rest.
+        assert!(c.state().rho.norm() < 1e-12);
+        let mut c = core(FailsafeMode::MotorsOff);
+        c.step(None);
+        assert_eq!(c.truth().achieved_thrust_n, 0.0);
+        assert!(c.state().nu.z > 0.0, "falls (NED z down)");
+    }
+
+    #[test]
+    fn a_command_of_an_older_tick_counts_as_stale() {
+        let mut c = core(FailsafeMode::Hover);
+        let cmd = ActuatorCommand {
+            header: Header {
+                tick: 0,
+                seq: 7,
+                ..Default::default()
+            },
+            thrust_n: 0.456 * 9.81,
+            ..Default::default()
+        };
+        c.step(Some(&cmd));
+        assert_eq!(c.stale_commands, 0);
+        assert_eq!(c.truth().applied_command_seq, 7);
+        c.step(Some(&cmd));
+        assert_eq!(c.stale_commands, 1);
+        assert!(c.truth().has_flag(truth_flags::STALE_COMMAND));
+        assert_eq!(c.tick(), 2);
+    }
+}

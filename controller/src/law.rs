@@ -132,10 +132,10 @@ pub(crate) fn invalid_input_output(
 mod tests {
     use super::*;
 
-    use crate::alloc_counter::allocations_by_this_thread;
     use crate::config::ControllerConfig;
     use crate::flatness::reference_sample;
     use crate::reference::{PaperTrajectory, Trajectory};
+    use se3_node::alloc_counter::allocations_by_this_thread;
 
     #[test]
     fn epsilon_is_zero_on_the_reference_and_positive_off_it() {

@@ -48,7 +48,9 @@ pub mod remark11;
 pub mod validate;
 
 #[cfg(test)]
-mod alloc_counter;
+#[global_allocator]
+static ALLOCATOR: se3_node::alloc_counter::CountingAllocator =
+    se3_node::alloc_counter::CountingAllocator;
 #[cfg(test)]
 mod test_support;
 

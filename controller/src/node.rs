@@ -124,12 +124,7 @@ impl<S: Service> Stage<S> for ControllerStage<S> {
     }
 
     fn report(&self, c: &InletCounters, s: &mut Status) {
-        (s.received, s.rejected, s.lost, s.late) = (
-            c.received,
-            c.rejected + self.core.rejected_jumps(),
-            c.lost,
-            self.core.late,
-        );
+        scaffold::report_input(s, c, self.core.rejected_jumps(), self.core.late);
         s.published = self.command_out.published();
     }
 

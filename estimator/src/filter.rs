@@ -1944,16 +1944,16 @@ mod tests {
         for k in 0..1000 {
             step(&mut model, &mut est, k);
         }
-        let before = crate::alloc_counter::allocations_by_this_thread();
+        let before = se3_node::alloc_counter::allocations_by_this_thread();
         for k in 1000..3000 {
             step(&mut model, &mut est, k);
         }
-        let allocations = crate::alloc_counter::allocations_by_this_thread() - before;
+        let allocations = se3_node::alloc_counter::allocations_by_this_thread() - before;
         assert_eq!(allocations, 0, "{allocations} allocations in 2000 ticks");
         // The counter does count: a Vec allocates.
         let v: Vec<u8> = Vec::with_capacity(8);
         assert!(
-            crate::alloc_counter::allocations_by_this_thread() > before,
+            se3_node::alloc_counter::allocations_by_this_thread() > before,
             "{}",
             v.capacity()
         );

@@ -20,7 +20,9 @@
 //! ([`ImuReading`], [`AttitudeReading`], [`PositionReading`]); the estimator uses nothing else.
 
 #[cfg(test)]
-mod alloc_counter;
+#[global_allocator]
+static ALLOCATOR: se3_node::alloc_counter::CountingAllocator =
+    se3_node::alloc_counter::CountingAllocator;
 pub mod attitude;
 pub mod config;
 pub mod core;

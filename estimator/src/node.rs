@@ -76,12 +76,7 @@ impl<S: Service> Stage<S> for SensorsStage<S> {
     }
 
     fn report(&self, c: &InletCounters, s: &mut Status) {
-        (s.received, s.rejected, s.lost, s.late) = (
-            c.received,
-            c.rejected + self.core.rejected_jumps(),
-            c.lost,
-            self.core.late,
-        );
+        scaffold::report_input(s, c, self.core.rejected_jumps(), self.core.late);
         s.published = self.imu_out.published() + self.pose_out.published();
     }
 }
@@ -146,12 +141,7 @@ impl<S: Service> Stage<S> for PassthroughStage<S> {
     }
 
     fn report(&self, c: &InletCounters, s: &mut Status) {
-        (s.received, s.rejected, s.lost, s.late) = (
-            c.received,
-            c.rejected + self.core.rejected_jumps(),
-            c.lost,
-            self.core.late,
-        );
+        scaffold::report_input(s, c, self.core.rejected_jumps(), self.core.late);
         s.published = self.estimate_out.published();
     }
 }

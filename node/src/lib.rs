@@ -15,8 +15,10 @@
 //! - [`os`]: scheduling, affinity, CPU time and waits; [`timer`]: the periodic
 //!   realtime tick; [`latency`]: the `[latency]` experiment and timing logs;
 //!   [`timing`]: a pipeline node's wait strategy and timing log, from its context.
-//! - [`logging`], [`shm`]: log set-up and shared-memory clean-up.
+//! - [`logging`], [`shm`]: log set-up and shared-memory clean-up; [`alloc_counter`]: the
+//!   counting allocator of the crates' no-allocation tests.
 
+pub mod alloc_counter;
 pub mod channel;
 pub mod config;
 pub mod context;

@@ -185,6 +185,18 @@ pub trait Stage<S: Service> {
     }
 }
 
+/// The counters of a stage with one input: received, rejected (the inlet's and the
+/// samples the stage's tick gate refused as bogus jumps), lost, late (the stage's count
+/// of samples for a tick already handled) — what [`Stage::report`] usually starts with.
+pub fn report_input(s: &mut Status, input: &InletCounters, rejected_jumps: u64, late: u64) {
+    (s.received, s.rejected, s.lost, s.late) = (
+        input.received,
+        input.rejected + rejected_jumps,
+        input.lost,
+        late,
+    );
+}
+
 /// The wait of a pipeline stage and its timing log, from [`PipelineTiming`].
 pub struct StageTiming {
     pub log: TimingLog,

@@ -56,8 +56,15 @@ impl PeriodicTimer {
     /// deadlines are counted as overruns instead of being run back to back.
     pub fn wait(&mut self, max_behind: u64, stop: impl Fn() -> bool) -> u64 {
         sleep_until_ns(self.next_ns, stop);
-        let now = monotonic_ns();
-        let latency = now.saturating_sub(self.next_ns);
+        self.woke_at(monotonic_ns(), max_behind)
+    }
+
+    /// The bookkeeping of a wake-up at `now_ns` (the clock is the caller's: [`Self::wait`]
+    /// passes `CLOCK_MONOTONIC`, tests any time they like): the latency behind the
+    /// deadline (returned, ns), the statistics, and the next deadline — one period
+    /// later, or one period from `now_ns` after more than `max_behind` periods behind.
+    pub fn woke_at(&mut self, now_ns: u64, max_behind: u64) -> u64 {
+        let latency = now_ns.saturating_sub(self.next_ns);
         self.stats.ticks += 1;
         self.stats.sum_latency_ns += latency;
         self.stats.max_latency_ns = self.stats.max_latency_ns.max(latency);
@@ -67,7 +74,7 @@ impl PeriodicTimer {
         let behind = latency / self.period_ns;
         if behind > max_behind {
             self.stats.overruns += behind;
-            self.next_ns = now + self.period_ns;
+            self.next_ns = now_ns + self.period_ns;
         } else {
             self.next_ns += self.period_ns;
         }
@@ -106,45 +113,55 @@ impl PeriodicTimer {
 
 #[cfg(test)]
 mod tests {
-    use std::time::Duration;
-
     use super::*;
     use crate::os::set_timer_slack_ns;
 
+    const MS: u64 = 1_000_000;
+
     #[test]
-    fn periodic_timer_keeps_absolute_deadlines() {
-        set_timer_slack_ns(1);
-        let start = monotonic_ns();
-        let mut timer = PeriodicTimer::new(start, 2_000_000, 1_000_000);
-        for _ in 0..50 {
-            timer.wait(10, || false);
+    fn late_wake_ups_never_shift_the_absolute_deadlines() {
+        let start = 5 * MS;
+        let mut timer = PeriodicTimer::new(start, 2 * MS, MS);
+        // Wake-ups 0.3 ms late, every fifth 1.5 ms late (past the 1 ms threshold).
+        for k in 1..=50u64 {
+            let deadline = timer.next_deadline_ns();
+            assert_eq!(deadline, start + k * 2 * MS, "tick {k}");
+            let jitter = if k % 5 == 0 { 1_500_000 } else { 300_000 };
+            assert_eq!(timer.woke_at(deadline + jitter, 10), jitter);
         }
-        let elapsed = monotonic_ns() - start;
-        // 50 periods of 2 ms: never early, and no accumulated drift beyond one
-        // late wake-up (the machine is shared, so the upper bound is loose).
-        assert!(elapsed >= 100_000_000, "{elapsed}");
-        assert!(elapsed < 100_000_000 + 50_000_000, "{elapsed}");
-        if timer.stats().overruns == 0 {
-            assert_eq!(timer.next_deadline_ns(), start + 51 * 2_000_000);
-        }
-        assert_eq!(timer.stats().ticks, 50);
+        assert_eq!(timer.next_deadline_ns(), start + 51 * 2 * MS, "no drift");
+        let st = timer.stats();
+        assert_eq!((st.ticks, st.late, st.overruns), (50, 10, 0));
+        assert_eq!(st.max_latency_ns, 1_500_000);
+        assert_eq!(st.sum_latency_ns, 40 * 300_000 + 10 * 1_500_000);
     }
 
     #[test]
     fn a_stalled_timer_re_anchors_and_counts_the_deadlines_it_skipped() {
-        let start = monotonic_ns();
-        let mut timer = PeriodicTimer::new(start, 2_000_000, 1_000_000);
-        timer.wait(10, || false);
-        // A 60 ms stall is 30 periods: more than the 10 allowed behind.
-        std::thread::sleep(Duration::from_millis(60));
-        let latency = timer.wait(10, || false);
-        let after = monotonic_ns();
+        let mut timer = PeriodicTimer::new(0, 2 * MS, MS);
+        timer.woke_at(2 * MS, 10);
+        // Woken 61 ms after its deadline of 4 ms: 30 periods behind, more than the 10 allowed.
+        let now = 4 * MS + 61 * MS;
+        assert_eq!(timer.woke_at(now, 10), 61 * MS);
         let st = timer.stats();
-        assert_eq!(st.ticks, 2);
-        assert!(st.overruns >= 29, "{st:?}");
-        assert_eq!(st.overruns, latency / 2_000_000, "{st:?}");
-        // Re-anchored: the next deadline is a period from now, not 30 periods ago.
-        assert!(timer.next_deadline_ns() > after, "{st:?}");
-        assert!(timer.next_deadline_ns() <= after + 2_000_000);
+        assert_eq!((st.ticks, st.overruns, st.late), (2, 30, 1));
+        assert_eq!(timer.next_deadline_ns(), now + 2 * MS, "re-anchored to now");
+        // Up to the allowed lag, the schedule catches up instead.
+        let mut timer = PeriodicTimer::new(0, 2 * MS, MS);
+        timer.woke_at(2 * MS + 9 * 2 * MS, 10);
+        assert_eq!(timer.next_deadline_ns(), 4 * MS);
+        assert_eq!(timer.stats().overruns, 0);
+    }
+
+    #[test]
+    fn the_timer_never_wakes_before_its_deadline() {
+        set_timer_slack_ns(1);
+        let mut timer = PeriodicTimer::new(monotonic_ns(), 2 * MS, MS);
+        for _ in 0..20 {
+            let deadline = timer.next_deadline_ns();
+            timer.wait(10, || false);
+            assert!(monotonic_ns() >= deadline);
+        }
+        assert_eq!(timer.stats().ticks, 20);
     }
 }

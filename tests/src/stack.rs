@@ -274,6 +274,45 @@ pub fn wait_for_stack(
     .unwrap_or_else(|| panic!("the stack of {name} did not come up within {timeout:?}"))
 }
 
+/// The pids of a stack's processes, as [`wait_for_stack`] found them.
+pub struct StackPids(pub Vec<(se3_core::msg::ProcessKind, i32)>);
+
+impl StackPids {
+    /// The pid of the process of `kind` (every stack process is there).
+    pub fn of(&self, kind: se3_core::msg::ProcessKind) -> i32 {
+        self.0
+            .iter()
+            .find(|(k, _)| *k == kind)
+            .map(|(_, p)| *p)
+            .unwrap_or_else(|| panic!("no {kind} in the stack"))
+    }
+
+    pub fn iter(&self) -> std::slice::Iter<'_, (se3_core::msg::ProcessKind, i32)> {
+        self.0.iter()
+    }
+}
+
+impl<'a> IntoIterator for &'a StackPids {
+    type Item = &'a (se3_core::msg::ProcessKind, i32);
+    type IntoIter = std::slice::Iter<'a, (se3_core::msg::ProcessKind, i32)>;
+
+    fn into_iter(self) -> Self::IntoIter {
+        self.0.iter()
+    }
+}
+
+/// `se3 run` as a child ([`spawn_se3_run`]) once every process is up and the vehicle
+/// reported tick `tick`: where a fault test starts before it breaks something.
+pub fn flying_se3_run(tag: &str, extra: &[&str], tick: u64) -> (std::process::Child, StackPids) {
+    let mut child = spawn_se3_run(tag, extra);
+    let pids = wait_for_stack(&mut child, tag, Duration::from_secs(20));
+    assert!(
+        crate::monitor::wait_for_vehicle_tick(tag, tick, Duration::from_secs(30)),
+        "the vehicle of {tag} never reached tick {tick}"
+    );
+    (child, StackPids(pids))
+}
+
 /// Sends a signal.
 pub fn signal(pid: i32, sig: i32) {
     let status = Command::new("kill")

@@ -12,7 +12,7 @@ use std::process::Command;
 use std::sync::OnceLock;
 use std::time::Duration;
 
-use se3_tests::stack;
+use se3_tests::{monitor, stack};
 use se3_tools::replay::{self, ReplayArgs};
 use se3_tools::run::RunOutcome;
 
@@ -287,7 +287,10 @@ fn the_live_view_serves_the_stack_s_channels_to_a_foxglove_websocket_client() {
         std::net::TcpStream::connect(("127.0.0.1", port)).ok()
     });
     assert!(up.is_some(), "the live view never listened on port {port}");
-    std::thread::sleep(Duration::from_millis(1500));
+    assert!(
+        monitor::wait_for_vehicle_tick("recws", 250, Duration::from_secs(20)),
+        "the stack never flew"
+    );
     let out = run_python(
         &py,
         &[

@@ -11,13 +11,13 @@ use std::time::{Duration, Instant};
 use se3_core::msg::ProcessKind;
 use se3_core::names;
 use se3_node::channel;
-use se3_tests::{monitor, stack};
+use se3_tests::stack;
 
 #[test]
 fn sigint_to_the_launcher_stops_every_child_and_leaves_no_shared_memory() {
     let _serial = stack::exclusive();
     let tag = "int";
-    let mut child = stack::spawn_se3_run(
+    let (child, pids) = stack::flying_se3_run(
         tag,
         &[
             "--config",
@@ -26,13 +26,9 @@ fn sigint_to_the_launcher_stops_every_child_and_leaves_no_shared_memory() {
             "60",
             "--json",
         ],
+        250,
     );
     let launcher = child.id() as i32;
-    let pids = stack::wait_for_stack(&mut child, tag, Duration::from_secs(20));
-    assert!(
-        monitor::wait_for_vehicle_tick(tag, 250, Duration::from_secs(30)),
-        "the plant reached tick 250"
-    );
     let name = stack::unique(tag);
     assert!(
         !stack::iceoryx_files(&stack::prefix_of(&name)).is_empty(),
@@ -77,7 +73,7 @@ fn killing_the_controller_triggers_the_plant_failsafe_and_is_reported_and_the_ne
  {
     let _serial = stack::exclusive();
     let tag = "k9";
-    let mut child = stack::spawn_se3_run(
+    let (child, pids) = stack::flying_se3_run(
         tag,
         &[
             "--config",
@@ -86,17 +82,9 @@ fn killing_the_controller_triggers_the_plant_failsafe_and_is_reported_and_the_ne
             "60",
             "--json",
         ],
+        500,
     );
-    let pids = stack::wait_for_stack(&mut child, tag, Duration::from_secs(20));
-    assert!(
-        monitor::wait_for_vehicle_tick(tag, 500, Duration::from_secs(30)),
-        "the plant reached tick 500"
-    );
-    let controller = pids
-        .iter()
-        .find(|(k, _)| *k == ProcessKind::Controller)
-        .map(|(_, p)| *p)
-        .expect("controller");
+    let controller = pids.of(ProcessKind::Controller);
     stack::signal(controller, libc::SIGKILL);
     let (status, json) = stack::finish_se3_run(child);
     let json = json.expect("a summary");
@@ -232,7 +220,7 @@ fn a_second_controller_is_refused_while_the_first_commands() {
 fn a_run_after_kill_minus_9_of_the_whole_stack_starts_cleanly() {
     let _serial = stack::exclusive();
     let tag = "all9";
-    let mut child = stack::spawn_se3_run(
+    let (mut child, pids) = stack::flying_se3_run(
         tag,
         &[
             "--config",
@@ -241,11 +229,7 @@ fn a_run_after_kill_minus_9_of_the_whole_stack_starts_cleanly() {
             "60",
             "--json",
         ],
-    );
-    let pids = stack::wait_for_stack(&mut child, tag, Duration::from_secs(20));
-    assert!(
-        monitor::wait_for_vehicle_tick(tag, 250, Duration::from_secs(30)),
-        "the plant reached tick 250"
+        250,
     );
     // Everything at once, launcher included: nobody gets to clean up.
     let mut all: Vec<String> = pids.iter().map(|(_, p)| p.to_string()).collect();
@@ -327,7 +311,7 @@ fn a_killed_controller_is_restarted_and_the_plant_leaves_its_failsafe() {
 /// A 6 s realtime run whose controller is killed after 2 s and restarted; checks
 /// everything but the failsafe count, and returns the summary.
 fn killed_controller_restarted_in_realtime(tag: &str) -> serde_json::Value {
-    let mut child = stack::spawn_se3_run(
+    let (child, pids) = stack::flying_se3_run(
         tag,
         &[
             "--config",
@@ -338,17 +322,9 @@ fn killed_controller_restarted_in_realtime(tag: &str) -> serde_json::Value {
             "1",
             "--json",
         ],
+        1000,
     );
-    let pids = stack::wait_for_stack(&mut child, tag, Duration::from_secs(20));
-    assert!(
-        monitor::wait_for_vehicle_tick(tag, 1000, Duration::from_secs(30)),
-        "the plant reached tick 1000 (2 s)"
-    );
-    let controller = pids
-        .iter()
-        .find(|(k, _)| *k == ProcessKind::Controller)
-        .map(|(_, p)| *p)
-        .expect("controller");
+    let controller = pids.of(ProcessKind::Controller);
     stack::signal(controller, libc::SIGKILL);
     let (status, json) = stack::finish_se3_run(child);
     let json = json.expect("a summary");
@@ -382,7 +358,7 @@ fn killed_controller_restarted_in_realtime(tag: &str) -> serde_json::Value {
 fn killed_in_lockstep_and_restarted(victim: ProcessKind, tag: &str) {
     let _serial = stack::exclusive();
     // Lockstep runs at tens of kHz: a long simulated run so that the kill lands mid-run.
-    let mut child = stack::spawn_se3_run(
+    let (child, pids) = stack::flying_se3_run(
         tag,
         &[
             "--config",
@@ -394,17 +370,9 @@ fn killed_in_lockstep_and_restarted(victim: ProcessKind, tag: &str) {
             "1",
             "--json",
         ],
+        5000,
     );
-    let pids = stack::wait_for_stack(&mut child, tag, Duration::from_secs(20));
-    assert!(
-        monitor::wait_for_vehicle_tick(tag, 5000, Duration::from_secs(30)),
-        "the plant reached tick 5000"
-    );
-    let pid = pids
-        .iter()
-        .find(|(k, _)| *k == victim)
-        .map(|(_, p)| *p)
-        .expect("the victim");
+    let pid = pids.of(victim);
     let killed_at = Instant::now();
     stack::signal(pid, libc::SIGKILL);
     let (status, json) = stack::finish_se3_run(child);

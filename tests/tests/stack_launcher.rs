@@ -226,8 +226,11 @@ fn a_driver_that_goes_silent_fails_the_run_instead_of_hanging_it() {
                 .ok()
         })
         .expect("the driver started");
-        // Let it fly a little, then freeze it (a hung driver).
-        std::thread::sleep(Duration::from_millis(1500));
+        // Let it fly a little (1 s of ticks reported), then freeze it (a hung driver).
+        assert!(
+            monitor::wait_for_vehicle_tick("silent", 500, Duration::from_secs(20)),
+            "the driver never reached tick 500"
+        );
         stack::signal(pid, libc::SIGSTOP);
     });
     assert_eq!(f.code(), Some(6), "{}", f.failures());
@@ -427,7 +430,10 @@ fn a_csv_whose_directory_is_removed_mid_run_keeps_the_summary_and_exits_7() {
     let f = se3_with(&strs(&args), Duration::from_secs(60), |_| {
         stack::wait_for(Duration::from_secs(20), || csv.exists().then_some(()))
             .expect("the CSV is created before the flight");
-        std::thread::sleep(Duration::from_millis(500));
+        assert!(
+            monitor::wait_for_vehicle_tick("csvgone", 250, Duration::from_secs(20)),
+            "the stack never flew"
+        );
         std::fs::remove_dir_all(&dir).expect("remove the directory");
     });
     assert_eq!(f.code(), Some(7), "{}", f.failures());

@@ -2,9 +2,7 @@
 //! (the `se3` binary, as a user runs it).
 
 use std::process::Command;
-use std::time::Duration;
 
-use se3_tests::monitor;
 use se3_tests::stack;
 
 fn se3(args: &[&str]) -> (i32, String, String) {
@@ -26,12 +24,7 @@ fn topics_echo_and_hz_decode_and_time_a_running_stack() {
     let tag = "topictools";
     let name = stack::unique(tag);
     let prefix = stack::prefix_of(&name);
-    let mut launcher = stack::spawn_se3_run(tag, &["--duration", "8", "--json"]);
-    stack::wait_for_stack(&mut launcher, tag, Duration::from_secs(20));
-    assert!(
-        monitor::wait_for_vehicle_tick(tag, 250, Duration::from_secs(30)),
-        "the plant reached tick 250"
-    );
+    let (launcher, _) = stack::flying_se3_run(tag, &["--duration", "8", "--json"], 250);
     let target = [
         "--instance",
         name.as_str(),

@@ -1,7 +1,15 @@
-//! Test-only global allocator that counts the allocations of the current thread, so tests can
-//! check that the per-call paths (sensor sample, estimator updates) never allocate.
+//! A global allocator that counts the allocations of the current thread, so tests can check
+//! that the per-step paths (control laws, reference sample, sensor samples, estimator
+//! updates) never allocate. A crate's tests install it with
 //!
-//! The only `unsafe` of the crate, compiled for tests only: `GlobalAlloc` is an unsafe trait.
+//! ```ignore
+//! #[cfg(test)]
+//! #[global_allocator]
+//! static ALLOCATOR: se3_node::alloc_counter::CountingAllocator = se3_node::alloc_counter::CountingAllocator;
+//! ```
+//!
+//! and read [`allocations_by_this_thread`] before and after the call under test (it stays 0
+//! where the allocator is not installed). `GlobalAlloc` is an unsafe trait.
 #![allow(unsafe_code)]
 
 use std::alloc::{GlobalAlloc, Layout, System};
@@ -11,7 +19,8 @@ thread_local! {
     static ALLOCATIONS: Cell<u64> = const { Cell::new(0) };
 }
 
-struct CountingAllocator;
+/// Forwards to the system allocator and counts each allocation of the calling thread.
+pub struct CountingAllocator;
 
 fn count() {
     // `try_with`: the thread-local may already be gone while a thread shuts down.
@@ -44,10 +53,8 @@ unsafe impl GlobalAlloc for CountingAllocator {
     }
 }
 
-#[global_allocator]
-static GLOBAL: CountingAllocator = CountingAllocator;
-
-/// Allocations (including reallocations) made so far by the calling thread.
+/// Allocations (including reallocations) made so far by the calling thread (counted only
+/// where [`CountingAllocator`] is the global allocator).
 pub fn allocations_by_this_thread() -> u64 {
     ALLOCATIONS.with(|c| c.get())
 }

@@ -122,3 +122,19 @@ pub fn wait_for_vehicle_tick(tag: &str, tick: u64, timeout: Duration) -> bool {
     monitor.finish();
     reached
 }
+
+/// `se3 run` as a child ([`stack::spawn_se3_run`]) once every process is up and the vehicle
+/// reported tick `tick`: where a fault test starts before it breaks something.
+pub fn flying_se3_run(
+    tag: &str,
+    extra: &[&str],
+    tick: u64,
+) -> (std::process::Child, stack::StackPids) {
+    let mut child = stack::spawn_se3_run(tag, extra);
+    let pids = stack::wait_for_stack(&mut child, tag, Duration::from_secs(20));
+    assert!(
+        wait_for_vehicle_tick(tag, tick, Duration::from_secs(30)),
+        "the vehicle of {tag} never reached tick {tick}"
+    );
+    (child, stack::StackPids(pids))
+}

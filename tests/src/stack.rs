@@ -301,18 +301,6 @@ impl<'a> IntoIterator for &'a StackPids {
     }
 }
 
-/// `se3 run` as a child ([`spawn_se3_run`]) once every process is up and the vehicle
-/// reported tick `tick`: where a fault test starts before it breaks something.
-pub fn flying_se3_run(tag: &str, extra: &[&str], tick: u64) -> (std::process::Child, StackPids) {
-    let mut child = spawn_se3_run(tag, extra);
-    let pids = wait_for_stack(&mut child, tag, Duration::from_secs(20));
-    assert!(
-        crate::monitor::wait_for_vehicle_tick(tag, tick, Duration::from_secs(30)),
-        "the vehicle of {tag} never reached tick {tick}"
-    );
-    (child, StackPids(pids))
-}
-
 /// Sends a signal.
 pub fn signal(pid: i32, sig: i32) {
     let status = Command::new("kill")

@@ -11,13 +11,13 @@ use std::time::{Duration, Instant};
 use se3_core::msg::ProcessKind;
 use se3_core::names;
 use se3_node::channel;
-use se3_tests::stack;
+use se3_tests::{monitor, stack};
 
 #[test]
 fn sigint_to_the_launcher_stops_every_child_and_leaves_no_shared_memory() {
     let _serial = stack::exclusive();
     let tag = "int";
-    let (child, pids) = stack::flying_se3_run(
+    let (child, pids) = monitor::flying_se3_run(
         tag,
         &[
             "--config",
@@ -73,7 +73,7 @@ fn killing_the_controller_triggers_the_plant_failsafe_and_is_reported_and_the_ne
  {
     let _serial = stack::exclusive();
     let tag = "k9";
-    let (child, pids) = stack::flying_se3_run(
+    let (child, pids) = monitor::flying_se3_run(
         tag,
         &[
             "--config",
@@ -220,7 +220,7 @@ fn a_second_controller_is_refused_while_the_first_commands() {
 fn a_run_after_kill_minus_9_of_the_whole_stack_starts_cleanly() {
     let _serial = stack::exclusive();
     let tag = "all9";
-    let (mut child, pids) = stack::flying_se3_run(
+    let (mut child, pids) = monitor::flying_se3_run(
         tag,
         &[
             "--config",
@@ -311,7 +311,7 @@ fn a_killed_controller_is_restarted_and_the_plant_leaves_its_failsafe() {
 /// A 6 s realtime run whose controller is killed after 2 s and restarted; checks
 /// everything but the failsafe count, and returns the summary.
 fn killed_controller_restarted_in_realtime(tag: &str) -> serde_json::Value {
-    let (child, pids) = stack::flying_se3_run(
+    let (child, pids) = monitor::flying_se3_run(
         tag,
         &[
             "--config",
@@ -358,7 +358,7 @@ fn killed_controller_restarted_in_realtime(tag: &str) -> serde_json::Value {
 fn killed_in_lockstep_and_restarted(victim: ProcessKind, tag: &str) {
     let _serial = stack::exclusive();
     // Lockstep runs at tens of kHz: a long simulated run so that the kill lands mid-run.
-    let (child, pids) = stack::flying_se3_run(
+    let (child, pids) = monitor::flying_se3_run(
         tag,
         &[
             "--config",

@@ -3,7 +3,7 @@
 
 use std::process::Command;
 
-use se3_tests::stack;
+use se3_tests::{monitor, stack};
 
 fn se3(args: &[&str]) -> (i32, String, String) {
     let out = Command::new(stack::ensure_binaries().join("se3"))
@@ -24,7 +24,7 @@ fn topics_echo_and_hz_decode_and_time_a_running_stack() {
     let tag = "topictools";
     let name = stack::unique(tag);
     let prefix = stack::prefix_of(&name);
-    let (launcher, _) = stack::flying_se3_run(tag, &["--duration", "8", "--json"], 250);
+    let (launcher, _) = monitor::flying_se3_run(tag, &["--duration", "8", "--json"], 250);
     let target = [
         "--instance",
         name.as_str(),

@@ -44,6 +44,7 @@ pub mod node;
 pub mod recovery;
 pub mod reference;
 pub mod remark11;
+pub mod trajectory;
 pub mod validate;
 
 #[cfg(test)]

@@ -12,6 +12,7 @@
 //! | `hover`     | [`Hover`]          | constant                                         | 0                   |
 //! | `circle`    | [`Circle`]         | `c + r [cos ωt, sin ωt, 0]`, `ω = 2π / period`   | fixed or tangent    |
 //! | `lissajous` | [`Lissajous`]      | `c_i + a_i sin(w_i t + φ_i)` per axis            | 0                   |
+//! | `waypoints` | [`PiecewisePolynomial`] | minimum snap through the waypoints, from rest | given per waypoint |
 //!
 //! [`ReferenceConfig`] is the `[reference]` table of a scenario file
 //! (`kind = "paper"` by default); [`ReferenceConfig::build`] validates it.
@@ -22,6 +23,7 @@ use nalgebra::{Matrix3, Vector3};
 use se3_core::{RigidBodyState, so3};
 use serde::Deserialize;
 
+use crate::trajectory::{PiecewisePolynomial, Segment, Timing, Waypoint, min_snap};
 use crate::validate::{ConfigError, fmt_vec, validate_positive};
 
 /// The flat output of the quadrotor at one instant: `rho[k]` is the k-th time
@@ -254,6 +256,52 @@ pub enum ReferenceConfig {
         #[serde(default)]
         phase_rad: [f64; 3],
     },
+    /// Minimum snap through `waypoints` from rest at `start_m` (default: the first waypoint,
+    /// which is then the start, heading its `yaw_rad` or 0; otherwise heading 0), timed by
+    /// `speed_m_s` and `acceleration_m_s2` or by `segment_durations_s` (one per move).
+    ///
+    /// ```toml
+    /// [reference]
+    /// kind = "waypoints"
+    /// speed_m_s = 1.0            # or segment_durations_s = [3.0, 2.5]
+    /// acceleration_m_s2 = 1.0
+    /// [[reference.waypoints]]
+    /// position_m = [0.0, 0.0, -1.5]
+    /// hold_s = 1.0
+    /// [[reference.waypoints]]
+    /// position_m = [2.0, 0.0, -1.5]
+    /// yaw_rad = 1.57
+    /// [[reference.waypoints]]
+    /// position_m = [2.0, 2.0, -2.0]
+    /// ```
+    Waypoints {
+        waypoints: Vec<WaypointConfig>,
+        #[serde(default)]
+        start_m: Option<[f64; 3]>,
+        #[serde(default)]
+        speed_m_s: Option<f64>,
+        #[serde(default)]
+        acceleration_m_s2: Option<f64>,
+        #[serde(default)]
+        segment_durations_s: Option<Vec<f64>>,
+    },
+}
+
+/// One `[[reference.waypoints]]` entry.
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct WaypointConfig {
+    /// NED, m.
+    pub position_m: [f64; 3],
+    /// Heading there, rad (default: free).
+    #[serde(default)]
+    pub yaw_rad: Option<f64>,
+    /// Velocity there, NED, m/s (default: free; on the last waypoint the final velocity).
+    #[serde(default)]
+    pub velocity_m_s: Option<[f64; 3]>,
+    /// Time standing still there, s (default 0).
+    #[serde(default)]
+    pub hold_s: f64,
 }
 
 impl Default for ReferenceConfig {
@@ -274,10 +322,145 @@ fn finite_vec(field: &str, v: [f64; 3]) -> Result<Vector3<f64>, ConfigError> {
     }
 }
 
+/// `kind = "waypoints"`: validates the table and plans the minimum-snap trajectory from rest
+/// at `t0 = 0`. Errors name the key (`reference.waypoints[i]…`).
+fn waypoints_trajectory(
+    entries: &[WaypointConfig],
+    start_m: Option<[f64; 3]>,
+    speed_m_s: Option<f64>,
+    acceleration_m_s2: Option<f64>,
+    durations: Option<&[f64]>,
+) -> Result<PiecewisePolynomial, ConfigError> {
+    let invalid = |field: &str, message: String| ConfigError::Invalid {
+        field: field.to_string(),
+        message,
+    };
+    let mut waypoints = Vec::with_capacity(entries.len());
+    for (i, e) in entries.iter().enumerate() {
+        let field = |key: &str| format!("reference.waypoints[{i}].{key}");
+        let yaw = match e.yaw_rad {
+            Some(y) if !y.is_finite() => {
+                return Err(ConfigError::NotFinite {
+                    field: field("yaw_rad"),
+                    value: y.to_string(),
+                });
+            }
+            y => y,
+        };
+        if !(e.hold_s.is_finite() && e.hold_s >= 0.0) {
+            return Err(invalid(
+                &field("hold_s"),
+                format!("must be finite and not negative, got {}", e.hold_s),
+            ));
+        }
+        waypoints.push(Waypoint {
+            position: finite_vec(&field("position_m"), e.position_m)?,
+            yaw,
+            velocity: e
+                .velocity_m_s
+                .map(|v| finite_vec(&field("velocity_m_s"), v))
+                .transpose()?,
+            hold_s: e.hold_s,
+        });
+    }
+    // Without start_m the first waypoint is the start: at rest, its hold first.
+    let (start, start_yaw, start_hold, offset) = match start_m {
+        Some(p) => (finite_vec("reference.start_m", p)?, 0.0, 0.0, 0),
+        None => {
+            let Some(first) = waypoints.first() else {
+                return Err(invalid(
+                    "reference.waypoints",
+                    "is empty: give at least two waypoints (the first is the start), or start_m \
+                     and one"
+                        .into(),
+                ));
+            };
+            if first.velocity.is_some() {
+                return Err(invalid(
+                    "reference.waypoints[0].velocity_m_s",
+                    "is not allowed: without start_m the first waypoint is the start, at rest; \
+                     remove it or give start_m"
+                        .into(),
+                ));
+            }
+            (first.position, first.yaw.unwrap_or(0.0), first.hold_s, 1)
+        }
+    };
+    let moves = &waypoints[offset.min(waypoints.len())..];
+    if moves.is_empty() {
+        return Err(invalid(
+            "reference.waypoints",
+            "has only the start: give at least one more waypoint (or start_m)".into(),
+        ));
+    }
+    let timing = match (speed_m_s, acceleration_m_s2, durations) {
+        (Some(v), Some(a), None) => Timing::Limits {
+            speed_m_s: validate_positive("reference.speed_m_s", v)?,
+            acceleration_m_s2: validate_positive("reference.acceleration_m_s2", a)?,
+        },
+        (None, None, Some(d)) if d.len() == moves.len() => Timing::Durations(d),
+        (None, None, Some(d)) => {
+            return Err(invalid(
+                "reference.segment_durations_s",
+                format!(
+                    "needs one duration per move, {} ({}), got {}",
+                    moves.len(),
+                    if offset == 1 {
+                        "the first waypoint is the start"
+                    } else {
+                        "from start_m to each waypoint"
+                    },
+                    d.len()
+                ),
+            ));
+        }
+        _ => {
+            return Err(invalid(
+                "reference",
+                "kind = \"waypoints\" needs either speed_m_s and acceleration_m_s2, or \
+                 segment_durations_s"
+                    .into(),
+            ));
+        }
+    };
+    let mut rest = Hover { position: start }.flat_output(0.0);
+    rest.psi[0] = start_yaw;
+    let planned = min_snap(start_hold, &rest, moves, &timing).map_err(|e| {
+        invalid(
+            "reference.waypoints",
+            format!("cannot be flown: {}", e.renumbered(offset)),
+        )
+    })?;
+    if start_hold == 0.0 {
+        return Ok(planned);
+    }
+    let mut segments = vec![Segment::constant(&start, start_yaw, start_hold)];
+    segments.extend_from_slice(planned.segments());
+    PiecewisePolynomial::new(0.0, &segments).map_err(|e| {
+        invalid(
+            "reference.waypoints",
+            format!("cannot be flown: {e} (the start's hold is a segment too)"),
+        )
+    })
+}
+
 impl ReferenceConfig {
     /// Validates the table and builds the trajectory.
     pub fn build(&self) -> Result<Box<dyn Trajectory>, ConfigError> {
         Ok(match *self {
+            ReferenceConfig::Waypoints {
+                ref waypoints,
+                start_m,
+                speed_m_s,
+                acceleration_m_s2,
+                ref segment_durations_s,
+            } => Box::new(waypoints_trajectory(
+                waypoints,
+                start_m,
+                speed_m_s,
+                acceleration_m_s2,
+                segment_durations_s.as_deref(),
+            )?),
             ReferenceConfig::Paper {} => Box::new(PaperTrajectory),
             ReferenceConfig::Hover { position_m } => Box::new(Hover {
                 position: finite_vec("reference.position_m", position_m)?,
@@ -488,5 +671,157 @@ mod tests {
             .err()
             .map(|e| e.to_string());
         assert!(err.is_some_and(|e| e.contains("reference.heading_rad")));
+    }
+
+    const WAYPOINTS: &str = r#"
+kind = "waypoints"
+speed_m_s = 1.0
+acceleration_m_s2 = 1.0
+[[waypoints]]
+position_m = [0.0, 0.0, -1.5]
+yaw_rad = 0.5
+hold_s = 2.0
+[[waypoints]]
+position_m = [2.0, 0.0, -1.5]
+yaw_rad = 1.5
+[[waypoints]]
+position_m = [2.0, 2.0, -2.0]
+hold_s = 1.0
+[[waypoints]]
+position_m = [0.0, 2.0, -1.5]
+"#;
+
+    #[test]
+    fn waypoints_reference_starts_at_rest_holds_and_passes_every_waypoint() {
+        let cfg: ReferenceConfig = toml::from_str(WAYPOINTS).expect("parses");
+        let traj = cfg.build().expect("builds");
+        // The first waypoint is the start: at rest, heading 0.5 rad, for its hold.
+        for t in [-1.0, 0.0, 1.0, 2.0] {
+            let f = traj.flat_output(t);
+            assert_eq!(f.rho[0], Vector3::new(0.0, 0.0, -1.5), "t = {t}");
+            assert!(f.rho[1..].iter().all(|v| *v == Vector3::zeros()));
+            assert_eq!(f.psi, [0.5, 0.0, 0.0]);
+        }
+        assert!(
+            traj.flat_output(2.1).rho[1].x > 0.0,
+            "moving after the hold"
+        );
+        // The same plan from the library: the trajectory after the start's hold.
+        let start = {
+            let mut f = Hover {
+                position: Vector3::new(0.0, 0.0, -1.5),
+            }
+            .flat_output(0.0);
+            f.psi[0] = 0.5;
+            f
+        };
+        let wp = |p: [f64; 3], yaw: Option<f64>, hold_s: f64| Waypoint {
+            position: p.into(),
+            yaw,
+            velocity: None,
+            hold_s,
+        };
+        let plan = min_snap(
+            2.0,
+            &start,
+            &[
+                wp([2.0, 0.0, -1.5], Some(1.5), 0.0),
+                wp([2.0, 2.0, -2.0], None, 1.0),
+                wp([0.0, 2.0, -1.5], None, 0.0),
+            ],
+            &Timing::Limits {
+                speed_m_s: 1.0,
+                acceleration_m_s2: 1.0,
+            },
+        )
+        .expect("plannable");
+        for i in 0..=200 {
+            let t = 2.0 + (plan.t_end() - 2.0) * i as f64 / 200.0;
+            assert_eq!(traj.flat_output(t), plan.flat_output(t), "t = {t}");
+        }
+        let end = traj.flat_output(plan.t_end() + 5.0);
+        assert!((end.rho[0] - Vector3::new(0.0, 2.0, -1.5)).norm() < 1e-9);
+        // With start_m and durations (one per waypoint), the first waypoint is a target.
+        let cfg: ReferenceConfig = toml::from_str(
+            "kind = \"waypoints\"\nstart_m = [1.0, 1.0, -1.0]\nsegment_durations_s = [2.0, 3.0]\n\
+             [[waypoints]]\nposition_m = [0.0, 0.0, -1.5]\nvelocity_m_s = [0.5, 0.0, 0.0]\n\
+             [[waypoints]]\nposition_m = [2.0, 0.0, -1.5]\n",
+        )
+        .expect("parses");
+        let traj = cfg.build().expect("builds");
+        assert_eq!(traj.flat_output(0.0).rho[0], Vector3::new(1.0, 1.0, -1.0));
+        assert_eq!(traj.flat_output(2.0).rho[0], Vector3::new(0.0, 0.0, -1.5));
+        assert!((traj.flat_output(2.0).rho[1] - Vector3::new(0.5, 0.0, 0.0)).norm() < 1e-12);
+        assert!((traj.flat_output(5.0).rho[0] - Vector3::new(2.0, 0.0, -1.5)).norm() < 1e-9);
+    }
+
+    #[test]
+    fn waypoints_reference_refuses_bad_tables_with_the_key_named() {
+        let build = |s: &str| {
+            toml::from_str::<ReferenceConfig>(s)
+                .map_err(|e| e.to_string())
+                .and_then(|c| c.build().map(|_| ()).map_err(|e| e.to_string()))
+                .expect_err("refused")
+        };
+        let timing = "kind = \"waypoints\"\nspeed_m_s = 1.0\nacceleration_m_s2 = 1.0\n";
+        let wps = |body: &str| format!("{timing}{body}");
+        let two = "[[waypoints]]\nposition_m = [0.0, 0.0, -1.0]\n[[waypoints]]\nposition_m = [1.0, 0.0, -1.0]\n";
+        assert!(build(&wps("[[waypoints]]\npos_m = [0.0, 0.0, 0.0]\n")).contains("pos_m"));
+        assert!(build(&format!("{timing}speed = 2.0\n{two}")).contains("speed"));
+        assert!(
+            build(timing).contains("waypoints"),
+            "waypoints are required"
+        );
+        let err = build(&format!("kind = \"waypoints\"\n{two}"));
+        assert!(
+            err.contains("needs either speed_m_s and acceleration_m_s2"),
+            "{err}"
+        );
+        let err = build(&format!("{timing}segment_durations_s = [1.0]\n{two}"));
+        assert!(err.contains("needs either"), "both timings refused: {err}");
+        let err = build(&format!(
+            "kind = \"waypoints\"\nsegment_durations_s = [1.0, 2.0]\n{two}"
+        ));
+        assert!(
+            err.starts_with("reference.segment_durations_s needs one duration per move, 1"),
+            "{err}"
+        );
+        let err = build(&wps("[[waypoints]]\nposition_m = [0.0, 0.0, -1.0]\n"));
+        assert!(err.contains("has only the start"), "{err}");
+        let err = build(&wps(
+            "[[waypoints]]\nposition_m = [0.0, 0.0, -1.0]\nvelocity_m_s = [1.0, 0.0, 0.0]\n\
+             [[waypoints]]\nposition_m = [1.0, 0.0, -1.0]\n",
+        ));
+        assert!(
+            err.starts_with("reference.waypoints[0].velocity_m_s"),
+            "{err}"
+        );
+        let err = build(&wps(&format!(
+            "{two}[[waypoints]]\nposition_m = [nan, 0.0, -1.0]\n"
+        )));
+        assert_eq!(
+            err,
+            "reference.waypoints[2].position_m must be finite, got [NaN, 0, -1]"
+        );
+        let err = build(&wps(&format!(
+            "{two}[[waypoints]]\nposition_m = [2.0, 0.0, -1.0]\nhold_s = -1.0\n"
+        )));
+        assert!(
+            err.starts_with("reference.waypoints[2].hold_s must be finite"),
+            "{err}"
+        );
+        // Library errors name the waypoint as the table counts it (the start is waypoints[0]).
+        let err = build(&wps(&format!(
+            "{two}[[waypoints]]\nposition_m = [1.0, 0.0, -1.0]\n"
+        )));
+        assert_eq!(
+            err,
+            "reference.waypoints cannot be flown: waypoints[2] is at the position of the point \
+             before it and has no hold: remove it, give it a hold, or give segment durations"
+        );
+        let err = build(&format!(
+            "kind = \"waypoints\"\nspeed_m_s = -1.0\nacceleration_m_s2 = 1.0\n{two}"
+        ));
+        assert_eq!(err, "reference.speed_m_s must be positive, got -1");
     }
 }

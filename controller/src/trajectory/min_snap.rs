@@ -103,7 +103,7 @@ pub enum Timing<'a> {
 }
 
 /// Why no minimum-snap trajectory was made. Waypoints are named by their index in the slice
-/// given (`waypoints[i]`), durations likewise.
+/// given (`waypoints[i]`), a duration by the waypoint its move goes to.
 #[derive(Clone, Debug, PartialEq, thiserror::Error)]
 pub enum MinSnapError {
     #[error("no waypoints: give at least one")]
@@ -414,18 +414,20 @@ fn solve_axes<const A: usize>(
     // J = Σ_k T_k⁻⁷ Σ_i w_i q_k(s_i)² with q_k = d⁴p/ds⁴ = Σ_l φ_l''''(s) T_k^(o_l) d_l over the
     // ten Hermite slots l of each moving piece: per node one row √w_i T_k^(o_l − 7/2) φ_l''''(s_i),
     // the free slots into `a`, the known ones (times their values) into the right-hand side.
+    let basis: [[f64; 2 * ORDERS]; 6] = GAUSS_LEGENDRE_6
+        .map(|(node, weight)| std::array::from_fn(|l| weight.sqrt() * hermite_basis_snap(l, node)));
     let moving: Vec<(usize, &Piece)> = pieces.iter().enumerate().filter(|(_, p)| !p.hold).collect();
-    let m = GAUSS_LEGENDRE_6.len() * moving.len();
+    let m = basis.len() * moving.len();
     let mut a = DMatrix::<f64>::zeros(m, n);
     let mut b = DMatrix::<f64>::zeros(m, A);
     for (block, (k, piece)) in moving.iter().enumerate() {
-        for (i, &(node, weight)) in GAUSS_LEGENDRE_6.iter().enumerate() {
-            let r = block * GAUSS_LEGENDRE_6.len() + i;
-            for l in 0..2 * ORDERS {
+        let time_scale: [f64; ORDERS] =
+            std::array::from_fn(|o| piece.duration_s.powf(o as f64 - 3.5));
+        for (i, row) in basis.iter().enumerate() {
+            let r = block * basis.len() + i;
+            for (l, phi) in row.iter().enumerate() {
                 let (j, o) = (k + l / ORDERS, l % ORDERS);
-                let coefficient = weight.sqrt()
-                    * piece.duration_s.powf(o as f64 - 3.5)
-                    * hermite_basis_snap(l, node);
+                let coefficient = phi * time_scale[o];
                 match unknown(j, o) {
                     Some(c) => a[(r, c)] += coefficient,
                     None => {

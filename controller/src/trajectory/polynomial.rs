@@ -96,13 +96,33 @@ impl Segment {
 }
 
 /// `i! / (i − k)!` (0 for `k > i`).
-pub(crate) fn falling_factorial(i: usize, k: usize) -> f64 {
+pub(crate) const fn falling_factorial(i: usize, k: usize) -> f64 {
     if k > i {
-        0.0
-    } else {
-        ((i - k + 1)..=i).map(|x| x as f64).product()
+        return 0.0;
     }
+    let mut out = 1.0;
+    let mut x = i - k + 1;
+    while x <= i {
+        out *= x as f64;
+        x += 1;
+    }
+    out
 }
+
+/// `FALLING_FACTORIAL[k][i] = i! / (i − k)!`, the factors of (P1), for `k < 5`.
+const FALLING_FACTORIAL: [[f64; COEFFICIENTS]; ORDERS] = {
+    let mut out = [[0.0; COEFFICIENTS]; ORDERS];
+    let mut k = 0;
+    while k < ORDERS {
+        let mut i = 0;
+        while i < COEFFICIENTS {
+            out[k][i] = falling_factorial(i, k);
+            i += 1;
+        }
+        k += 1;
+    }
+    out
+};
 
 /// `dᵏp/dtᵏ = T^{−k} Σ_{i≥k} i!/(i−k)! c_i s^{i−k}` for `k = 0 … 4`: the value and the
 /// first four time derivatives of `p(s) = Σ c_i sⁱ`, `s = (t − t_k) / T`, by Horner's rule.
@@ -112,7 +132,7 @@ pub fn time_derivatives(c: &[f64; COEFFICIENTS], s: f64, duration_s: f64) -> [f6
     for (k, d) in out.iter_mut().enumerate() {
         let mut acc = 0.0;
         for i in (k..COEFFICIENTS).rev() {
-            acc = acc * s + falling_factorial(i, k) * c[i];
+            acc = acc * s + FALLING_FACTORIAL[k][i] * c[i];
         }
         *d = acc / t_pow;
         t_pow *= duration_s;

@@ -14,7 +14,8 @@
 //! 6. the speed `|ρ_r'|`.
 //!
 //! It returns the extremes of all of them, or the first failed limit of that list with
-//! where its worst sample is (time, segment) and by how much it fails there.
+//! where its worst sample is (time, segment) and by how much it fails there (for the flatness
+//! map: the first sample where it fails, and why).
 
 use nalgebra::{Matrix3, Vector3};
 

@@ -2,10 +2,10 @@
 //!
 //! - [`polynomial`]: [`PiecewisePolynomial`], segments of degree 9 in normalised time for
 //!   `x, y, z` (NED, m) and `ψ` (rad), exact derivatives through the snap; a [`Trajectory`].
-//! - [`min_snap`]: [`min_snap()`](min_snap::min_snap) from the reference's current state (a
-//!   [`FlatOutput`]) through [`Waypoint`]s, timed by given durations or speed/acceleration
-//!   limits ([`Timing`]); the start state, the waypoints and continuity through the snap hold
-//!   by construction.
+//! - [`min_snap`](mod@min_snap): [`min_snap()`](min_snap::min_snap) from the reference's
+//!   current state (a [`FlatOutput`]) through [`Waypoint`]s, timed by given durations or
+//!   speed/acceleration limits ([`Timing`]); the start state, the waypoints and continuity
+//!   through the snap hold by construction.
 //! - [`feasibility`]: [`check_trajectory`] samples a trajectory through the flatness map (7)
 //!   and checks the thrust floor, Remark 11, tilt, rotor thrusts and speed ([`Limits`]).
 //!

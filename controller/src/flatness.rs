@@ -17,7 +17,7 @@ use nalgebra::{Matrix3, RealField, Vector3};
 use num_dual::Dual2_64;
 use se3_core::so3::{e3, rmin, rot_z, skew, vee};
 
-use crate::reference::{FlatOutput, Trajectory};
+use crate::flat_output::{FlatOutput, Trajectory};
 
 /// Smallest admissible `1 + b3` of the reference thrust direction (`Rmin` is singular at `b = -e3`).
 pub const B3_MARGIN: f64 = 1e-9;

@@ -7,6 +7,7 @@
 //!
 //! - [`reference`]: flat outputs `ρ_r(t)`, `ψ_r(t)` with analytic derivatives
 //!   (paper, hover, circle, Lissajous) and the `[reference]` configuration.
+//! - [`flat_output`]: the flat output a reference gives at a time and the [`flat_output::Trajectory`] trait.
 //! - [`flatness`]: the reference (7) — `R_r, ν_r, ω_r, f_r, τ_r` and the
 //!   derivatives the controller needs, exact (dual numbers in time).
 //! - [`law`]: the [`TrackingController`] trait, [`ControlOutput`], [`Diagnostics`].
@@ -36,6 +37,7 @@
 pub mod any;
 pub mod config;
 pub mod core;
+pub mod flat_output;
 pub mod flatness;
 pub mod ladder;
 pub mod law;

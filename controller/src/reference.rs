@@ -23,22 +23,9 @@ use nalgebra::{Matrix3, Vector3};
 use se3_core::{RigidBodyState, so3};
 use serde::Deserialize;
 
+pub use crate::flat_output::{FlatOutput, Trajectory};
 use crate::trajectory::{PiecewisePolynomial, Segment, Timing, Waypoint, min_snap};
 use crate::validate::{ConfigError, fmt_vec, validate_positive};
-
-/// The flat output of the quadrotor at one instant: `rho[k]` is the k-th time
-/// derivative of `ρ_r` (NED, m/sᵏ), k = 0..4; `psi = [ψ_r, ψ_r', ψ_r'']` (rad, rad/s, rad/s²).
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct FlatOutput {
-    pub rho: [Vector3<f64>; 5],
-    pub psi: [f64; 3],
-}
-
-/// A reference trajectory with analytic derivatives.
-pub trait Trajectory: Send + Sync + std::fmt::Debug {
-    /// The flat output `ρ_r, …, ρ_r''''` and `ψ_r, ψ_r', ψ_r''` at time `t` (s).
-    fn flat_output(&self, t: f64) -> FlatOutput;
-}
 
 /// The k-th derivative of `sin(w t + φ)`: `w^k sin(w t + φ + k π/2)`.
 fn sin_derivative(w: f64, t: f64, phase: f64, k: i32) -> f64 {

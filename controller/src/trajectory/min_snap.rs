@@ -50,7 +50,7 @@ use super::polynomial::{
     COEFFICIENTS, MAX_SEGMENTS, ORDERS, PiecewisePolynomial, PolynomialError, Segment, YAW,
     falling_factorial,
 };
-use crate::reference::FlatOutput;
+use crate::flat_output::FlatOutput;
 
 /// Peak speed of the degree-9 rest-to-rest segment over distance `d` in time `T`, in
 /// units of `d / T`: its shape is `126 s⁵ − 420 s⁶ + 540 s⁷ − 315 s⁸ + 70 s⁹`, whose slope

@@ -23,7 +23,7 @@
 
 use nalgebra::Vector3;
 
-use crate::reference::{FlatOutput, Trajectory};
+use crate::flat_output::{FlatOutput, Trajectory};
 
 /// Polynomial degree of every segment.
 pub const DEGREE: usize = 9;

@@ -52,6 +52,7 @@ use se3_core::time::monotonic_ns;
 use se3_node::config::PlantChoice;
 use se3_node::ports::PeerWatch;
 use se3_node::{channel, error, logging, shm};
+use summary::{ProcessRecord, RunRecord};
 pub use summary::{ProcessReport, RunSummary};
 
 use crate::cli::{self, ScenarioArgs};
@@ -252,14 +253,6 @@ fn print_summary(summary: &RunSummary, json: bool) -> Result<()> {
         crate::outln!("  {name:<16} {report}")?;
     }
     Ok(())
-}
-
-fn percentile(sorted: &[f64], p: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    let i = ((sorted.len() - 1) as f64 * p).round() as usize;
-    sorted[i.min(sorted.len() - 1)]
 }
 
 /// CPU time of a live process so far, s (utime + stime from `/proc/<pid>/stat`).
@@ -780,51 +773,25 @@ pub fn launch_with(
         .as_ref()
         .map(|s| s.finish(wall))
         .context("no summary")?;
-    let mut processes = BTreeMap::new();
-    let mut totals = (0u64, 0u64, 0u64);
-    let mut received = 0u64;
-    let all_exits: BTreeMap<u32, String> = kids
+    let exits: BTreeMap<u32, String> = kids
         .list
         .iter()
         .filter_map(|c| Some((c.kind as u32, children::describe(&c.exit?))))
         .collect();
-    for c in &kids.list {
-        let s = rec.status(c.kind).copied().unwrap_or_default();
-        totals.0 += s.lost;
-        totals.1 += s.rejected;
-        totals.2 += s.deadline_misses;
-        received += s.received;
-        processes.insert(
-            c.kind.executable().to_string(),
-            ProcessReport {
-                pid: c.child.id(),
-                exit: all_exits
-                    .get(&(c.kind as u32))
-                    .cloned()
-                    .unwrap_or_else(|| "unknown".into()),
-                unexpected: unexpected.contains_key(&c.kind),
-                cpu_percent: cpu_at_stop.get(&c.kind).map(|s| 100.0 * s / wall.max(1e-9)),
-                received: s.received,
-                rejected: s.rejected,
-                lost: s.lost,
-                late: s.late,
-                deadline_misses: s.deadline_misses,
-                restarts: kids.restart_count(c.kind),
-                heartbeat_misses: heartbeat.misses(c.kind),
-            },
-        );
-    }
+    let processes = kids
+        .list
+        .iter()
+        .map(|c| ProcessRecord {
+            exit: exits.get(&(c.kind as u32)).cloned(),
+            unexpected: unexpected.contains_key(&c.kind),
+            cpu_seconds: cpu_at_stop.get(&c.kind).copied(),
+            status: rec.status(c.kind).copied().unwrap_or_default(),
+            restarts: kids.restart_count(c.kind),
+            heartbeat_misses: heartbeat.misses(c.kind),
+            ..ProcessRecord::new(c.kind, c.child.id())
+        })
+        .collect();
     let own = rec.own_counters();
-    let plant = rec.status(vehicle).copied().unwrap_or_default();
-    let (loop_rate_hz, realtime_factor) = match rec.tick_span() {
-        Some((t0, t1, n)) if t1 > t0 && n > 0 => {
-            let rate = n as f64 / ((t1 - t0) as f64 * 1e-9);
-            (rate, rate * lp.dt)
-        }
-        _ => (f64::NAN, f64::NAN),
-    };
-    let mut lat = rec.loop_latencies_us();
-    lat.sort_by(f64::total_cmp);
     let failsafe_latency_ms = rec.last_failsafe_entry.and_then(|t| {
         let c = rec.last_command_before(t.header.publish_time_ns)?;
         Some(
@@ -834,63 +801,39 @@ pub fn launch_with(
                 * 1e-6,
         )
     });
-    if !connected && failures.is_empty() {
-        failures.push("the stack did not start".to_string());
-    }
-    let estimator = rec
-        .status(ProcessKind::Estimator)
-        .copied()
-        .unwrap_or_default();
-    let mut summary = RunSummary {
+    let mut summary = summary::summarise(RunRecord {
         base,
         preflight: lp.preflight.clone(),
         warnings,
-        loop_rate_hz,
-        realtime_factor,
-        late_ticks: plant.late,
-        skipped_deadlines: plant.skipped_deadlines,
-        received_messages: received + own.received,
-        lost_messages: totals.0 + own.lost,
-        rejected_messages: totals.1 + own.rejected,
-        estimator_position_rms_m: if truth_from_estimate {
-            f64::NAN
-        } else {
-            built.estimator_position_rms_m
-        },
-        saturated_imu_samples: estimator.saturated_imu_samples,
-        estimator_divergences: estimator.estimator_divergences,
-        estimator_recoveries: estimator.estimator_recoveries,
-        estimator_resets: estimator.estimator_resets,
-        truth_source: if truth_from_estimate {
-            "estimate"
-        } else {
-            "vehicle"
-        },
-        stale_commands: plant.stale_commands,
-        failsafe_entries: plant.failsafe_entries,
-        failsafe_latency_ms,
-        deadline_misses: totals.2,
-        tick_latency_max_us: (!lockstep).then_some(plant.max_latency_ns as f64 * 1e-3),
-        tick_latency_mean_us: (!lockstep && plant.published > 1)
-            .then(|| plant.sum_latency_ns as f64 * 1e-3 / (plant.published - 1) as f64),
-        loop_latency_p50_us: percentile(&lat, 0.5),
-        loop_latency_p99_us: percentile(&lat, 0.99),
-        loop_latency_max_us: lat.last().copied().unwrap_or(f64::NAN),
+        wall_s: wall,
+        dt_s: lp.dt,
+        processes,
+        vehicle: rec.status(vehicle).copied().unwrap_or_default(),
+        estimator: rec
+            .status(ProcessKind::Estimator)
+            .copied()
+            .unwrap_or_default(),
+        own: (own.received, own.rejected, own.lost),
+        tick_span: rec.tick_span(),
+        loop_latencies_us: rec.loop_latencies_us(),
         hops: rec.hop_latencies_us(),
+        failsafe_latency_ms,
+        estimator_position_rms_m: built.estimator_position_rms_m,
         ticks_missing: built.ticks_missing,
-        clock: clock.to_string(),
+        truth_from_estimate,
+        lockstep,
         pinned_cpu: cpu,
         instance,
         seed: resolved.run.seed,
+        connected,
         failures,
         restarts: kids
             .restarts
             .iter()
             .map(|(k, pid, how)| format!("{} pid {pid}: {how}", k.executable()))
             .collect(),
-        processes,
         recording,
-    };
+    });
     // A run that went to its end (or was ended by a wall-clock limit) is judged.
     if connected && matches!(exit_code, 0 | EXIT_FLIGHT_FAILED) {
         let verdict = verdict::flight_failures(&summary);

@@ -327,14 +327,26 @@ pub fn launch(args: &RunArgs, shutdown: &AtomicBool) -> Result<RunOutcome> {
     launch_with(args, None, shutdown)
 }
 
-/// As [`launch`], with a `[latency]` table for the children (`se3 latency`:
-/// wait strategy, scheduling, timing logs, injected delay).
-pub fn launch_with(
-    args: &RunArgs,
-    latency: Option<&se3_node::latency::LatencyConfig>,
-    shutdown: &AtomicBool,
-) -> Result<RunOutcome> {
-    logging::quiet_iceoryx_logs();
+/// What a run is, decided before anything is spawned: the resolved scenario, the
+/// in-process loop's preflight (feasibility, Remark 11), the limits and warnings, the
+/// binaries and the supervisor. Nothing to stop yet: a stop signal ends the process.
+struct Plan {
+    resolved: Resolved,
+    lp: Loop,
+    last_tick: u64,
+    duration_s: f64,
+    warnings: Vec<String>,
+    preflight_warning: Option<String>,
+    instance: String,
+    bin_dir: PathBuf,
+    plant: PlantChoice,
+    stack: &'static [ProcessKind],
+    vehicle: ProcessKind,
+    supervisor: supervisor::Supervisor,
+}
+
+/// The first phase of a run: plan and preflight.
+fn plan(args: &RunArgs, latency: Option<&se3_node::latency::LatencyConfig>) -> Result<Plan> {
     let overrides = Overrides {
         seed: args.seed,
         instance: args.instance.clone(),
@@ -404,6 +416,44 @@ pub fn launch_with(
             resolved.stack.plant
         );
     }
+    Ok(Plan {
+        resolved,
+        lp,
+        last_tick,
+        duration_s,
+        warnings,
+        preflight_warning,
+        instance,
+        bin_dir,
+        plant,
+        stack,
+        vehicle,
+        supervisor,
+    })
+}
+
+/// As [`launch`], with a `[latency]` table for the children (`se3 latency`:
+/// wait strategy, scheduling, timing logs, injected delay).
+pub fn launch_with(
+    args: &RunArgs,
+    latency: Option<&se3_node::latency::LatencyConfig>,
+    shutdown: &AtomicBool,
+) -> Result<RunOutcome> {
+    logging::quiet_iceoryx_logs();
+    let Plan {
+        resolved,
+        lp,
+        last_tick,
+        duration_s,
+        warnings,
+        preflight_warning,
+        instance,
+        bin_dir,
+        plant,
+        stack,
+        vehicle,
+        supervisor,
+    } = plan(args, latency)?;
 
     // From here on there is something to stop and clean up: a stop signal
     // sets `shutdown` instead of ending the process.
@@ -472,56 +522,23 @@ pub fn launch_with(
 
     // Wait until every process reported and every service is connected.
     let start_wait = Instant::now();
-    let mut truth_from_estimate = false;
-    let connected = loop {
-        rec.drain()?;
-        for (kind, status, by_us) in kids.poll_exits() {
-            if !by_us {
-                let what = children::describe(&status);
-                failures.push(format!(
-                    "{} exited during startup: {what}",
-                    kind.executable()
-                ));
-                unexpected.insert(kind, what);
-            }
-        }
-        if !unexpected.is_empty() {
-            exit_code = EXIT_CHILD_DIED;
-            break false;
-        }
-        if shutdown.load(Ordering::Relaxed) {
-            exit_code = EXIT_INTERRUPTED;
-            break false;
-        }
-        if stack.iter().all(|k| rec.status(*k).is_some()) {
-            // Every process has opened its ports by its first status: a driver
-            // without truth publisher has no ground truth (a real vehicle).
-            truth_from_estimate = plant != PlantChoice::Sim && channels.truth.publishers() == 0;
-        }
-        if stack.iter().all(|k| rec.status(*k).is_some())
-            && channels.ready(
-                resolved.passthrough(),
-                plant == PlantChoice::Sim,
-                !truth_from_estimate,
-            )
-        {
-            break true;
-        }
-        if start_wait.elapsed() > resolved.stack.startup_timeout {
-            let missing: Vec<_> = stack
-                .iter()
-                .filter(|k| rec.status(**k).is_none())
-                .map(|k| k.executable())
-                .collect();
-            failures.push(format!(
-                "the stack did not connect within stack.startup_timeout_ms = {:.0} ms (no status from: {missing:?})",
-                resolved.stack.startup_timeout.as_secs_f64() * 1e3
-            ));
-            exit_code = EXIT_NOT_CONNECTED;
-            break false;
-        }
-        std::thread::sleep(Duration::from_millis(5));
-    };
+    let (connected, truth_from_estimate) = connect(
+        &mut rec,
+        &mut kids,
+        &channels,
+        &ConnectSpec {
+            stack,
+            sim: plant == PlantChoice::Sim,
+            passthrough: resolved.passthrough(),
+            startup_timeout: resolved.stack.startup_timeout,
+        },
+        &mut Ending {
+            failures: &mut failures,
+            unexpected: &mut unexpected,
+            exit_code: &mut exit_code,
+        },
+        shutdown,
+    )?;
 
     let mut heartbeat = HeartbeatWatch::default();
     let mut wall_start = Instant::now();
@@ -555,190 +572,33 @@ pub fn launch_with(
             0,
         )?;
         wall_start = Instant::now();
-        let mut live = LiveLine {
-            quiet: args.quiet,
-            tty: std::io::stderr().is_terminal(),
-            next: Instant::now() + Duration::from_secs(1),
-            last_tick: 0,
-            last_at: Instant::now(),
-        };
-        let mut stop_at: Option<Instant> = None;
-        let mut pending_restarts: Vec<(ProcessKind, Instant)> = Vec::new();
-        heartbeat.deadline_ns = (resolved.stack.status_period * 5)
-            .max(Duration::from_millis(500))
-            .as_nanos() as u64;
-        let mut progress_sent: Option<u64> = None;
-        // The newest tick recorded and when it was first seen.
-        let mut last_seen: (Option<u64>, Instant) = (None, Instant::now());
-        let mut finished_at: Option<Instant> = None;
-        // After a child died: keep recording until the plant's failsafe is on record
-        // (plus a little), or at most `grace` on a loaded machine.
-        let grace = (resolved.stack.command_timeout * 50).max(Duration::from_secs(1));
-        let after_failsafe = Duration::from_millis(100);
-        let mut failsafe_seen_at: Option<Instant> = None;
-        // The newest tick when a child was found dead: the failsafe it causes comes later.
-        let mut died_at_tick = u64::MAX;
-        // Lockstep paces the plant on the recorder's `Progress`: drain often. In
-        // realtime nothing waits for the launcher, and its queues hold 16 s:
-        // draining every 50 ms keeps its wake-ups (and CPU) low.
-        let poll_period = Duration::from_millis(if lockstep { 10 } else { 50 });
-        loop {
-            rec.drain()?;
-            if lockstep
-                && let Some(c) = rec.contiguous()
-                && progress_sent != Some(c)
-            {
-                let msg = RunControl {
-                    command: ControlCommand::Progress.into(),
-                    tick: c,
-                    ..Default::default()
-                };
-                control_out.publish(msg, c, 0)?;
-                progress_sent = Some(c);
-            }
-            let failsafe = rec
-                .status(vehicle)
-                .is_some_and(|s| s.mode == u32::from(Mode::Failsafe));
-            live.show(&rec, &lp, stack, failsafe);
-            if rec.complete() {
-                break;
-            }
-            if shutdown.load(Ordering::Relaxed) {
-                failures.push(se3_node::process::stop_description());
-                exit_code = EXIT_INTERRUPTED;
-                break;
-            }
-            // Wall-clock limits: the vehicle must start ticking, keep ticking, and
-            // (realtime) finish about on time.
-            let newest = rec.newest_truth().map(|t| t.header.tick);
-            if newest != last_seen.0 {
-                last_seen = (newest, Instant::now());
-            }
-            if stop_at.is_none() {
-                let limit_ms = |d: Duration| d.as_secs_f64() * 1e3;
-                let silence = resolved.stack.silence_timeout;
-                let why = match newest {
-                    None if start_wait.elapsed() > resolved.stack.startup_timeout => Some((
-                        format!(
-                            "no tick from {} within stack.startup_timeout_ms = {:.0} ms of starting the stack \
-                             (is its simulator or device there?)",
-                            vehicle.executable(),
-                            limit_ms(resolved.stack.startup_timeout)
-                        ),
-                        EXIT_NOT_CONNECTED,
-                    )),
-                    Some(k) if last_seen.1.elapsed() > silence => Some((
-                        format!(
-                            "no new tick from {} for {:.0} ms after tick {k} (stack.silence_timeout_ms = {:.0}): \
-                             the vehicle or its simulator went silent",
-                            vehicle.executable(),
-                            limit_ms(last_seen.1.elapsed()),
-                            limit_ms(silence)
-                        ),
-                        EXIT_FLIGHT_FAILED,
-                    )),
-                    _ if !lockstep
-                        && wall_start.elapsed().as_secs_f64()
-                            > duration_s + silence.as_secs_f64() =>
-                    {
-                        Some((
-                            format!(
-                                "the realtime run of {duration_s} s is still not done after {:.1} s \
-                                 (stack.silence_timeout_ms = {:.0} past its duration), at tick {} of {last_tick}",
-                                wall_start.elapsed().as_secs_f64(),
-                                limit_ms(silence),
-                                newest.unwrap_or(0)
-                            ),
-                            EXIT_FLIGHT_FAILED,
-                        ))
-                    }
-                    _ => None,
-                };
-                if let Some((why, code)) = why {
-                    tracing::error!("{why}");
-                    failures.push(why);
-                    exit_code = code;
-                    break;
-                }
-            }
-            for (kind, status, by_us) in kids.poll_exits() {
-                if by_us {
-                    continue;
-                }
-                let what = children::describe(&status);
-                let n = kids.restart_count(kind);
-                let why = match supervisor.decide(kind, n, Instant::now()) {
-                    supervisor::Decision::RestartAt(at) => {
-                        tracing::warn!(
-                            "{} died: {what}; restarting it in {:.0} ms ({}/{})",
-                            kind.executable(),
-                            at.saturating_duration_since(Instant::now()).as_secs_f64() * 1e3,
-                            n + 1,
-                            supervisor.max_restarts
-                        );
-                        pending_restarts.push((kind, at));
-                        continue;
-                    }
-                    supervisor::Decision::GiveUp => String::new(),
-                    supervisor::Decision::Exhausted => {
-                        format!(" (after {n} restarts, the limit)")
-                    }
-                };
-                {
-                    tracing::error!("{} died: {what}{why}", kind.executable());
-                    failures.push(format!("{} died: {what}{why}", kind.executable()));
-                    unexpected.insert(kind, what);
-                    exit_code = EXIT_CHILD_DIED;
-                    // Keep recording briefly so the plant's reaction (failsafe) is on record.
-                    stop_at.get_or_insert(Instant::now() + grace);
-                    died_at_tick =
-                        died_at_tick.min(rec.newest_truth().map_or(0, |t| t.header.tick));
-                }
-            }
-            let now = Instant::now();
-            for (kind, _) in pending_restarts.iter().filter(|(_, at)| *at <= now) {
-                // A driver resumes after the newest tick recorded (drained above).
-                match kids.respawn(*kind, rec.contiguous()) {
-                    Ok(pid) => tracing::warn!("restarted {} as pid {pid}", kind.executable()),
-                    Err(e) => {
-                        tracing::error!("{e:#}");
-                        failures.push(format!("{e:#}"));
-                        exit_code = EXIT_CHILD_DIED;
-                        stop_at.get_or_insert(now);
-                    }
-                }
-            }
-            pending_restarts.retain(|(_, at)| *at > now);
-            let pending: Vec<ProcessKind> = pending_restarts.iter().map(|(k, _)| *k).collect();
-            heartbeat.check(&rec, stack, |k| {
-                unexpected.contains_key(&k) || pending.contains(&k)
-            });
-            peers.poll(&node, |e| tracing::warn!("peer lost: {e}"));
-            if stop_at.is_some()
-                && rec
-                    .last_failsafe_entry
-                    .is_some_and(|t| t.header.tick > died_at_tick)
-            {
-                failsafe_seen_at.get_or_insert(Instant::now());
-            }
-            if stop_at.is_some_and(|t| Instant::now() >= t)
-                || failsafe_seen_at.is_some_and(|t| t.elapsed() >= after_failsafe)
-            {
-                break;
-            }
-            if rec
-                .status(vehicle)
-                .is_some_and(|s| s.mode == u32::from(Mode::Finished))
-            {
-                // The plant is done; the last command may still be on its way.
-                if finished_at.get_or_insert(Instant::now()).elapsed() > Duration::from_secs(2) {
-                    failures.push("the last tick's command never arrived".to_string());
-                    break;
-                }
-            }
-            std::thread::sleep(poll_period);
-        }
-        live.finish();
+        fly(
+            &FlySpec {
+                lockstep,
+                quiet: args.quiet,
+                stack,
+                vehicle,
+                duration_s,
+                last_tick,
+                start_wait,
+                wall_start,
+            },
+            &resolved,
+            &lp,
+            &supervisor,
+            &mut rec,
+            &mut kids,
+            &mut control_out,
+            &mut peers,
+            &node,
+            &mut heartbeat,
+            &mut Ending {
+                failures: &mut failures,
+                unexpected: &mut unexpected,
+                exit_code: &mut exit_code,
+            },
+            shutdown,
+        )?;
         for (kind, pid) in kids.pids() {
             if let (Some(now), Some(before)) = (cpu_seconds(pid), cpu0.get(&kind)) {
                 cpu_at_stop.insert(kind, now - before);
@@ -852,6 +712,320 @@ pub fn launch_with(
         exit_code,
         preflight_warning,
     })
+}
+
+/// What the connect phase waits for.
+struct ConnectSpec {
+    stack: &'static [ProcessKind],
+    /// The simulated plant (else a driver).
+    sim: bool,
+    passthrough: bool,
+    startup_timeout: Duration,
+}
+
+/// How a run is ending: its failures, the children that died on their own, the exit code.
+struct Ending<'a> {
+    failures: &'a mut Vec<String>,
+    unexpected: &'a mut HashMap<ProcessKind, String>,
+    exit_code: &'a mut i32,
+}
+
+/// The connect phase: until every process reported and every service has its
+/// publishers and subscribers (true), or a child died, a stop signal came or
+/// `stack.startup_timeout_ms` passed (false, with the reason in `ending`). Also says
+/// whether the vehicle publishes no truth (a driver of a real vehicle: the estimate is
+/// recorded in its place).
+fn connect(
+    rec: &mut Recorder<ipc::Service>,
+    kids: &mut Children,
+    channels: &Connections,
+    spec: &ConnectSpec,
+    ending: &mut Ending,
+    shutdown: &AtomicBool,
+) -> Result<(bool, bool)> {
+    let start_wait = Instant::now();
+    let stack = spec.stack;
+    let mut truth_from_estimate = false;
+    let connected = loop {
+        rec.drain()?;
+        for (kind, status, by_us) in kids.poll_exits() {
+            if !by_us {
+                let what = children::describe(&status);
+                ending.failures.push(format!(
+                    "{} exited during startup: {what}",
+                    kind.executable()
+                ));
+                ending.unexpected.insert(kind, what);
+            }
+        }
+        if !ending.unexpected.is_empty() {
+            *ending.exit_code = EXIT_CHILD_DIED;
+            break false;
+        }
+        if shutdown.load(Ordering::Relaxed) {
+            *ending.exit_code = EXIT_INTERRUPTED;
+            break false;
+        }
+        if stack.iter().all(|k| rec.status(*k).is_some()) {
+            // Every process has opened its ports by its first status: a driver
+            // without truth publisher has no ground truth (a real vehicle).
+            truth_from_estimate = !spec.sim && channels.truth.publishers() == 0;
+        }
+        if stack.iter().all(|k| rec.status(*k).is_some())
+            && channels.ready(spec.passthrough, spec.sim, !truth_from_estimate)
+        {
+            break true;
+        }
+        if start_wait.elapsed() > spec.startup_timeout {
+            let missing: Vec<_> = stack
+                .iter()
+                .filter(|k| rec.status(**k).is_none())
+                .map(|k| k.executable())
+                .collect();
+            ending.failures.push(format!(
+                "the stack did not connect within stack.startup_timeout_ms = {:.0} ms (no status from: {missing:?})",
+                spec.startup_timeout.as_secs_f64() * 1e3
+            ));
+            *ending.exit_code = EXIT_NOT_CONNECTED;
+            break false;
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    };
+    Ok((connected, truth_from_estimate))
+}
+
+/// What the fly phase needs to know of the run.
+#[derive(Clone, Copy)]
+struct FlySpec {
+    lockstep: bool,
+    quiet: bool,
+    stack: &'static [ProcessKind],
+    vehicle: ProcessKind,
+    duration_s: f64,
+    last_tick: u64,
+    /// When the connect phase began (the vehicle's first tick is due within the start-up limit).
+    start_wait: Instant,
+    /// When the `Start` went out.
+    wall_start: Instant,
+}
+
+/// The fly phase: from the `Start` until the recording is complete, a stop signal, a
+/// wall-clock limit (no first tick, a silent vehicle, a realtime run far past its
+/// duration) or a dead child (kept recording until the plant's failsafe is on record).
+/// Records, paces the lockstep plant on the recorder (`Progress`), shows the live line,
+/// restarts children by the supervisor's policy and watches heartbeats and peers.
+#[allow(clippy::too_many_arguments)]
+fn fly(
+    spec: &FlySpec,
+    resolved: &Resolved,
+    lp: &Loop,
+    supervisor: &supervisor::Supervisor,
+    rec: &mut Recorder<ipc::Service>,
+    kids: &mut Children,
+    control_out: &mut se3_node::ports::Outlet<ipc::Service, RunControl>,
+    peers: &mut PeerWatch,
+    node: &iceoryx2::node::Node<ipc::Service>,
+    heartbeat: &mut HeartbeatWatch,
+    ending: &mut Ending,
+    shutdown: &AtomicBool,
+) -> Result<()> {
+    let FlySpec {
+        lockstep,
+        quiet,
+        stack,
+        vehicle,
+        duration_s,
+        last_tick,
+        start_wait,
+        wall_start,
+    } = *spec;
+    let mut live = LiveLine {
+        quiet,
+        tty: std::io::stderr().is_terminal(),
+        next: Instant::now() + Duration::from_secs(1),
+        last_tick: 0,
+        last_at: Instant::now(),
+    };
+    let mut stop_at: Option<Instant> = None;
+    let mut pending_restarts: Vec<(ProcessKind, Instant)> = Vec::new();
+    heartbeat.deadline_ns = (resolved.stack.status_period * 5)
+        .max(Duration::from_millis(500))
+        .as_nanos() as u64;
+    let mut progress_sent: Option<u64> = None;
+    // The newest tick recorded and when it was first seen.
+    let mut last_seen: (Option<u64>, Instant) = (None, Instant::now());
+    let mut finished_at: Option<Instant> = None;
+    // After a child died: keep recording until the plant's failsafe is on record
+    // (plus a little), or at most `grace` on a loaded machine.
+    let grace = (resolved.stack.command_timeout * 50).max(Duration::from_secs(1));
+    let after_failsafe = Duration::from_millis(100);
+    let mut failsafe_seen_at: Option<Instant> = None;
+    // The newest tick when a child was found dead: the failsafe it causes comes later.
+    let mut died_at_tick = u64::MAX;
+    // Lockstep paces the plant on the recorder's `Progress`: drain often. In
+    // realtime nothing waits for the launcher, and its queues hold 16 s:
+    // draining every 50 ms keeps its wake-ups (and CPU) low.
+    let poll_period = Duration::from_millis(if lockstep { 10 } else { 50 });
+    loop {
+        rec.drain()?;
+        if lockstep
+            && let Some(c) = rec.contiguous()
+            && progress_sent != Some(c)
+        {
+            let msg = RunControl {
+                command: ControlCommand::Progress.into(),
+                tick: c,
+                ..Default::default()
+            };
+            control_out.publish(msg, c, 0)?;
+            progress_sent = Some(c);
+        }
+        let failsafe = rec
+            .status(vehicle)
+            .is_some_and(|s| s.mode == u32::from(Mode::Failsafe));
+        live.show(rec, lp, stack, failsafe);
+        if rec.complete() {
+            break;
+        }
+        if shutdown.load(Ordering::Relaxed) {
+            ending.failures.push(se3_node::process::stop_description());
+            *ending.exit_code = EXIT_INTERRUPTED;
+            break;
+        }
+        // Wall-clock limits: the vehicle must start ticking, keep ticking, and
+        // (realtime) finish about on time.
+        let newest = rec.newest_truth().map(|t| t.header.tick);
+        if newest != last_seen.0 {
+            last_seen = (newest, Instant::now());
+        }
+        if stop_at.is_none() {
+            let limit_ms = |d: Duration| d.as_secs_f64() * 1e3;
+            let silence = resolved.stack.silence_timeout;
+            let why = match newest {
+                None if start_wait.elapsed() > resolved.stack.startup_timeout => Some((
+                    format!(
+                        "no tick from {} within stack.startup_timeout_ms = {:.0} ms of starting the stack \
+                         (is its simulator or device there?)",
+                        vehicle.executable(),
+                        limit_ms(resolved.stack.startup_timeout)
+                    ),
+                    EXIT_NOT_CONNECTED,
+                )),
+                Some(k) if last_seen.1.elapsed() > silence => Some((
+                    format!(
+                        "no new tick from {} for {:.0} ms after tick {k} (stack.silence_timeout_ms = {:.0}): \
+                         the vehicle or its simulator went silent",
+                        vehicle.executable(),
+                        limit_ms(last_seen.1.elapsed()),
+                        limit_ms(silence)
+                    ),
+                    EXIT_FLIGHT_FAILED,
+                )),
+                _ if !lockstep
+                    && wall_start.elapsed().as_secs_f64() > duration_s + silence.as_secs_f64() =>
+                {
+                    Some((
+                        format!(
+                            "the realtime run of {duration_s} s is still not done after {:.1} s \
+                             (stack.silence_timeout_ms = {:.0} past its duration), at tick {} of {last_tick}",
+                            wall_start.elapsed().as_secs_f64(),
+                            limit_ms(silence),
+                            newest.unwrap_or(0)
+                        ),
+                        EXIT_FLIGHT_FAILED,
+                    ))
+                }
+                _ => None,
+            };
+            if let Some((why, code)) = why {
+                tracing::error!("{why}");
+                ending.failures.push(why);
+                *ending.exit_code = code;
+                break;
+            }
+        }
+        for (kind, status, by_us) in kids.poll_exits() {
+            if by_us {
+                continue;
+            }
+            let what = children::describe(&status);
+            let n = kids.restart_count(kind);
+            let why = match supervisor.decide(kind, n, Instant::now()) {
+                supervisor::Decision::RestartAt(at) => {
+                    tracing::warn!(
+                        "{} died: {what}; restarting it in {:.0} ms ({}/{})",
+                        kind.executable(),
+                        at.saturating_duration_since(Instant::now()).as_secs_f64() * 1e3,
+                        n + 1,
+                        supervisor.max_restarts
+                    );
+                    pending_restarts.push((kind, at));
+                    continue;
+                }
+                supervisor::Decision::GiveUp => String::new(),
+                supervisor::Decision::Exhausted => {
+                    format!(" (after {n} restarts, the limit)")
+                }
+            };
+            {
+                tracing::error!("{} died: {what}{why}", kind.executable());
+                ending
+                    .failures
+                    .push(format!("{} died: {what}{why}", kind.executable()));
+                ending.unexpected.insert(kind, what);
+                *ending.exit_code = EXIT_CHILD_DIED;
+                // Keep recording briefly so the plant's reaction (failsafe) is on record.
+                stop_at.get_or_insert(Instant::now() + grace);
+                died_at_tick = died_at_tick.min(rec.newest_truth().map_or(0, |t| t.header.tick));
+            }
+        }
+        let now = Instant::now();
+        for (kind, _) in pending_restarts.iter().filter(|(_, at)| *at <= now) {
+            // A driver resumes after the newest tick recorded (drained above).
+            match kids.respawn(*kind, rec.contiguous()) {
+                Ok(pid) => tracing::warn!("restarted {} as pid {pid}", kind.executable()),
+                Err(e) => {
+                    tracing::error!("{e:#}");
+                    ending.failures.push(format!("{e:#}"));
+                    *ending.exit_code = EXIT_CHILD_DIED;
+                    stop_at.get_or_insert(now);
+                }
+            }
+        }
+        pending_restarts.retain(|(_, at)| *at > now);
+        let pending: Vec<ProcessKind> = pending_restarts.iter().map(|(k, _)| *k).collect();
+        heartbeat.check(rec, stack, |k| {
+            ending.unexpected.contains_key(&k) || pending.contains(&k)
+        });
+        peers.poll(node, |e| tracing::warn!("peer lost: {e}"));
+        if stop_at.is_some()
+            && rec
+                .last_failsafe_entry
+                .is_some_and(|t| t.header.tick > died_at_tick)
+        {
+            failsafe_seen_at.get_or_insert(Instant::now());
+        }
+        if stop_at.is_some_and(|t| Instant::now() >= t)
+            || failsafe_seen_at.is_some_and(|t| t.elapsed() >= after_failsafe)
+        {
+            break;
+        }
+        if rec
+            .status(vehicle)
+            .is_some_and(|s| s.mode == u32::from(Mode::Finished))
+        {
+            // The plant is done; the last command may still be on its way.
+            if finished_at.get_or_insert(Instant::now()).elapsed() > Duration::from_secs(2) {
+                ending
+                    .failures
+                    .push("the last tick's command never arrived".to_string());
+                break;
+            }
+        }
+        std::thread::sleep(poll_period);
+    }
+    live.finish();
+    Ok(())
 }
 
 /// `--record`/`--foxglove`: starts the writer and taps the recorder. Lockstep

@@ -480,6 +480,7 @@ pub fn measure(args: &LatencyArgs, shutdown: &AtomicBool) -> Result<Measurement>
         baselines.as_ref(),
         &outcome,
         launcher_cpu_percent,
+        Host::probe(),
     );
     Ok(Measurement {
         report,
@@ -489,12 +490,16 @@ pub fn measure(args: &LatencyArgs, shutdown: &AtomicBool) -> Result<Measurement>
     })
 }
 
+/// The report of a latency run, from its records: the stack's timing logs analysed,
+/// the baselines (when measured), the run's outcome and the launcher's CPU share (NaN:
+/// not measured). A pure function of its inputs.
 fn build_report(
     args: &LatencyArgs,
     timing: &StackTiming,
     baselines: Option<&Baselines>,
     outcome: &RunOutcome,
     launcher_cpu_percent: f64,
+    host: Host,
 ) -> LatencyReport {
     let bare = baselines.map(|b| b.iceoryx_cadence.stats());
     let hops = timing
@@ -547,7 +552,7 @@ fn build_report(
     }
     LatencyReport {
         command,
-        host: Host::probe(),
+        host,
         wait: WaitStrategy::from(args.wait).as_str().to_string(),
         placement: placement.as_str().to_string(),
         rt_requested: args.rt,
@@ -772,4 +777,146 @@ pub fn main(args: LatencyArgs, shutdown: &AtomicBool) -> Result<i32> {
         eprintln!("se3 latency: plots written to {}", dir.display());
     }
     Ok(0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::run::summary;
+
+    /// Timing logs of a steady loop: each stage wakes `wake` ns after its input and
+    /// computes `compute` ns; the plant gets the command 25 µs after it was published.
+    fn timing(ticks: u64, wake: [u64; 3], compute: [u64; 3]) -> StackTiming {
+        let dt = 2_000_000;
+        let mut logs: [TimingLog; 4] = Default::default();
+        for k in 0..ticks {
+            let deadline = 1_000_000_000 + k * dt;
+            let truth = deadline + 10_000;
+            let mut t = truth;
+            for (i, log) in logs.iter_mut().skip(1).enumerate() {
+                let rx = t + wake[i];
+                let out = rx + compute[i];
+                log.rows.push([k, k, t, rx, out, k]);
+                t = out;
+            }
+            logs[0]
+                .rows
+                .push([k, deadline, deadline + 5_000, truth, t + 25_000, k]);
+        }
+        analysis::analyse(&logs[0], &logs[1], &logs[2], &logs[3], dt)
+    }
+
+    fn hist(values_ns: &[i64]) -> LatencyHist {
+        let mut h = LatencyHist::default();
+        for v in values_ns {
+            h.add_ns(*v);
+        }
+        h
+    }
+
+    fn outcome() -> RunOutcome {
+        let mut record = summary::canned_record();
+        record.failures = vec!["a canned failure".into()];
+        RunOutcome {
+            summary: summary::summarise(record),
+            records: Vec::new(),
+            extra: Vec::new(),
+            exit_code: 0,
+            preflight_warning: None,
+        }
+    }
+
+    fn host() -> Host {
+        Host {
+            cpu_model: "test CPU".into(),
+            cores: 2,
+            kernel: "test".into(),
+            kernel_version: "test".into(),
+            preempt_rt: false,
+            preempt_mode: None,
+        }
+    }
+
+    #[test]
+    fn the_report_carries_the_measured_hops_cpu_and_the_runs_outcome() {
+        let t = timing(300, [20_000, 30_000, 40_000], [5_000, 50_000, 70_000]);
+        let args = LatencyArgs {
+            duration: 10.0,
+            rt: true,
+            inject_delay_us: 50.0,
+            ..LatencyArgs::default()
+        };
+        let r = build_report(&args, &t, None, &outcome(), 3.0, host());
+        assert_eq!(r.hops.len(), HOP_NAMES.len());
+        for (h, m) in r.hops.iter().zip(&t.hops) {
+            assert_eq!(h.name, m.name);
+            assert_eq!(h.total.p50_us, m.total.stats().p50_us);
+            assert!(h.wake_p99_ratio.is_none(), "no baseline, no ratio");
+        }
+        assert_eq!(r.end_to_end.p99_us, t.end_to_end.stats().p99_us);
+        assert_eq!((r.ticks, r.deadline_misses), (t.ticks, t.deadline_misses));
+        assert!(r.bare_hop_p99_sum_us.is_none() && r.end_to_end_p99_ratio.is_none());
+        assert!(r.end_to_end_p50_floor_us.is_none() && r.baselines.is_none());
+        // The canned run's plant used 25 % of a core; the launcher 3 %.
+        assert_eq!(r.cpu_percent["se3-plant"], 25.0);
+        assert_eq!(r.cpu_percent["se3 (launcher)"], 3.0);
+        assert_eq!(r.cpu_percent["total"], 28.0);
+        assert_eq!(r.run_failures, ["a canned failure"]);
+        assert_eq!(r.run_lost_messages, 2 + 4 + 20);
+        assert!(
+            r.command.starts_with("se3 latency --duration 10 --wait "),
+            "{}",
+            r.command
+        );
+        assert!(r.command.contains(" --rt") && r.command.ends_with(" --inject-delay-us 50"));
+        assert_eq!(r.host.cpu_model, "test CPU");
+    }
+
+    #[test]
+    fn with_baselines_the_report_states_the_ratios_and_the_floor() {
+        let t = timing(300, [20_000, 30_000, 40_000], [5_000, 50_000, 70_000]);
+        let b = Baselines {
+            iceoryx_cadence: hist(&[10_000; 100]),
+            iceoryx_hot: hist(&[2_000; 100]),
+            uds_cadence: hist(&[12_000; 100]),
+            uds_hot: hist(&[3_000; 100]),
+            timer: hist(&[4_000; 100]),
+            iceoryx_peer_cpu_percent: Some(1.0),
+            scheduling: "SCHED_OTHER".into(),
+        };
+        let r = build_report(
+            &LatencyArgs::default(),
+            &t,
+            Some(&b),
+            &outcome(),
+            f64::NAN,
+            host(),
+        );
+        let bare_p99 = b.iceoryx_cadence.stats().p99_us;
+        let sum = r.bare_hop_p99_sum_us.expect("a sum of the bare hops");
+        assert!((sum - 4.0 * bare_p99).abs() < 1e-9);
+        let ratio = r.end_to_end_p99_ratio.expect("a ratio");
+        assert!((ratio - r.end_to_end.p99_us / sum).abs() < 1e-9);
+        for h in &r.hops {
+            let w = h.wake_p99_ratio.expect("a wake ratio");
+            assert!((w - h.wake.p99_us / bare_p99).abs() < 1e-9);
+        }
+        // The floor: four hot hops plus the three stages' compute.
+        let compute: f64 = r
+            .hops
+            .iter()
+            .filter_map(|h| h.compute)
+            .map(|c| c.p50_us)
+            .sum();
+        let floor = r.end_to_end_p50_floor_us.expect("a floor");
+        assert!((floor - (4.0 * b.iceoryx_hot.stats().p50_us + compute)).abs() < 1e-9);
+        assert!(
+            !r.cpu_percent.contains_key("se3 (launcher)"),
+            "not measured"
+        );
+        assert_eq!(
+            r.baselines.as_ref().map(|b| b.scheduling.as_str()),
+            Some("SCHED_OTHER")
+        );
+    }
 }

@@ -278,81 +278,83 @@ pub fn summarise(r: RunRecord) -> RunSummary {
     }
 }
 
+/// A run record of two processes (a plant at 25 % CPU, a controller that died), for
+/// the tests of the reports built from it.
+#[cfg(test)]
+pub(crate) fn canned_record() -> RunRecord {
+    let status = |received, rejected, lost, late, misses| Status {
+        received,
+        rejected,
+        lost,
+        late,
+        deadline_misses: misses,
+        ..Default::default()
+    };
+    RunRecord {
+        base: crate::metrics::SummaryBuilder::new(10.0).finish(2.0),
+        preflight: crate::sim::Preflight {
+            f_r_min_n: 4.0,
+            f_r_max_n: 5.0,
+            u_bound_m_s2: 5.5,
+            u_limit_m_s2: 8.3,
+            warning: None,
+        },
+        warnings: vec![],
+        wall_s: 2.0,
+        dt_s: 0.002,
+        processes: vec![
+            ProcessRecord {
+                exit: Some("exit code 0".into()),
+                cpu_seconds: Some(0.5),
+                status: status(5000, 1, 2, 0, 1),
+                ..ProcessRecord::new(ProcessKind::Plant, 11)
+            },
+            ProcessRecord {
+                unexpected: true,
+                status: status(4990, 3, 4, 5, 2),
+                restarts: 1,
+                heartbeat_misses: 2,
+                ..ProcessRecord::new(ProcessKind::Controller, 12)
+            },
+        ],
+        vehicle: Status {
+            late: 7,
+            published: 5001,
+            max_latency_ns: 90_000,
+            sum_latency_ns: 5000 * 20_000,
+            failsafe_entries: 1,
+            ..Default::default()
+        },
+        estimator: Status {
+            estimator_divergences: 2,
+            ..Default::default()
+        },
+        own: (100, 10, 20),
+        tick_span: Some((1_000_000_000, 2_000_000_000, 10_000)),
+        loop_latencies_us: vec![30.0, 10.0, 20.0, 1000.0, 40.0],
+        hops: recorder::HopLatencies::default(),
+        failsafe_latency_ms: Some(20.5),
+        estimator_position_rms_m: 0.01,
+        ticks_missing: 3,
+        truth_from_estimate: false,
+        lockstep: false,
+        pinned_cpu: None,
+        instance: "bench".into(),
+        seed: 7,
+        connected: true,
+        failures: vec![],
+        restarts: vec![],
+        recording: None,
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::metrics::SummaryBuilder;
-
-    fn record() -> RunRecord {
-        let status = |received, rejected, lost, late, misses| Status {
-            received,
-            rejected,
-            lost,
-            late,
-            deadline_misses: misses,
-            ..Default::default()
-        };
-        RunRecord {
-            base: SummaryBuilder::new(10.0).finish(2.0),
-            preflight: crate::sim::Preflight {
-                f_r_min_n: 4.0,
-                f_r_max_n: 5.0,
-                u_bound_m_s2: 5.5,
-                u_limit_m_s2: 8.3,
-                warning: None,
-            },
-            warnings: vec![],
-            wall_s: 2.0,
-            dt_s: 0.002,
-            processes: vec![
-                ProcessRecord {
-                    exit: Some("exit code 0".into()),
-                    cpu_seconds: Some(0.5),
-                    status: status(5000, 1, 2, 0, 1),
-                    ..ProcessRecord::new(ProcessKind::Plant, 11)
-                },
-                ProcessRecord {
-                    unexpected: true,
-                    status: status(4990, 3, 4, 5, 2),
-                    restarts: 1,
-                    heartbeat_misses: 2,
-                    ..ProcessRecord::new(ProcessKind::Controller, 12)
-                },
-            ],
-            vehicle: Status {
-                late: 7,
-                published: 5001,
-                max_latency_ns: 90_000,
-                sum_latency_ns: 5000 * 20_000,
-                failsafe_entries: 1,
-                ..Default::default()
-            },
-            estimator: Status {
-                estimator_divergences: 2,
-                ..Default::default()
-            },
-            own: (100, 10, 20),
-            tick_span: Some((1_000_000_000, 2_000_000_000, 10_000)),
-            loop_latencies_us: vec![30.0, 10.0, 20.0, 1000.0, 40.0],
-            hops: recorder::HopLatencies::default(),
-            failsafe_latency_ms: Some(20.5),
-            estimator_position_rms_m: 0.01,
-            ticks_missing: 3,
-            truth_from_estimate: false,
-            lockstep: false,
-            pinned_cpu: None,
-            instance: "bench".into(),
-            seed: 7,
-            connected: true,
-            failures: vec![],
-            restarts: vec![],
-            recording: None,
-        }
-    }
 
     #[test]
     fn counters_are_summed_over_the_processes_and_the_launchers_own_inlets() {
-        let s = summarise(record());
+        let s = summarise(canned_record());
         assert_eq!(s.received_messages, 5000 + 4990 + 100);
         assert_eq!(s.rejected_messages, 1 + 3 + 10);
         assert_eq!(s.lost_messages, 2 + 4 + 20);
@@ -367,7 +369,7 @@ mod tests {
 
     #[test]
     fn rate_latency_quantiles_and_tick_latency_come_from_the_records() {
-        let s = summarise(record());
+        let s = summarise(canned_record());
         // 10 000 ticks in 1 s of wall time at dt = 2 ms: 20x real time.
         assert!((s.loop_rate_hz - 10_000.0).abs() < 1e-9);
         assert!((s.realtime_factor - 20.0).abs() < 1e-9);
@@ -377,7 +379,7 @@ mod tests {
         assert_eq!(s.tick_latency_max_us, Some(90.0));
         assert_eq!(s.tick_latency_mean_us, Some(20.0));
         assert_eq!(s.clock, "realtime");
-        let mut lockstep = record();
+        let mut lockstep = canned_record();
         lockstep.lockstep = true;
         lockstep.tick_span = None;
         lockstep.loop_latencies_us.clear();
@@ -390,17 +392,17 @@ mod tests {
 
     #[test]
     fn a_vehicle_without_truth_reports_no_estimator_error_and_says_so() {
-        let mut r = record();
+        let mut r = canned_record();
         r.truth_from_estimate = true;
         let s = summarise(r);
         assert!(s.estimator_position_rms_m.is_nan());
         assert_eq!(s.truth_source, "estimate");
-        assert_eq!(summarise(record()).truth_source, "vehicle");
+        assert_eq!(summarise(canned_record()).truth_source, "vehicle");
     }
 
     #[test]
     fn a_stack_that_never_connected_fails_with_a_reason() {
-        let mut r = record();
+        let mut r = canned_record();
         r.connected = false;
         assert_eq!(summarise(r.clone()).failures, ["the stack did not start"]);
         r.failures = vec!["se3-plant exited during startup: exit code 2".into()];

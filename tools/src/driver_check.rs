@@ -14,8 +14,6 @@
 //!
 //! Bench use only: the vehicle sees thrust commands. On hardware, props off.
 
-use std::os::unix::process::CommandExt;
-use std::process::{Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
@@ -254,22 +252,22 @@ fn check(
         .driver
         .split_first()
         .context("no driver executable given (after --)")?;
+    // Started as the launcher starts a driver: the same command line (instance and
+    // prefix come with the config), its own process group, dying with its parent.
+    let launch = children::Launch {
+        bin_dir: std::path::PathBuf::new(),
+        config: config_path.clone(),
+        lockstep: args.lockstep,
+        busy_poll: false,
+        cpu: None,
+        plant: se3_node::config::PlantChoice::Driver(std::path::PathBuf::from(exe)),
+        plant_args: extra.to_vec(),
+        epoch_file: None,
+        quiet: false,
+    };
     let mut child = DriverChild(
-        Command::new(exe)
-            .args(extra)
-            .arg("--config")
-            .arg(&config_path)
-            .args(["--instance", &instance, "--iceoryx-prefix", &prefix])
-            .arg(if args.lockstep {
-                "--lockstep"
-            } else {
-                "--realtime"
-            })
-            .args(["--wait-for-start", "--die-with-parent"])
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .stderr(Stdio::inherit())
-            .process_group(0)
+        launch
+            .command(ProcessKind::Driver, None)
             .spawn()
             .with_context(|| format!("cannot start the driver {exe}"))?,
     );

@@ -215,10 +215,11 @@ pub fn epoch_file_for(config: &Path) -> PathBuf {
 }
 
 impl Launch {
-    /// The command line of `kind`. `resume`: a driver restarted mid-run, with
-    /// the newest tick recorded without a gap (`--resume --recorded-tick N`
-    /// instead of `--wait-for-start`: the start was sent before it existed).
-    fn command(&self, kind: ProcessKind, resume: Option<Option<u64>>) -> Command {
+    /// The command line of `kind` (also what `se3 driver-check` starts its driver
+    /// with). `resume`: a driver restarted mid-run, with the newest tick recorded
+    /// without a gap (`--resume --recorded-tick N` instead of `--wait-for-start`: the
+    /// start was sent before it existed).
+    pub fn command(&self, kind: ProcessKind, resume: Option<Option<u64>>) -> Command {
         // `join` keeps an absolute driver path as it is.
         let mut cmd = Command::new(self.bin_dir.join(executable(&self.plant, kind)));
         cmd.arg("--config")

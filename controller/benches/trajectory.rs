@@ -10,55 +10,17 @@
 use std::hint::black_box;
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use nalgebra::{Matrix3, Vector3};
+use nalgebra::Vector3;
 use se3_controller::flatness::reference_sample;
+mod common;
+
+use common::{DT, G, M_HAT, j, rk4};
 use se3_controller::reference::{Hover, PaperTrajectory, Trajectory};
 use se3_controller::trajectory::{PiecewisePolynomial, Timing, Waypoint, min_snap};
 use se3_controller::{LefeberController, LefeberGains, TrackingController};
-use se3_core::so3::{e3, skew};
-use se3_core::{RigidBodyState, Wrench};
+use se3_core::RigidBodyState;
 
-const M_TRUE: f64 = 0.456;
-const M_HAT: f64 = 0.48;
-const G: f64 = 9.81;
-const DT: f64 = 2e-3;
 const T_BENCH: f64 = 1.3;
-
-fn j() -> Matrix3<f64> {
-    Matrix3::from_diagonal(&Vector3::new(0.0022, 0.0025, 0.0045))
-}
-
-/// The rigid body (6) with the true mass: `(ρ', R', ν', ω')`.
-fn rhs(x: &RigidBodyState, w: &Wrench, j_inv: &Matrix3<f64>) -> RigidBodyState {
-    let e3 = e3::<f64>();
-    RigidBodyState {
-        rho: x.r * x.nu,
-        r: x.r * skew(&x.omega),
-        nu: -x.omega.cross(&x.nu) + x.r.transpose() * e3 * G - e3 * (w.f / M_TRUE),
-        omega: j_inv * ((j() * x.omega).cross(&x.omega) + w.tau),
-    }
-}
-
-/// `x + Σ c_i d_i`.
-fn combine(x: &RigidBodyState, terms: &[(f64, &RigidBodyState)]) -> RigidBodyState {
-    let mut out = *x;
-    for (c, d) in terms {
-        out.rho += d.rho * *c;
-        out.r += d.r * *c;
-        out.nu += d.nu * *c;
-        out.omega += d.omega * *c;
-    }
-    out
-}
-
-fn rk4(x: &RigidBodyState, w: &Wrench, h: f64, j_inv: &Matrix3<f64>) -> RigidBodyState {
-    let k1 = rhs(x, w, j_inv);
-    let k2 = rhs(&combine(x, &[(h / 2.0, &k1)]), w, j_inv);
-    let k3 = rhs(&combine(x, &[(h / 2.0, &k2)]), w, j_inv);
-    let k4 = rhs(&combine(x, &[(h, &k3)]), w, j_inv);
-    let s = h / 6.0;
-    combine(x, &[(s, &k1), (2.0 * s, &k2), (2.0 * s, &k3), (s, &k4)])
-}
 
 /// Ten waypoints of a survey pattern at 1.5–2.5 m, a few with a heading, one with a hold.
 fn waypoints() -> Vec<Waypoint> {

@@ -102,7 +102,7 @@ impl<S: Service> Stage<S> for ControllerStage<S> {
                 est.header.sample_time_ns,
             )?);
         }
-        if !self.ladder.active() && sc.status.mode() != Mode::Running {
+        if !self.ladder.active() {
             sc.status.set_mode(Mode::Running)?;
         }
         Ok(sent)

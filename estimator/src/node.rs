@@ -62,9 +62,7 @@ impl<S: Service> Stage<S> for SensorsStage<S> {
         _received_ns: u64,
         sc: &mut Scaffold<S>,
     ) -> Result<Option<Header>, NodeError> {
-        if sc.status.mode() != Mode::Running {
-            sc.status.set_mode(Mode::Running)?;
-        }
+        sc.status.set_mode(Mode::Running)?;
         let Some((pose, imu)) = self.core.on_truth(truth) else {
             return Ok(None);
         };
@@ -127,9 +125,7 @@ impl<S: Service> Stage<S> for PassthroughStage<S> {
         _received_ns: u64,
         sc: &mut Scaffold<S>,
     ) -> Result<Option<Header>, NodeError> {
-        if sc.status.mode() != Mode::Running {
-            sc.status.set_mode(Mode::Running)?;
-        }
+        sc.status.set_mode(Mode::Running)?;
         let Some(e) = self.core.on_truth(truth) else {
             return Ok(None);
         };
@@ -190,9 +186,7 @@ impl<S: Service> Stage<S> for FilterStage<S> {
         _received_ns: u64,
         sc: &mut Scaffold<S>,
     ) -> Result<Option<Header>, NodeError> {
-        if sc.status.mode() != self.core.running_mode() {
-            sc.status.set_mode(self.core.running_mode())?;
-        }
+        sc.status.set_mode(self.core.running_mode())?;
         self.drain_fixes()?;
         if let Some(PoseEvent::Silent { for_ns }) =
             self.core.pose_deadline.on_imu(imu.header.sample_time_ns)
@@ -210,9 +204,7 @@ impl<S: Service> Stage<S> for FilterStage<S> {
         };
         self.core
             .report_health(imu.header.tick, imu.header.sample_time_ns, monotonic_ns());
-        if sc.status.mode() != self.core.running_mode() {
-            sc.status.set_mode(self.core.running_mode())?;
-        }
+        sc.status.set_mode(self.core.running_mode())?;
         Ok(Some(self.estimate_out.publish(
             e,
             imu.header.tick,

@@ -355,6 +355,38 @@ pub fn analyse(
     }
 }
 
+/// The tick period of [`synthetic`] logs, ns.
+#[cfg(test)]
+pub(crate) const SYNTHETIC_DT: u64 = 2_000_000;
+
+/// A synthetic loop (for tests): truth k published at k·dt + 10 µs, each stage wakes
+/// `wake` ns after its input and computes `compute` ns; the plant gets the
+/// command `back` ns after the controller published it.
+#[cfg(test)]
+pub(crate) fn synthetic(
+    ticks: u64,
+    wake: [u64; 3],
+    compute: [u64; 3],
+    back: u64,
+) -> [TimingLog; 4] {
+    let mut logs: [TimingLog; 4] = Default::default();
+    for k in 0..ticks {
+        let deadline = 1_000_000_000 + k * SYNTHETIC_DT;
+        let truth = deadline + 10_000;
+        let mut t = truth;
+        for (i, log) in logs.iter_mut().skip(1).enumerate() {
+            let rx = t + wake[i];
+            let out = rx + compute[i];
+            log.rows.push([k, k, t, rx, out, k]);
+            t = out;
+        }
+        logs[0]
+            .rows
+            .push([k, deadline, deadline + 5_000, truth, t + back, k]);
+    }
+    logs
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -372,28 +404,6 @@ mod tests {
     }
 
     const DT: u64 = 2_000_000;
-
-    /// A synthetic loop: truth k published at k·dt + 10 µs, each stage wakes
-    /// `wake` ns after its input and computes `compute` ns; the plant gets the
-    /// command `back` ns after the controller published it.
-    fn synthetic(ticks: u64, wake: [u64; 3], compute: [u64; 3], back: u64) -> [TimingLog; 4] {
-        let mut logs: [TimingLog; 4] = Default::default();
-        for k in 0..ticks {
-            let deadline = 1_000_000_000 + k * DT;
-            let truth = deadline + 10_000;
-            let mut t = truth;
-            for (i, log) in logs.iter_mut().skip(1).enumerate() {
-                let rx = t + wake[i];
-                let out = rx + compute[i];
-                log.rows.push([k, k, t, rx, out, k]);
-                t = out;
-            }
-            logs[0]
-                .rows
-                .push([k, deadline, deadline + 5_000, truth, t + back, k]);
-        }
-        logs
-    }
 
     fn run(logs: &[TimingLog; 4]) -> StackTiming {
         analyse(&logs[0], &logs[1], &logs[2], &logs[3], DT)

@@ -784,26 +784,16 @@ mod tests {
     use super::*;
     use crate::run::summary;
 
-    /// Timing logs of a steady loop: each stage wakes `wake` ns after its input and
-    /// computes `compute` ns; the plant gets the command 25 µs after it was published.
+    /// The stack's timing over a steady synthetic loop (wake-ups and compute per stage).
     fn timing(ticks: u64, wake: [u64; 3], compute: [u64; 3]) -> StackTiming {
-        let dt = 2_000_000;
-        let mut logs: [TimingLog; 4] = Default::default();
-        for k in 0..ticks {
-            let deadline = 1_000_000_000 + k * dt;
-            let truth = deadline + 10_000;
-            let mut t = truth;
-            for (i, log) in logs.iter_mut().skip(1).enumerate() {
-                let rx = t + wake[i];
-                let out = rx + compute[i];
-                log.rows.push([k, k, t, rx, out, k]);
-                t = out;
-            }
-            logs[0]
-                .rows
-                .push([k, deadline, deadline + 5_000, truth, t + 25_000, k]);
-        }
-        analysis::analyse(&logs[0], &logs[1], &logs[2], &logs[3], dt)
+        let logs = analysis::synthetic(ticks, wake, compute, 25_000);
+        analysis::analyse(
+            &logs[0],
+            &logs[1],
+            &logs[2],
+            &logs[3],
+            analysis::SYNTHETIC_DT,
+        )
     }
 
     fn hist(values_ns: &[i64]) -> LatencyHist {

@@ -5,7 +5,7 @@
 //! and conventions (NED world, FRD body, `R` body to inertial, `e3` down,
 //! thrust `f ≥ 0` along body `−e3`) follow `docs/controller-math.md`.
 //!
-//! - [`reference`]: flat outputs `ρ_r(t)`, `ψ_r(t)` with analytic derivatives
+//! - [`reference`](mod@reference): flat outputs `ρ_r(t)`, `ψ_r(t)` with analytic derivatives
 //!   (paper, hover, circle, Lissajous) and the `[reference]` configuration.
 //! - [`flat_output`]: the flat output a reference gives at a time and the [`flat_output::Trajectory`] trait.
 //! - [`flatness`]: the reference (7) — `R_r, ν_r, ω_r, f_r, τ_r` and the

@@ -2,13 +2,13 @@
 //! crate that does I/O: each is a stage on the node scaffold
 //! ([`se3_node::scaffold::run_stage`]).
 //!
-//! - `se3-sensors` ([`run_sensors`], logic in [`SensorsCore`](crate::core::SensorsCore)): on every truth
+//! - `se3-sensors` ([`run_sensors`], logic in [`crate::core::SensorsCore`]): on every truth
 //!   tick, samples the [`SensorModel`](crate::SensorModel) at `t_k` and publishes the delayed
 //!   position fix due at this tick (if any) on `pose`, then the IMU sample
 //!   (with the AHRS attitude when one is due) on `imu`. A fix is always
 //!   published before the IMU sample of the same tick, so an estimator that
 //!   processes IMU tick `k` has every fix released up to `k`.
-//! - `se3-estimator` ([`run_estimator`], logic in [`EstimatorCore`](crate::core::EstimatorCore)): kind
+//! - `se3-estimator` ([`run_estimator`], logic in [`crate::core::EstimatorCore`]): kind
 //!   `filter` consumes `imu` and `pose`: per IMU sample `on_imu`, then
 //!   `on_attitude` if the sample carries one, then every pending fix released
 //!   at or before this tick (`on_position`, fused at its measurement time),

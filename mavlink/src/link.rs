@@ -18,7 +18,7 @@
 //! is missing ticks ([`Step::reanchor`]). The streams the driver needs besides
 //! `HIL_SENSOR` (`HIL_STATE_QUATERNION`, and `HIL_GPS` with `pose_source =
 //! "gps"`) are watched: silent for [`STATE_DEADLINE_US`] / [`GPS_DEADLINE_US`]
-//! of sensor time, they are reported missing ([`Step::silence`]).
+//! of sensor time, they are reported missing (`Step::silence`).
 //!
 //! The tick grid survives the link and the process: after a reconnection
 //! ([`LinkCore::restart`]) the grid is kept while the simulator's clock goes

@@ -5,7 +5,7 @@
 //! 1. Opens [`DriverPorts`] (`imu`, `pose`, `truth` if `publish_truth`,
 //!    `command`, `status`) and waits for the launcher's start; restarted by
 //!    the launcher (`--resume`), it does not wait and takes the dead
-//!    driver's tick grid from `--epoch-file` instead (see [`resume`]).
+//!    driver's tick grid from `--epoch-file` instead (see `resume`).
 //! 2. Connects the transport, retrying every 0.5 s with a log line
 //!    ("waiting for the simulator at tcpout:127.0.0.1:4560") until connected
 //!    or stopped; then sends HEARTBEAT (1 Hz from then on) and asks for

@@ -96,7 +96,7 @@ pub struct RunSummary {
     pub pinned_cpu: Option<usize>,
     pub instance: String,
     pub seed: u64,
-    /// Why the run ended early or counts as failed ([`verdict`]), if it did.
+    /// Why the run ended early or counts as failed ([`super::verdict`]), if it did.
     pub failures: Vec<String>,
     /// Children restarted by `--restart` ("se3-controller pid 123: killed by signal 9 (SIGKILL)").
     pub restarts: Vec<String>,

@@ -273,3 +273,170 @@ where
     let details = stage.summary();
     Ok(scaffold.finish(Some(&log), &details)?)
 }
+
+#[cfg(test)]
+mod tests {
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::time::Instant;
+
+    use se3_core::RigidBodyState;
+    use se3_core::msg::{Mode, StateEstimate, VehicleTruth};
+
+    use super::*;
+    use crate::context::NodeOptions;
+
+    /// The smallest process there is: every truth forwarded as an estimate.
+    struct Forward<S: Service> {
+        out: Outlet<S, StateEstimate>,
+        handled: u64,
+    }
+
+    impl<S: Service> Stage<S> for Forward<S> {
+        type Input = VehicleTruth;
+
+        fn upstream(&self) -> &'static str {
+            "the test (truth)"
+        }
+
+        fn on_input(
+            &mut self,
+            truth: &VehicleTruth,
+            _received_ns: u64,
+            sc: &mut Scaffold<S>,
+        ) -> Result<Option<Header>, NodeError> {
+            sc.status.set_mode(Mode::Running)?;
+            self.handled += 1;
+            let mut e = StateEstimate::default();
+            e.set_state(&truth.state());
+            Ok(Some(self.out.publish(
+                e,
+                truth.header.tick,
+                truth.header.sample_time_ns,
+            )?))
+        }
+
+        fn report(&self, input: &InletCounters, s: &mut Status) {
+            report_input(s, input, 0, 0);
+            s.published = self.out.published();
+        }
+
+        fn summary(&self) -> String {
+            format!(", handled {}", self.handled)
+        }
+    }
+
+    fn wait_until(what: &str, mut done: impl FnMut() -> bool) {
+        let start = Instant::now();
+        while !done() {
+            assert!(start.elapsed() < Duration::from_secs(20), "{what}");
+            std::thread::sleep(Duration::from_millis(2));
+        }
+    }
+
+    #[test]
+    fn a_stage_is_its_wiring_the_scaffold_runs_the_loop_heartbeat_and_stop() {
+        let prefix = format!("se3t{}_scaffold_", std::process::id() % 100_000);
+        let opts = NodeOptions {
+            instance: Some("scaffold".into()),
+            iceoryx_prefix: Some(prefix.clone()),
+            ..NodeOptions::default()
+        };
+        let ctx = NodeContext::new(ProcessKind::Estimator, &opts).expect("context");
+        let stop = Arc::new(AtomicBool::new(false));
+        let node = {
+            let (ctx, stop) = (ctx.clone(), stop.clone());
+            std::thread::spawn(move || -> Result<(), NodeError> {
+                let scaffold = Scaffold::<ipc::Service>::new(&ctx, ProcessKind::Estimator)?;
+                let input = scaffold.inlet::<VehicleTruth>(64)?;
+                let stage = Forward {
+                    out: scaffold.outlet()?,
+                    handled: 0,
+                };
+                let timing = StageTiming {
+                    log: TimingLog::new(
+                        &crate::latency::LatencyConfig::default()
+                            .validate()
+                            .expect("defaults"),
+                        "test",
+                        crate::latency::PIPELINE_COLUMNS,
+                    ),
+                    strategy: WaitStrategy::Event,
+                    window: WaitWindow::default(),
+                };
+                run_stage(&ctx, scaffold, input, stage, timing, &stop)
+            })
+        };
+        // The test plays the plant and a monitor.
+        let peer =
+            channel::create_node::<ipc::Service>(&ctx.iceoryx, "scaffold", ProcessKind::Other)
+                .expect("node");
+        let truths =
+            channel::open_channel::<ipc::Service, VehicleTruth>(&peer, "scaffold").expect("truth");
+        let mut truth_out = truths.outlet().expect("truth outlet");
+        let estimates = channel::open_channel::<ipc::Service, StateEstimate>(&peer, "scaffold")
+            .expect("estimate")
+            .inlet(64)
+            .expect("estimate inlet");
+        let statuses = channel::open_channel::<ipc::Service, Status>(&peer, "scaffold")
+            .expect("status")
+            .inlet(256)
+            .expect("status inlet");
+        wait_until("the stage subscribed to the truth", || {
+            truths.subscribers() >= 1
+        });
+        let mut truth = VehicleTruth::default();
+        truth.set_state(&RigidBodyState::at_rest());
+        for k in 0..10u64 {
+            truth_out.publish(truth, k, k * 2_000_000).expect("publish");
+        }
+        let mut bad = truth;
+        bad.position_m.x = f64::NAN;
+        truth_out.publish(bad, 10, 20_000_000).expect("publish");
+        let mut ticks = Vec::new();
+        wait_until("ten estimates", || {
+            while let Some(e) = estimates.take().expect("take") {
+                ticks.push(e.header.tick);
+            }
+            ticks.len() >= 10
+        });
+        assert_eq!(
+            ticks,
+            (0..10).collect::<Vec<_>>(),
+            "one estimate per truth, in order"
+        );
+        // The heartbeat carries the counts; the input then falls silent, which the
+        // scaffold's silence watch reports as `peer_lost` (and a deadline miss).
+        let (mut last, mut modes) = (None, Vec::new());
+        wait_until("a heartbeat with every count, then the silence", || {
+            while let Some(s) = statuses.take().expect("take") {
+                modes.push(s.mode);
+                last = Some(s);
+            }
+            last.is_some_and(|s| {
+                s.received == 10
+                    && s.rejected == 1
+                    && s.published == 10
+                    && s.mode == u32::from(Mode::PeerLost)
+            })
+        });
+        let s = last.expect("a status");
+        assert!(modes.contains(&u32::from(Mode::Running)), "{modes:?}");
+        assert_eq!(s.process, u32::from(ProcessKind::Estimator));
+        assert_eq!(s.header.tick, 9, "the newest tick handled");
+        assert_eq!(s.deadline_misses, 1, "one silence episode");
+        stop.store(true, Ordering::Relaxed);
+        node.join().expect("node thread").expect("a clean stop");
+        let mut stopped = None;
+        while let Some(s) = statuses.take().expect("take") {
+            stopped = Some(s);
+        }
+        assert_eq!(
+            stopped.map(|s| s.mode),
+            Some(u32::from(Mode::Stopped)),
+            "the last status says stopped"
+        );
+        drop((truth_out, truths, estimates, statuses, peer));
+        crate::shm::remove_shm_files(&prefix, |_| true);
+    }
+}

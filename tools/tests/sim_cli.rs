@@ -198,3 +198,27 @@ fn montecarlo_reports_json_with_replayable_starts() {
     assert_eq!(v["runs"], 4);
     assert_eq!(v["outcomes"][1]["start"]["random"]["seed"], 6);
 }
+
+#[test]
+fn the_waypoints_scenario_tracks_its_minimum_snap_reference() {
+    let config = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/waypoints.toml");
+    let out = se3()
+        .args(["sim", "--json", "--config"])
+        .arg(&config)
+        .output()
+        .expect("runs");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("one JSON object");
+    let num = |k: &str| v[k].as_f64().unwrap_or_else(|| panic!("{k} in {v}"));
+    // Measured: 0.165 m worst (the 5 % mass error's transient from hover), 0.004 m at the
+    // end, 0.012 m RMS over the last 10 s, the thrust well away from zero.
+    assert!(num("max_position_error_m") < 0.25, "{v}");
+    assert!(num("final_position_error_m") < 0.01, "{v}");
+    assert!(num("position_rms_last10s_m") < 0.03, "{v}");
+    assert!(num("min_thrust_n") > 3.0, "{v}");
+    assert_eq!(v["thrust_floor_ticks"].as_u64(), Some(0), "{v}");
+}

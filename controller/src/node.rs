@@ -33,6 +33,7 @@ use std::time::Duration;
 
 use iceoryx2::prelude::*;
 use se3_core::msg::{ActuatorCommand, ClockMode, Header, Mode, ProcessKind, StateEstimate, Status};
+use se3_core::time::monotonic_ns;
 use se3_core::topics::PIPELINE_BUFFER;
 use se3_node::context::{NodeContext, NodeError};
 use se3_node::ports::{InletCounters, Outlet, StatusReporter};
@@ -60,7 +61,7 @@ impl<S: Service> Stage<S> for ControllerStage<S> {
     }
 
     /// While the ladder is due or active: its next event or command tick.
-    fn wait_timeout(&self, now_ns: u64) -> Duration {
+    fn wait_timeout(&self) -> Duration {
         let mut wake_ns = self.ladder.next_change_ns();
         if self.ladder.active()
             && let Some(at) = self.clock.next_tick_ns()
@@ -68,7 +69,7 @@ impl<S: Service> Stage<S> for ControllerStage<S> {
             wake_ns = Some(wake_ns.map_or(at, |w| w.min(at)));
         }
         wake_ns.map_or(DEFAULT_WAIT, |w| {
-            Duration::from_nanos(w.saturating_sub(now_ns).clamp(1, 50_000_000))
+            Duration::from_nanos(w.saturating_sub(monotonic_ns()).clamp(1, 50_000_000))
         })
     }
 
@@ -193,7 +194,7 @@ where
         command_out,
         delay_ns: timing.params.controller_delay_ns,
     };
-    scaffold::run_stage(ctx, scaffold, estimate_in, stage, timing.into(), shutdown)
+    scaffold::run_stage(ctx, scaffold, estimate_in, stage, timing, shutdown)
 }
 
 /// Logs a ladder transition, counts an entry (and a deadline miss, unless the

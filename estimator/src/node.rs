@@ -103,7 +103,7 @@ where
     };
     let timing = timing::PipelineTiming::new(ctx, "sensors")?;
     tracing::info!(instance = ctx.instance(), ideal = cfg.ideal, seed = ctx.run.seed, clock = %ctx.clock, wait = timing.strategy.as_str(), "se3-sensors ready: truth -> imu, pose");
-    scaffold::run_stage(ctx, scaffold, truth_in, stage, timing.into(), shutdown)
+    scaffold::run_stage(ctx, scaffold, truth_in, stage, timing, shutdown)
 }
 
 /// `se3-estimator` of kind `passthrough`: the truth forwarded as the estimate.
@@ -260,7 +260,7 @@ where
     if passthrough {
         let truth_in = scaffold.inlet::<VehicleTruth>(PIPELINE_BUFFER)?;
         let stage = PassthroughStage { core, estimate_out };
-        scaffold::run_stage(ctx, scaffold, truth_in, stage, timing.into(), shutdown)
+        scaffold::run_stage(ctx, scaffold, truth_in, stage, timing, shutdown)
     } else {
         let imu_in = scaffold.inlet::<ImuSample>(PIPELINE_BUFFER)?;
         let pose_in = scaffold.inlet::<PoseFix>(PIPELINE_BUFFER)?;
@@ -269,6 +269,6 @@ where
             pose_in,
             estimate_out,
         };
-        scaffold::run_stage(ctx, scaffold, imu_in, stage, timing.into(), shutdown)
+        scaffold::run_stage(ctx, scaffold, imu_in, stage, timing, shutdown)
     }
 }

@@ -23,7 +23,7 @@ use crate::channel::{self, Channel};
 use crate::context::{NodeContext, NodeError};
 use crate::error::ContractError;
 use crate::faults::FaultPlan;
-use crate::latency::{TimingLog, WaitStrategy, WaitWindow};
+use crate::latency::TimingLog;
 use crate::ports::{Inlet, InletCounters, Outlet, PeerWatch, SilenceWatch, StatusReporter};
 use crate::timing::PipelineTiming;
 
@@ -72,10 +72,6 @@ impl<S: Service> Scaffold<S> {
         });
     }
 
-    pub fn instance(&self) -> &str {
-        &self.instance
-    }
-
     /// The channel of message type `M` on this instance.
     pub fn channel<M: Message>(&self) -> Result<Channel<S, M>, NodeError> {
         Ok(channel::open_channel::<S, M>(&self.node, &self.instance)?)
@@ -89,11 +85,6 @@ impl<S: Service> Scaffold<S> {
     /// A subscriber of `M` with a queue of `buffer` samples and its wake-up listener.
     pub fn inlet<M: Message>(&self, buffer: usize) -> Result<Inlet<S, M>, NodeError> {
         Ok(self.channel::<M>()?.inlet(buffer)?)
-    }
-
-    /// Whether the peer watch last saw a node of `kind` alive.
-    pub fn peer_alive(&self, kind: ProcessKind) -> bool {
-        self.peers.is_alive(kind)
     }
 
     /// The heartbeat when it is due and the peer watch: once per loop iteration.
@@ -137,7 +128,7 @@ pub trait Stage<S: Service> {
     fn upstream(&self) -> &'static str;
 
     /// The longest wait for the next input ([`DEFAULT_WAIT`]; shorter while time-driven work is due).
-    fn wait_timeout(&self, _now_ns: u64) -> Duration {
+    fn wait_timeout(&self) -> Duration {
         DEFAULT_WAIT
     }
 
@@ -197,23 +188,6 @@ pub fn report_input(s: &mut Status, input: &InletCounters, rejected_jumps: u64, 
     );
 }
 
-/// The wait of a pipeline stage and its timing log, from [`PipelineTiming`].
-pub struct StageTiming {
-    pub log: TimingLog,
-    pub strategy: WaitStrategy,
-    pub window: WaitWindow,
-}
-
-impl From<PipelineTiming> for StageTiming {
-    fn from(t: PipelineTiming) -> Self {
-        Self {
-            log: t.log,
-            strategy: t.strategy,
-            window: t.window,
-        }
-    }
-}
-
 /// Runs a pipeline stage until `shutdown` is set, then publishes the `stopped` status,
 /// writes the timing log and logs the stop line.
 pub fn run_stage<S, T>(
@@ -221,7 +195,7 @@ pub fn run_stage<S, T>(
     mut scaffold: Scaffold<S>,
     input: Inlet<S, T::Input>,
     mut stage: T,
-    timing: StageTiming,
+    timing: PipelineTiming,
     shutdown: &std::sync::atomic::AtomicBool,
 ) -> Result<(), NodeError>
 where
@@ -230,16 +204,17 @@ where
     Listener<S>: FileDescriptorBased,
 {
     use std::sync::atomic::Ordering;
-    let StageTiming {
+    let PipelineTiming {
         mut log,
         strategy,
         window,
+        ..
     } = timing;
     let mut silence = SilenceWatch::new(ctx.input_deadline());
     scaffold.status.publish_now()?;
     while !shutdown.load(Ordering::Relaxed) {
         // `wait_with` consumes the input's wake-ups; true if its publisher died.
-        let timeout = stage.wait_timeout(monotonic_ns());
+        let timeout = stage.wait_timeout();
         if input.wait_with(strategy, &window, timeout)? | stage.clear_other_inputs()? {
             tracing::warn!("a publisher of {} died", stage.upstream());
             stage.on_upstream_dead(monotonic_ns(), &mut scaffold)?;
@@ -353,17 +328,7 @@ mod tests {
                     out: scaffold.outlet()?,
                     handled: 0,
                 };
-                let timing = StageTiming {
-                    log: TimingLog::new(
-                        &crate::latency::LatencyConfig::default()
-                            .validate()
-                            .expect("defaults"),
-                        "test",
-                        crate::latency::PIPELINE_COLUMNS,
-                    ),
-                    strategy: WaitStrategy::Event,
-                    window: WaitWindow::default(),
-                };
+                let timing = PipelineTiming::new(&ctx, "scaffold-test")?;
                 run_stage(&ctx, scaffold, input, stage, timing, &stop)
             })
         };

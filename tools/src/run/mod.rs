@@ -520,6 +520,12 @@ pub fn launch_with(
     let mut exit_code = 0;
     let mut unexpected: HashMap<ProcessKind, String> = HashMap::new();
 
+    // How the run ends, filled by the connect and fly phases.
+    let mut ending = Ending {
+        failures: &mut failures,
+        unexpected: &mut unexpected,
+        exit_code: &mut exit_code,
+    };
     // Wait until every process reported and every service is connected.
     let start_wait = Instant::now();
     let (connected, truth_from_estimate) = connect(
@@ -532,11 +538,7 @@ pub fn launch_with(
             passthrough: resolved.passthrough(),
             startup_timeout: resolved.stack.startup_timeout,
         },
-        &mut Ending {
-            failures: &mut failures,
-            unexpected: &mut unexpected,
-            exit_code: &mut exit_code,
-        },
+        &mut ending,
         shutdown,
     )?;
 
@@ -592,11 +594,7 @@ pub fn launch_with(
             &mut peers,
             &node,
             &mut heartbeat,
-            &mut Ending {
-                failures: &mut failures,
-                unexpected: &mut unexpected,
-                exit_code: &mut exit_code,
-            },
+            &mut ending,
             shutdown,
         )?;
         for (kind, pid) in kids.pids() {

@@ -28,7 +28,7 @@ use se3_node::{channel, config, logging, ports, shm};
 use serde::Serialize;
 
 use crate::cli::ScenarioArgs;
-use crate::run::children;
+use crate::run::children::{self, Children};
 use crate::run::resolve::{self, Overrides};
 
 /// `se3 driver-check [--config FILE] [--duration S] [--lockstep] [--json] -- DRIVER [ARGS...]`
@@ -144,35 +144,6 @@ fn remove_stale_domains() {
     }
 }
 
-/// The driver process: stopped with its whole process group when dropped
-/// (on every way out of the check).
-struct DriverChild(std::process::Child);
-
-impl Drop for DriverChild {
-    fn drop(&mut self) {
-        if matches!(self.0.try_wait(), Ok(None)) {
-            children::signal_group(self.0.id(), libc::SIGKILL);
-            let _ = self.0.kill();
-            let _ = self.0.wait();
-        }
-        // What it started and left behind.
-        children::signal_group(self.0.id(), libc::SIGKILL);
-    }
-}
-
-impl std::ops::Deref for DriverChild {
-    type Target = std::process::Child;
-    fn deref(&self) -> &Self::Target {
-        &self.0
-    }
-}
-
-impl std::ops::DerefMut for DriverChild {
-    fn deref_mut(&mut self) -> &mut Self::Target {
-        &mut self.0
-    }
-}
-
 /// Runs the check; `shutdown` (Ctrl-C) ends it early. Leaves nothing behind:
 /// the resolved config is removed and the check's iceoryx2 domain too, once
 /// the driver is gone.
@@ -265,12 +236,8 @@ fn check(
         epoch_file: None,
         quiet: false,
     };
-    let mut child = DriverChild(
-        launch
-            .command(ProcessKind::Driver, None)
-            .spawn()
-            .with_context(|| format!("cannot start the driver {exe}"))?,
-    );
+    // Stopped with its whole process group on every way out of the check.
+    let mut driver = Children::spawn_only(&launch, &[ProcessKind::Driver])?;
     let mut rules = Vec::new();
     let mut seen = Seen::default();
     let mut rule = |rule: &'static str, pass: bool, detail: String| {
@@ -289,7 +256,7 @@ fn check(
         if t0.elapsed() > Duration::from_secs(10) || shutdown.load(Ordering::Relaxed) {
             break false;
         }
-        if let Ok(Some(st)) = child.try_wait() {
+        if let Some((_, st, _)) = driver.poll_exits().pop() {
             rule(
                 "starts",
                 false,
@@ -311,8 +278,7 @@ fn check(
         ),
     );
     if !connected {
-        let _ = child.kill();
-        let _ = child.wait();
+        driver.stop(Duration::ZERO);
         return Ok(finish(args, duration_s, rules));
     }
     control_out.publish(
@@ -405,25 +371,18 @@ fn check(
         {
             break;
         }
-        if let Ok(Some(_)) = child.try_wait() {
+        if !driver.poll_exits().is_empty() {
             break;
         }
     }
     let wall = start.elapsed().as_secs_f64();
-    // Stop: SIGINT, up to 2 s.
-    let stop_at = Instant::now();
-    children::signal_group(child.id(), libc::SIGINT);
-    let exit = loop {
-        if let Ok(Some(st)) = child.try_wait() {
-            break Some(st);
-        }
-        if stop_at.elapsed() > Duration::from_secs(2) {
-            let _ = child.kill();
-            let _ = child.wait();
-            break None;
-        }
-        std::thread::sleep(Duration::from_millis(5));
-    };
+    // Stop: SIGINT to its group, up to 2 s, then SIGKILL.
+    driver.stop(Duration::from_secs(2));
+    let exit = driver
+        .list
+        .first()
+        .filter(|c| !c.killed)
+        .and_then(|c| c.exit);
     std::thread::sleep(Duration::from_millis(20));
     drain_status(&status_in, &mut seen, None, false)?;
 

@@ -187,6 +187,8 @@ pub struct ChildProcess {
     pub exit: Option<ExitStatus>,
     /// The exit was asked for (the launcher stopped it).
     pub stopped_by_us: bool,
+    /// It did not stop within the grace of [`Children::stop`] and was killed.
+    pub killed: bool,
 }
 
 /// How to start the children.
@@ -281,15 +283,22 @@ pub struct Children {
 }
 
 impl Children {
-    /// Starts the processes. Each dies with the launcher (`PR_SET_PDEATHSIG`).
+    /// Starts the processes of the stack flying `launch.plant`. Each dies with the
+    /// launcher (`PR_SET_PDEATHSIG`).
     pub fn spawn(launch: &Launch) -> Result<Self> {
         check_binaries_for(&launch.bin_dir, &launch.plant)?;
+        Self::spawn_only(launch, processes(&launch.plant))
+    }
+
+    /// Starts only `kinds` (`se3 driver-check` starts the driver and plays the rest
+    /// of the stack itself), with their command lines from `launch`.
+    pub fn spawn_only(launch: &Launch, kinds: &[ProcessKind]) -> Result<Self> {
         let mut out = Self {
             list: Vec::new(),
             launch: launch.clone(),
             restarts: Vec::new(),
         };
-        for &kind in processes(&launch.plant) {
+        for &kind in kinds {
             let child = match launch.command(kind, None).spawn() {
                 Ok(c) => c,
                 Err(e) => {
@@ -309,6 +318,7 @@ impl Children {
                 child,
                 exit: None,
                 stopped_by_us: false,
+                killed: false,
             });
         }
         Ok(out)
@@ -348,6 +358,7 @@ impl Children {
             child,
             exit: None,
             stopped_by_us: false,
+            killed: false,
         };
         self.restarts.push((kind, old.0, old.1));
         Ok(pid)
@@ -404,6 +415,7 @@ impl Children {
                 );
                 signal_group(c.child.id(), libc::SIGKILL);
                 let _ = c.child.kill();
+                c.killed = true;
                 if let Ok(status) = c.child.wait() {
                     c.exit = Some(status);
                     exits.push((c.kind, status, true));

@@ -1,22 +1,28 @@
-//! `se3 run`: the multi-process launcher.
+//! `se3 run`: the multi-process launcher. One run is one [`Stack`], in phases:
 //!
-//! 1. Resolves and validates the whole scenario ([`resolve`]) and runs the
-//!    preflight of `se3 sim` (feasibility, Remark 11) before anything starts.
-//! 2. Cleans up what dead processes of earlier runs left in shared memory
-//!    (iceoryx2 dead-node cleanup) and refuses to start if the instance is live.
-//! 3. Writes the resolved config to a temp file and starts `se3-sensors`,
-//!    `se3-estimator`, `se3-controller` and `se3-plant` from the directory of
-//!    its own executable ([`children`]).
-//! 4. Waits until every process reported and every service is connected,
-//!    then sends `Start` to the plant.
-//! 5. Records truth, estimate and command ([`recorder`]), prints a status line
-//!    once a second (sim time, tracking error, loop rate, late ticks), and
-//!    stops when the last tick is recorded, on Ctrl-C (within a second), or
-//!    when a child dies (reported by name with its exit status; the stack is
-//!    stopped and the exit code is non-zero).
-//! 6. Judges the flight ([`verdict`]), writes the CSV (the columns of `se3
-//!    sim`, then the stack's; the file is opened before anything starts) and
-//!    prints the summary: the keys of `se3 sim` plus the stack's ([`RunSummary`]).
+//! 1. [`Stack::start`]: resolves and validates the whole scenario ([`resolve`]) and
+//!    runs the preflight of `se3 sim` (feasibility, Remark 11) before anything
+//!    starts; cleans up what dead processes of earlier runs left in shared memory
+//!    (iceoryx2 dead-node cleanup) and refuses to start if the instance is live;
+//!    writes the resolved config to a temp file and starts `se3-sensors`,
+//!    `se3-estimator`, `se3-controller` and `se3-plant` (or a driver) from the
+//!    directory of its own executable ([`children`]).
+//! 2. [`Stack::connect`]: waits until every process reported and every service is
+//!    connected.
+//! 3. [`Stack::fly`]: sends `Start` to the vehicle, records truth, estimate and
+//!    command ([`recorder`]), prints a status line once a second (sim time, tracking
+//!    error, loop rate, late ticks), until the last tick is recorded, Ctrl-C (within
+//!    a second), or a child dies (reported by name with its exit status; the exit
+//!    code is non-zero) and is not restarted ([`supervisor`]).
+//! 4. [`Stack::stop`]: stops the children and finishes the recording.
+//! 5. [`Stack::summarise`]: the summary from the records ([`summary::summarise`]),
+//!    judged ([`verdict`]). [`main`] then writes the CSV (the columns of `se3 sim`,
+//!    then the stack's; the file is opened before anything starts) and prints the
+//!    summary: the keys of `se3 sim` plus the stack's ([`RunSummary`]).
+//!
+//! `se3 latency` flies the same [`Stack`] (through [`launch_with`]); `se3
+//! driver-check` starts its driver with the same [`children::Children`] and plays
+//! the rest of the stack itself.
 //!
 //! Wall-clock limits: no first tick within `stack.startup_timeout_ms` of
 //! starting the processes, or no new tick for `stack.silence_timeout_ms`
@@ -30,13 +36,15 @@
 //! are returned as errors (the `se3` binary exits with 2).
 
 pub mod children;
+mod live;
 pub mod recorder;
 pub mod resolve;
 pub mod summary;
 pub mod supervisor;
 pub mod verdict;
+mod watch;
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::HashMap;
 use std::io::{IsTerminal, Write};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -48,10 +56,9 @@ use iceoryx2::prelude::ipc;
 use recorder::{EXTRA_CSV_HEADER, Recorder};
 use resolve::{Overrides, Resolved};
 use se3_core::msg::{ControlCommand, Mode, ProcessKind, RunControl};
-use se3_core::time::monotonic_ns;
 use se3_node::config::PlantChoice;
 use se3_node::ports::PeerWatch;
-use se3_node::{channel, error, logging, shm};
+use se3_node::{channel, logging};
 use summary::{ProcessRecord, RunRecord};
 pub use summary::{ProcessReport, RunSummary};
 
@@ -255,76 +262,24 @@ fn print_summary(summary: &RunSummary, json: bool) -> Result<()> {
     Ok(())
 }
 
-/// CPU time of a live process so far, s (utime + stime from `/proc/<pid>/stat`).
-fn cpu_seconds(pid: u32) -> Option<f64> {
-    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
-    // Fields after the command name (which is in parentheses and may contain spaces).
-    let rest = stat.rsplit_once(')')?.1;
-    let fields: Vec<&str> = rest.split_whitespace().collect();
-    let utime: f64 = fields.get(11)?.parse().ok()?;
-    let stime: f64 = fields.get(12)?.parse().ok()?;
-    Some((utime + stime) / 100.0) // USER_HZ is 100 on Linux
-}
-
-struct LiveLine {
-    quiet: bool,
-    tty: bool,
-    next: Instant,
-    last_tick: u64,
-    last_at: Instant,
-}
-
-impl LiveLine {
-    fn show(
-        &mut self,
-        rec: &Recorder<ipc::Service>,
-        lp: &Loop,
-        stack: &[ProcessKind],
-        failsafe: bool,
-    ) {
-        let now = Instant::now();
-        if self.quiet || now < self.next {
-            return;
-        }
-        self.next = now + Duration::from_secs(1);
-        let Some(t) = rec.newest_truth() else { return };
-        let k = t.header.tick;
-        let rate = (k - self.last_tick.min(k)) as f64
-            / now.duration_since(self.last_at).as_secs_f64().max(1e-9);
-        (self.last_tick, self.last_at) = (k, now);
-        let time = k as f64 * lp.dt;
-        let err = lp
-            .reference(time)
-            .map_or(f64::NAN, |r| (r.rho_r[0] - t.state().rho).norm());
-        let late = rec
-            .status(ProcessKind::Plant)
-            .or(rec.status(ProcessKind::Driver))
-            .map_or(0, |s| s.late);
-        let (lost, rejected) = stack
-            .iter()
-            .filter_map(|k| rec.status(*k))
-            .fold((0, 0), |(l, r), s| (l + s.lost, r + s.rejected));
-        let line = format!(
-            "t = {time:7.2} s  |ρ−ρ_r| = {err:.4} m  loop {rate:7.1} Hz  late {late}  lost {lost}  rejected {rejected}{}",
-            if failsafe { "  FAILSAFE" } else { "" }
-        );
-        if self.tty {
-            eprint!("\r\x1b[2K{line}");
-        } else {
-            eprintln!("{line}");
-        }
-    }
-
-    fn finish(&self) {
-        if self.tty && !self.quiet {
-            eprintln!();
-        }
-    }
-}
-
 /// Runs the stack once (the library entry point: tests call it directly).
 pub fn launch(args: &RunArgs, shutdown: &AtomicBool) -> Result<RunOutcome> {
     launch_with(args, None, shutdown)
+}
+
+/// As [`launch`], with a `[latency]` table for the children (`se3 latency`:
+/// wait strategy, scheduling, timing logs, injected delay).
+pub fn launch_with(
+    args: &RunArgs,
+    latency: Option<&se3_node::latency::LatencyConfig>,
+    shutdown: &AtomicBool,
+) -> Result<RunOutcome> {
+    let mut stack = Stack::start(args, latency)?;
+    if stack.connect(shutdown)? {
+        stack.fly(shutdown)?;
+    }
+    stack.stop()?;
+    stack.summarise()
 }
 
 /// What a run is, decided before anything is spawned: the resolved scenario, the
@@ -340,232 +295,350 @@ struct Plan {
     instance: String,
     bin_dir: PathBuf,
     plant: PlantChoice,
-    stack: &'static [ProcessKind],
+    processes: &'static [ProcessKind],
     vehicle: ProcessKind,
     supervisor: supervisor::Supervisor,
+    lockstep: bool,
+    quiet: bool,
+    /// The CPU every child is pinned to.
+    cpu: Option<usize>,
 }
 
-/// The first phase of a run: plan and preflight.
-fn plan(args: &RunArgs, latency: Option<&se3_node::latency::LatencyConfig>) -> Result<Plan> {
-    let overrides = Overrides {
-        seed: args.seed,
-        instance: args.instance.clone(),
-        iceoryx_prefix: args.iceoryx_prefix.clone(),
-        plant: args.plant.clone(),
-    };
-    let mut resolved: Resolved = resolve::resolve(&args.scenario, &overrides)?;
-    if let Some(l) = latency {
-        resolved.table.insert(
-            "latency".to_string(),
-            toml::Value::try_from(l).context("cannot serialise [latency]")?,
-        );
+impl Plan {
+    /// The first phase of a run: plan and preflight.
+    fn new(args: &RunArgs, latency: Option<&se3_node::latency::LatencyConfig>) -> Result<Self> {
+        let overrides = Overrides {
+            seed: args.seed,
+            instance: args.instance.clone(),
+            iceoryx_prefix: args.iceoryx_prefix.clone(),
+            plant: args.plant.clone(),
+        };
+        let mut resolved: Resolved = resolve::resolve(&args.scenario, &overrides)?;
+        if let Some(l) = latency {
+            resolved.table.insert(
+                "latency".to_string(),
+                toml::Value::try_from(l).context("cannot serialise [latency]")?,
+            );
+        }
+        // Limits first: the preflight below samples the reference over the whole run.
+        let rate_hz = resolved.scenario.sim.control_rate_hz;
+        let duration_s = resolved.scenario.sim.duration_s;
+        let last_tick = (duration_s / resolved.scenario.control_period_s()).round();
+        // The recorder keeps every tick in memory (about 650 bytes each).
+        if last_tick.is_nan() || last_tick > MAX_RECORDED_TICKS as f64 {
+            anyhow::bail!(
+                "sim.duration_s = {duration_s} s at sim.control_rate_hz = {rate_hz} is {last_tick} ticks; se3 run records \
+                 at most {MAX_RECORDED_TICKS} ticks (1 h at 500 Hz)"
+            );
+        }
+        let last_tick = last_tick as u64;
+        let mut warnings = Vec::new();
+        if !args.lockstep && rate_hz > REALTIME_RATE_WARNING_HZ {
+            warnings.push(format!(
+                "sim.control_rate_hz = {rate_hz} in realtime is a {:.0} µs period, shorter than the loop's end-to-end \
+                 latency on a shared machine (60–300 µs): most ticks are bound to miss their command (fly it with \
+                 --lockstep, or below {REALTIME_RATE_WARNING_HZ} Hz)",
+                1e6 / rate_hz
+            ));
+        }
+        let lp = Loop::new(&resolved.scenario)?;
+        if let Some(w) = &lp.preflight.warning {
+            tracing::warn!("{w}");
+        }
+        for w in &warnings {
+            tracing::warn!("{w}");
+        }
+        let preflight_warning = lp.preflight.warning.clone();
+        let instance = resolved.stack.instance.clone();
+        let bin_dir = match &args.bin_dir {
+            Some(d) => d.clone(),
+            None => children::own_bin_dir()?,
+        };
+        children::build_if_run_by_cargo(&bin_dir);
+        // A relative driver path is relative to where `se3 run` was started.
+        let plant = match &resolved.stack.plant {
+            PlantChoice::Driver(p) => PlantChoice::Driver(
+                std::path::absolute(p)
+                    .with_context(|| format!("stack.plant = {:?}", p.display()))?,
+            ),
+            other => other.clone(),
+        };
+        children::check_binaries_for(&bin_dir, &plant)?;
+        let supervisor = resolved
+            .scenario
+            .supervisor
+            .validate(args.restart, &plant)
+            .context("invalid [supervisor]")?;
+        if plant != PlantChoice::Sim && resolved.passthrough() {
+            anyhow::bail!(
+                "estimator.kind = \"passthrough\" forwards the simulator's truth; with stack.plant = {:?} set estimator.kind = \"filter\"",
+                resolved.stack.plant
+            );
+        }
+        let lockstep = args.lockstep;
+        // Spinning processes must not share a CPU in realtime: no pinning with --busy-poll
+        // there. In lockstep one process works at a time, and pollers that yield hand the
+        // one CPU over without a wake-up.
+        let cpu = if args.busy_poll && !lockstep {
+            None
+        } else {
+            resolved.stack.cpu_for(lockstep)
+        };
+        Ok(Self {
+            lp,
+            last_tick,
+            duration_s,
+            warnings,
+            preflight_warning,
+            instance,
+            bin_dir,
+            processes: children::processes(&plant),
+            vehicle: children::vehicle(&plant),
+            plant,
+            supervisor,
+            lockstep,
+            quiet: args.quiet,
+            cpu,
+            resolved,
+        })
     }
-    // Limits first: the preflight below samples the reference over the whole run.
-    let rate_hz = resolved.scenario.sim.control_rate_hz;
-    let duration_s = resolved.scenario.sim.duration_s;
-    let last_tick = (duration_s / resolved.scenario.control_period_s()).round();
-    // The recorder keeps every tick in memory (about 650 bytes each).
-    if last_tick.is_nan() || last_tick > MAX_RECORDED_TICKS as f64 {
-        anyhow::bail!(
-            "sim.duration_s = {duration_s} s at sim.control_rate_hz = {rate_hz} is {last_tick} ticks; se3 run records \
-             at most {MAX_RECORDED_TICKS} ticks (1 h at 500 Hz)"
-        );
+
+    fn clock(&self) -> &'static str {
+        if self.lockstep {
+            "lockstep"
+        } else {
+            "realtime"
+        }
     }
-    let last_tick = last_tick as u64;
-    let mut warnings = Vec::new();
-    if !args.lockstep && rate_hz > REALTIME_RATE_WARNING_HZ {
-        warnings.push(format!(
-            "sim.control_rate_hz = {rate_hz} in realtime is a {:.0} µs period, shorter than the loop's end-to-end \
-             latency on a shared machine (60–300 µs): most ticks are bound to miss their command (fly it with \
-             --lockstep, or below {REALTIME_RATE_WARNING_HZ} Hz)",
-            1e6 / rate_hz
-        ));
-    }
-    let lp = Loop::new(&resolved.scenario)?;
-    if let Some(w) = &lp.preflight.warning {
-        tracing::warn!("{w}");
-    }
-    for w in &warnings {
-        tracing::warn!("{w}");
-    }
-    let preflight_warning = lp.preflight.warning.clone();
-    let instance = resolved.stack.instance.clone();
-    let bin_dir = match &args.bin_dir {
-        Some(d) => d.clone(),
-        None => children::own_bin_dir()?,
-    };
-    children::build_if_run_by_cargo(&bin_dir);
-    // A relative driver path is relative to where `se3 run` was started.
-    let plant = match &resolved.stack.plant {
-        PlantChoice::Driver(p) => PlantChoice::Driver(
-            std::path::absolute(p).with_context(|| format!("stack.plant = {:?}", p.display()))?,
-        ),
-        other => other.clone(),
-    };
-    children::check_binaries_for(&bin_dir, &plant)?;
-    let stack = children::processes(&plant);
-    let vehicle = children::vehicle(&plant);
-    let supervisor = resolved
-        .scenario
-        .supervisor
-        .validate(args.restart, &plant)
-        .context("invalid [supervisor]")?;
-    if plant != PlantChoice::Sim && resolved.passthrough() {
-        anyhow::bail!(
-            "estimator.kind = \"passthrough\" forwards the simulator's truth; with stack.plant = {:?} set estimator.kind = \"filter\"",
-            resolved.stack.plant
-        );
-    }
-    Ok(Plan {
-        resolved,
-        lp,
-        last_tick,
-        duration_s,
-        warnings,
-        preflight_warning,
-        instance,
-        bin_dir,
-        plant,
-        stack,
-        vehicle,
-        supervisor,
-    })
 }
 
-/// As [`launch`], with a `[latency]` table for the children (`se3 latency`:
-/// wait strategy, scheduling, timing logs, injected delay).
-pub fn launch_with(
-    args: &RunArgs,
-    latency: Option<&se3_node::latency::LatencyConfig>,
-    shutdown: &AtomicBool,
-) -> Result<RunOutcome> {
-    logging::quiet_iceoryx_logs();
-    let Plan {
-        resolved,
-        lp,
-        last_tick,
-        duration_s,
-        warnings,
-        preflight_warning,
-        instance,
-        bin_dir,
-        plant,
-        stack,
-        vehicle,
-        supervisor,
-    } = plan(args, latency)?;
+/// How a run is ending: its failures, the children that died on their own, the exit code.
+#[derive(Default)]
+struct Ending {
+    failures: Vec<String>,
+    unexpected: HashMap<ProcessKind, String>,
+    exit_code: i32,
+}
 
-    // From here on there is something to stop and clean up: a stop signal
-    // sets `shutdown` instead of ending the process.
-    se3_node::process::defer_stop();
-    resolve::remove_stale_run_files();
-    // Dropped after every iceoryx2 object below: removes the domain's
-    // `global_mgmt` file of a run's own prefix once no node is left.
-    let _domain = DomainCleanup(resolved.stack.iceoryx_prefix.clone());
-    let iox = channel::iceoryx_config(resolved.stack.iceoryx_prefix.as_deref())?;
-    let node = channel::create_node::<ipc::Service>(&iox, &instance, ProcessKind::Launcher)?;
-    // Clean up what killed processes of an earlier run left behind, and refuse a live instance.
-    let mut peers = PeerWatch::new(&instance, Duration::from_millis(200));
-    peers.poll_now(&node, |e| {
-        tracing::info!("cleaned up after an earlier run: {e}")
-    });
-    if let Some(kind) = stack.iter().find(|k| peers.is_alive(**k)) {
-        anyhow::bail!(
-            "instance {instance:?} is already running ({} is alive); stop it or use --instance",
-            kind.executable()
-        );
+impl Ending {
+    fn fail(&mut self, why: String, exit_code: i32) {
+        self.failures.push(why);
+        self.exit_code = exit_code;
     }
-    let mut rec = Recorder::<ipc::Service>::new(&node, &instance, last_tick)?;
-    let recording = start_recording(args, &resolved, &node, &mut rec)?;
-    let channels = Connections::open(&node, &instance)?;
-    let mut control_out =
-        channel::open_channel::<ipc::Service, RunControl>(&node, &instance)?.outlet()?;
+}
 
-    let config_path = resolve::resolved_path(&instance);
-    // A driver that may be restarted keeps its tick epoch next to the config.
-    let epoch_file = supervisor
-        .restarts_driver()
-        .then(|| children::epoch_file_for(&config_path));
-    // Both files go when this function returns, on every path.
-    let _run_files = resolve::RunFiles::new(config_path.clone(), epoch_file.clone());
-    if let Some(f) = &epoch_file {
-        let _ = std::fs::remove_file(f);
+/// One run of the stack, in phases: [`Stack::start`] (plan and preflight, then the
+/// launcher's node, recorder and ports, and the children spawned), [`Stack::connect`],
+/// [`Stack::fly`], [`Stack::stop`], [`Stack::summarise`]. Dropped on any way out, it
+/// stops the children first and removes the run's iceoryx2 domain last.
+pub struct Stack {
+    // Fields drop in this order: the children before the launcher's ports and node,
+    // the domain's management file after every iceoryx2 object.
+    kids: Children,
+    _run_files: resolve::RunFiles,
+    control_out: se3_node::ports::Outlet<ipc::Service, RunControl>,
+    channels: watch::Connections,
+    recording: Option<crate::record::Recording>,
+    recording_report: Option<crate::record::RecordingReport>,
+    rec: Recorder<ipc::Service>,
+    peers: PeerWatch,
+    node: iceoryx2::node::Node<ipc::Service>,
+    _domain: watch::DomainCleanup,
+    plan: Plan,
+    ending: Ending,
+    heartbeat: watch::HeartbeatWatch,
+    /// Every process reported and every stream is connected.
+    connected: bool,
+    /// The vehicle publishes no truth (a real vehicle): the estimate is recorded in its place.
+    truth_from_estimate: bool,
+    /// When the children were spawned (the connect phase began).
+    spawned_at: Instant,
+    /// When the `Start` went out (else when the connect phase ended), and the flight's wall time.
+    wall_start: Instant,
+    wall_s: f64,
+    /// CPU time each child spent flying.
+    cpu_flying: HashMap<ProcessKind, f64>,
+}
+
+impl Stack {
+    /// Plans and preflights the run, opens the launcher's node, recorder and ports
+    /// (cleaning up after earlier runs, refusing a live instance), writes the resolved
+    /// config and spawns the children. From here on a stop signal sets the shutdown
+    /// flag the later phases watch instead of ending the process.
+    pub fn start(
+        args: &RunArgs,
+        latency: Option<&se3_node::latency::LatencyConfig>,
+    ) -> Result<Self> {
+        logging::quiet_iceoryx_logs();
+        let plan = Plan::new(args, latency)?;
+        se3_node::process::defer_stop();
+        resolve::remove_stale_run_files();
+        let instance = &plan.instance;
+        let domain = watch::DomainCleanup(plan.resolved.stack.iceoryx_prefix.clone());
+        let iox = channel::iceoryx_config(plan.resolved.stack.iceoryx_prefix.as_deref())?;
+        let node = channel::create_node::<ipc::Service>(&iox, instance, ProcessKind::Launcher)?;
+        // Clean up what killed processes of an earlier run left behind, and refuse a live instance.
+        let mut peers = PeerWatch::new(instance, Duration::from_millis(200));
+        peers.poll_now(&node, |e| {
+            tracing::info!("cleaned up after an earlier run: {e}")
+        });
+        if let Some(kind) = plan.processes.iter().find(|k| peers.is_alive(**k)) {
+            anyhow::bail!(
+                "instance {instance:?} is already running ({} is alive); stop it or use --instance",
+                kind.executable()
+            );
+        }
+        let mut rec = Recorder::<ipc::Service>::new(&node, instance, plan.last_tick)?;
+        let recording = start_recording(args, &plan.resolved, &node, &mut rec)?;
+        let channels = watch::Connections::open(&node, instance)?;
+        let control_out =
+            channel::open_channel::<ipc::Service, RunControl>(&node, instance)?.outlet()?;
+
+        let config_path = resolve::resolved_path(instance);
+        // A driver that may be restarted keeps its tick epoch next to the config.
+        let epoch_file = plan
+            .supervisor
+            .restarts_driver()
+            .then(|| children::epoch_file_for(&config_path));
+        // Both files go when the stack is dropped, on every path.
+        let run_files = resolve::RunFiles::new(config_path.clone(), epoch_file.clone());
+        if let Some(f) = &epoch_file {
+            let _ = std::fs::remove_file(f);
+        }
+        plan.resolved.write(&config_path)?;
+        let kids = Children::spawn(&Launch {
+            bin_dir: plan.bin_dir.clone(),
+            config: config_path,
+            lockstep: plan.lockstep,
+            busy_poll: args.busy_poll,
+            cpu: plan.cpu,
+            plant: plan.plant.clone(),
+            plant_args: plan.resolved.stack.plant_args.clone(),
+            epoch_file,
+            quiet: args.quiet,
+        })?;
+        for (kind, pid) in kids.pids() {
+            tracing::info!(process = kind.executable(), pid, "started");
+        }
+        let now = Instant::now();
+        Ok(Self {
+            kids,
+            _run_files: run_files,
+            control_out,
+            channels,
+            recording,
+            recording_report: None,
+            rec,
+            peers,
+            node,
+            _domain: domain,
+            plan,
+            ending: Ending::default(),
+            heartbeat: watch::HeartbeatWatch::default(),
+            connected: false,
+            truth_from_estimate: false,
+            spawned_at: now,
+            wall_start: now,
+            wall_s: 0.0,
+            cpu_flying: HashMap::new(),
+        })
     }
-    resolved.write(&config_path)?;
-    let lockstep = args.lockstep;
-    let clock = if lockstep { "lockstep" } else { "realtime" };
-    // Spinning processes must not share a CPU in realtime: no pinning with --busy-poll
-    // there. In lockstep one process works at a time, and pollers that yield hand the
-    // one CPU over without a wake-up.
-    let cpu = if args.busy_poll && !lockstep {
-        None
-    } else {
-        resolved.stack.cpu_for(lockstep)
-    };
-    let mut kids = Children::spawn(&Launch {
-        bin_dir: bin_dir.clone(),
-        config: config_path.clone(),
-        lockstep,
-        busy_poll: args.busy_poll,
-        cpu,
-        plant: plant.clone(),
-        plant_args: resolved.stack.plant_args.clone(),
-        epoch_file: epoch_file.clone(),
-        quiet: args.quiet,
-    })?;
-    for (kind, pid) in kids.pids() {
-        tracing::info!(process = kind.executable(), pid, "started");
+
+    /// The connect phase: until every process reported and every service has its
+    /// publishers and subscribers (true), or a child died, a stop signal came or
+    /// `stack.startup_timeout_ms` passed (false, with the reason on record). Also finds
+    /// whether the vehicle publishes no truth (a driver of a real vehicle: the estimate
+    /// is recorded in its place).
+    pub fn connect(&mut self, shutdown: &AtomicBool) -> Result<bool> {
+        let processes = self.plan.processes;
+        let sim = self.plan.plant == PlantChoice::Sim;
+        let passthrough = self.plan.resolved.passthrough();
+        let startup_timeout = self.plan.resolved.stack.startup_timeout;
+        let rec = &mut self.rec;
+        let ending = &mut self.ending;
+        let connected = loop {
+            rec.drain()?;
+            for (kind, status, by_us) in self.kids.poll_exits() {
+                if !by_us {
+                    let what = children::describe(&status);
+                    ending.failures.push(format!(
+                        "{} exited during startup: {what}",
+                        kind.executable()
+                    ));
+                    ending.unexpected.insert(kind, what);
+                }
+            }
+            if !ending.unexpected.is_empty() {
+                ending.exit_code = EXIT_CHILD_DIED;
+                break false;
+            }
+            if shutdown.load(Ordering::Relaxed) {
+                ending.exit_code = EXIT_INTERRUPTED;
+                break false;
+            }
+            let reported = processes.iter().all(|k| rec.status(*k).is_some());
+            if reported {
+                // Every process has opened its ports by its first status: a driver
+                // without truth publisher has no ground truth (a real vehicle).
+                self.truth_from_estimate = !sim && self.channels.truth.publishers() == 0;
+            }
+            if reported
+                && self
+                    .channels
+                    .ready(passthrough, sim, !self.truth_from_estimate)
+            {
+                break true;
+            }
+            if self.spawned_at.elapsed() > startup_timeout {
+                let missing: Vec<_> = processes
+                    .iter()
+                    .filter(|k| rec.status(**k).is_none())
+                    .map(|k| k.executable())
+                    .collect();
+                ending.fail(
+                    format!(
+                        "the stack did not connect within stack.startup_timeout_ms = {:.0} ms (no status from: {missing:?})",
+                        startup_timeout.as_secs_f64() * 1e3
+                    ),
+                    EXIT_NOT_CONNECTED,
+                );
+                break false;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        };
+        self.connected = connected;
+        self.wall_start = Instant::now();
+        Ok(connected)
     }
-    let mut failures: Vec<String> = Vec::new();
-    let mut exit_code = 0;
-    let mut unexpected: HashMap<ProcessKind, String> = HashMap::new();
 
-    // How the run ends, filled by the connect and fly phases.
-    let mut ending = Ending {
-        failures: &mut failures,
-        unexpected: &mut unexpected,
-        exit_code: &mut exit_code,
-    };
-    // Wait until every process reported and every service is connected.
-    let start_wait = Instant::now();
-    let (connected, truth_from_estimate) = connect(
-        &mut rec,
-        &mut kids,
-        &channels,
-        &ConnectSpec {
-            stack,
-            sim: plant == PlantChoice::Sim,
-            passthrough: resolved.passthrough(),
-            startup_timeout: resolved.stack.startup_timeout,
-        },
-        &mut ending,
-        shutdown,
-    )?;
-
-    let mut heartbeat = HeartbeatWatch::default();
-    let mut wall_start = Instant::now();
-    let mut cpu_at_stop: HashMap<ProcessKind, f64> = HashMap::new();
-    if connected {
-        if truth_from_estimate {
+    /// The fly phase: sends `Start`, then records until the recording is complete, a
+    /// stop signal, a wall-clock limit (no first tick, a silent vehicle, a realtime run
+    /// far past its duration) or a dead child (kept recording until the plant's failsafe
+    /// is on record). Paces the lockstep plant on the recorder (`Progress`), shows the
+    /// live line, restarts children by the supervisor's policy and watches heartbeats
+    /// and peers.
+    pub fn fly(&mut self, shutdown: &AtomicBool) -> Result<()> {
+        if self.truth_from_estimate {
             tracing::warn!(
                 "the driver publishes no truth: recording the estimate in its place (the tracking figures are against the estimate)"
             );
-            rec.set_truth_from_estimate(true);
+            self.rec.set_truth_from_estimate(true);
         }
         tracing::info!(
-            instance,
-            clock,
-            ticks = last_tick,
-            cpu = ?cpu,
+            instance = self.plan.instance,
+            clock = self.plan.clock(),
+            ticks = self.plan.last_tick,
+            cpu = ?self.plan.cpu,
             "stack connected in {:.0} ms: starting",
-            start_wait.elapsed().as_secs_f64() * 1e3
+            self.spawned_at.elapsed().as_secs_f64() * 1e3
         );
-        let cpu0: HashMap<ProcessKind, f64> = kids
+        let cpu0: HashMap<ProcessKind, f64> = self
+            .kids
             .pids()
             .into_iter()
-            .filter_map(|(k, pid)| Some((k, cpu_seconds(pid)?)))
+            .filter_map(|(k, pid)| Some((k, live::cpu_seconds(pid)?)))
             .collect();
-        control_out.publish(
+        self.control_out.publish(
             RunControl {
                 command: ControlCommand::Start.into(),
                 ..Default::default()
@@ -573,457 +646,323 @@ pub fn launch_with(
             0,
             0,
         )?;
-        wall_start = Instant::now();
-        fly(
-            &FlySpec {
-                lockstep,
-                quiet: args.quiet,
-                stack,
-                vehicle,
-                duration_s,
-                last_tick,
-                start_wait,
-                wall_start,
-            },
-            &resolved,
-            &lp,
-            &supervisor,
-            &mut rec,
-            &mut kids,
-            &mut control_out,
-            &mut peers,
-            &node,
-            &mut heartbeat,
-            &mut ending,
-            shutdown,
-        )?;
-        for (kind, pid) in kids.pids() {
-            if let (Some(now), Some(before)) = (cpu_seconds(pid), cpu0.get(&kind)) {
-                cpu_at_stop.insert(kind, now - before);
+        self.wall_start = Instant::now();
+        let flown = self.record_flight(shutdown);
+        for (kind, pid) in self.kids.pids() {
+            if let (Some(now), Some(before)) = (live::cpu_seconds(pid), cpu0.get(&kind)) {
+                self.cpu_flying.insert(kind, now - before);
             }
         }
-    }
-    let wall = wall_start.elapsed().as_secs_f64();
-    kids.stop(Duration::from_secs(1));
-    // Statuses sent on the way out, then a cleanup of whatever a killed child left.
-    std::thread::sleep(Duration::from_millis(20));
-    rec.drain()?;
-    let recording = recording.map(|r| {
-        let report = r.finish(&rec.detach_tap());
-        if let Some(e) = &report.error {
-            tracing::error!("the recording failed: {e}");
-        }
-        report
-    });
-    let cleanup = node.try_cleanup_dead_nodes();
-    if cleanup.cleanups > 0 || cleanup.failed_cleanups > 0 {
-        tracing::info!(
-            cleanups = cleanup.cleanups,
-            failed = cleanup.failed_cleanups,
-            "dead-node cleanup"
-        );
+        flown
     }
 
-    // The outcome.
-    let built = rec.records(&lp);
-    let base = built
-        .summary
-        .as_ref()
-        .map(|s| s.finish(wall))
-        .context("no summary")?;
-    let exits: BTreeMap<u32, String> = kids
-        .list
-        .iter()
-        .filter_map(|c| Some((c.kind as u32, children::describe(&c.exit?))))
-        .collect();
-    let processes = kids
-        .list
-        .iter()
-        .map(|c| ProcessRecord {
-            exit: exits.get(&(c.kind as u32)).cloned(),
-            unexpected: unexpected.contains_key(&c.kind),
-            cpu_seconds: cpu_at_stop.get(&c.kind).copied(),
-            status: rec.status(c.kind).copied().unwrap_or_default(),
-            restarts: kids.restart_count(c.kind),
-            heartbeat_misses: heartbeat.misses(c.kind),
-            ..ProcessRecord::new(c.kind, c.child.id())
-        })
-        .collect();
-    let own = rec.own_counters();
-    let failsafe_latency_ms = rec.last_failsafe_entry.and_then(|t| {
-        let c = rec.last_command_before(t.header.publish_time_ns)?;
-        Some(
-            t.header
-                .publish_time_ns
-                .saturating_sub(c.header.publish_time_ns) as f64
-                * 1e-6,
-        )
-    });
-    let mut summary = summary::summarise(RunRecord {
-        base,
-        preflight: lp.preflight.clone(),
-        warnings,
-        wall_s: wall,
-        dt_s: lp.dt,
-        processes,
-        vehicle: rec.status(vehicle).copied().unwrap_or_default(),
-        estimator: rec
-            .status(ProcessKind::Estimator)
-            .copied()
-            .unwrap_or_default(),
-        own: (own.received, own.rejected, own.lost),
-        tick_span: rec.tick_span(),
-        loop_latencies_us: rec.loop_latencies_us(),
-        hops: rec.hop_latencies_us(),
-        failsafe_latency_ms,
-        estimator_position_rms_m: built.estimator_position_rms_m,
-        ticks_missing: built.ticks_missing,
-        truth_from_estimate,
-        lockstep,
-        pinned_cpu: cpu,
-        instance,
-        seed: resolved.run.seed,
-        connected,
-        failures,
-        restarts: kids
-            .restarts
-            .iter()
-            .map(|(k, pid, how)| format!("{} pid {pid}: {how}", k.executable()))
-            .collect(),
-        recording,
-    });
-    // A run that went to its end (or was ended by a wall-clock limit) is judged.
-    if connected && matches!(exit_code, 0 | EXIT_FLIGHT_FAILED) {
-        let verdict = verdict::flight_failures(&summary);
-        for f in &verdict {
-            tracing::error!("the flight failed: {f}");
-        }
-        summary.failures.extend(verdict);
-    }
-    if exit_code == 0 && !summary.failures.is_empty() {
-        exit_code = EXIT_FLIGHT_FAILED;
-    }
-    Ok(RunOutcome {
-        summary,
-        records: built.records,
-        extra: built.extra,
-        exit_code,
-        preflight_warning,
-    })
-}
-
-/// What the connect phase waits for.
-struct ConnectSpec {
-    stack: &'static [ProcessKind],
-    /// The simulated plant (else a driver).
-    sim: bool,
-    passthrough: bool,
-    startup_timeout: Duration,
-}
-
-/// How a run is ending: its failures, the children that died on their own, the exit code.
-struct Ending<'a> {
-    failures: &'a mut Vec<String>,
-    unexpected: &'a mut HashMap<ProcessKind, String>,
-    exit_code: &'a mut i32,
-}
-
-/// The connect phase: until every process reported and every service has its
-/// publishers and subscribers (true), or a child died, a stop signal came or
-/// `stack.startup_timeout_ms` passed (false, with the reason in `ending`). Also says
-/// whether the vehicle publishes no truth (a driver of a real vehicle: the estimate is
-/// recorded in its place).
-fn connect(
-    rec: &mut Recorder<ipc::Service>,
-    kids: &mut Children,
-    channels: &Connections,
-    spec: &ConnectSpec,
-    ending: &mut Ending,
-    shutdown: &AtomicBool,
-) -> Result<(bool, bool)> {
-    let start_wait = Instant::now();
-    let stack = spec.stack;
-    let mut truth_from_estimate = false;
-    let connected = loop {
-        rec.drain()?;
-        for (kind, status, by_us) in kids.poll_exits() {
-            if !by_us {
-                let what = children::describe(&status);
-                ending.failures.push(format!(
-                    "{} exited during startup: {what}",
-                    kind.executable()
-                ));
-                ending.unexpected.insert(kind, what);
+    /// The loop of [`Stack::fly`].
+    fn record_flight(&mut self, shutdown: &AtomicBool) -> Result<()> {
+        let plan = &self.plan;
+        let (lockstep, processes, vehicle) = (plan.lockstep, plan.processes, plan.vehicle);
+        let (duration_s, last_tick) = (plan.duration_s, plan.last_tick);
+        let (resolved, lp, supervisor) = (&plan.resolved, &plan.lp, &plan.supervisor);
+        let (rec, kids, ending) = (&mut self.rec, &mut self.kids, &mut self.ending);
+        let wall_start = self.wall_start;
+        let mut live = live::LiveLine {
+            quiet: plan.quiet,
+            tty: std::io::stderr().is_terminal(),
+            next: Instant::now() + Duration::from_secs(1),
+            last_tick: 0,
+            last_at: Instant::now(),
+        };
+        let mut stop_at: Option<Instant> = None;
+        let mut pending_restarts: Vec<(ProcessKind, Instant)> = Vec::new();
+        self.heartbeat.deadline_ns = (resolved.stack.status_period * 5)
+            .max(Duration::from_millis(500))
+            .as_nanos() as u64;
+        let mut progress_sent: Option<u64> = None;
+        // The newest tick recorded and when it was first seen.
+        let mut last_seen: (Option<u64>, Instant) = (None, Instant::now());
+        let mut finished_at: Option<Instant> = None;
+        // After a child died: keep recording until the plant's failsafe is on record
+        // (plus a little), or at most `grace` on a loaded machine.
+        let grace = (resolved.stack.command_timeout * 50).max(Duration::from_secs(1));
+        let after_failsafe = Duration::from_millis(100);
+        let mut failsafe_seen_at: Option<Instant> = None;
+        // The newest tick when a child was found dead: the failsafe it causes comes later.
+        let mut died_at_tick = u64::MAX;
+        // Lockstep paces the plant on the recorder's `Progress`: drain often. In
+        // realtime nothing waits for the launcher, and its queues hold 16 s:
+        // draining every 50 ms keeps its wake-ups (and CPU) low.
+        let poll_period = Duration::from_millis(if lockstep { 10 } else { 50 });
+        loop {
+            rec.drain()?;
+            if lockstep
+                && let Some(c) = rec.contiguous()
+                && progress_sent != Some(c)
+            {
+                let msg = RunControl {
+                    command: ControlCommand::Progress.into(),
+                    tick: c,
+                    ..Default::default()
+                };
+                self.control_out.publish(msg, c, 0)?;
+                progress_sent = Some(c);
             }
-        }
-        if !ending.unexpected.is_empty() {
-            *ending.exit_code = EXIT_CHILD_DIED;
-            break false;
-        }
-        if shutdown.load(Ordering::Relaxed) {
-            *ending.exit_code = EXIT_INTERRUPTED;
-            break false;
-        }
-        if stack.iter().all(|k| rec.status(*k).is_some()) {
-            // Every process has opened its ports by its first status: a driver
-            // without truth publisher has no ground truth (a real vehicle).
-            truth_from_estimate = !spec.sim && channels.truth.publishers() == 0;
-        }
-        if stack.iter().all(|k| rec.status(*k).is_some())
-            && channels.ready(spec.passthrough, spec.sim, !truth_from_estimate)
-        {
-            break true;
-        }
-        if start_wait.elapsed() > spec.startup_timeout {
-            let missing: Vec<_> = stack
-                .iter()
-                .filter(|k| rec.status(**k).is_none())
-                .map(|k| k.executable())
-                .collect();
-            ending.failures.push(format!(
-                "the stack did not connect within stack.startup_timeout_ms = {:.0} ms (no status from: {missing:?})",
-                spec.startup_timeout.as_secs_f64() * 1e3
-            ));
-            *ending.exit_code = EXIT_NOT_CONNECTED;
-            break false;
-        }
-        std::thread::sleep(Duration::from_millis(5));
-    };
-    Ok((connected, truth_from_estimate))
-}
-
-/// What the fly phase needs to know of the run.
-#[derive(Clone, Copy)]
-struct FlySpec {
-    lockstep: bool,
-    quiet: bool,
-    stack: &'static [ProcessKind],
-    vehicle: ProcessKind,
-    duration_s: f64,
-    last_tick: u64,
-    /// When the connect phase began (the vehicle's first tick is due within the start-up limit).
-    start_wait: Instant,
-    /// When the `Start` went out.
-    wall_start: Instant,
-}
-
-/// The fly phase: from the `Start` until the recording is complete, a stop signal, a
-/// wall-clock limit (no first tick, a silent vehicle, a realtime run far past its
-/// duration) or a dead child (kept recording until the plant's failsafe is on record).
-/// Records, paces the lockstep plant on the recorder (`Progress`), shows the live line,
-/// restarts children by the supervisor's policy and watches heartbeats and peers.
-#[allow(clippy::too_many_arguments)]
-fn fly(
-    spec: &FlySpec,
-    resolved: &Resolved,
-    lp: &Loop,
-    supervisor: &supervisor::Supervisor,
-    rec: &mut Recorder<ipc::Service>,
-    kids: &mut Children,
-    control_out: &mut se3_node::ports::Outlet<ipc::Service, RunControl>,
-    peers: &mut PeerWatch,
-    node: &iceoryx2::node::Node<ipc::Service>,
-    heartbeat: &mut HeartbeatWatch,
-    ending: &mut Ending,
-    shutdown: &AtomicBool,
-) -> Result<()> {
-    let FlySpec {
-        lockstep,
-        quiet,
-        stack,
-        vehicle,
-        duration_s,
-        last_tick,
-        start_wait,
-        wall_start,
-    } = *spec;
-    let mut live = LiveLine {
-        quiet,
-        tty: std::io::stderr().is_terminal(),
-        next: Instant::now() + Duration::from_secs(1),
-        last_tick: 0,
-        last_at: Instant::now(),
-    };
-    let mut stop_at: Option<Instant> = None;
-    let mut pending_restarts: Vec<(ProcessKind, Instant)> = Vec::new();
-    heartbeat.deadline_ns = (resolved.stack.status_period * 5)
-        .max(Duration::from_millis(500))
-        .as_nanos() as u64;
-    let mut progress_sent: Option<u64> = None;
-    // The newest tick recorded and when it was first seen.
-    let mut last_seen: (Option<u64>, Instant) = (None, Instant::now());
-    let mut finished_at: Option<Instant> = None;
-    // After a child died: keep recording until the plant's failsafe is on record
-    // (plus a little), or at most `grace` on a loaded machine.
-    let grace = (resolved.stack.command_timeout * 50).max(Duration::from_secs(1));
-    let after_failsafe = Duration::from_millis(100);
-    let mut failsafe_seen_at: Option<Instant> = None;
-    // The newest tick when a child was found dead: the failsafe it causes comes later.
-    let mut died_at_tick = u64::MAX;
-    // Lockstep paces the plant on the recorder's `Progress`: drain often. In
-    // realtime nothing waits for the launcher, and its queues hold 16 s:
-    // draining every 50 ms keeps its wake-ups (and CPU) low.
-    let poll_period = Duration::from_millis(if lockstep { 10 } else { 50 });
-    loop {
-        rec.drain()?;
-        if lockstep
-            && let Some(c) = rec.contiguous()
-            && progress_sent != Some(c)
-        {
-            let msg = RunControl {
-                command: ControlCommand::Progress.into(),
-                tick: c,
-                ..Default::default()
-            };
-            control_out.publish(msg, c, 0)?;
-            progress_sent = Some(c);
-        }
-        let failsafe = rec
-            .status(vehicle)
-            .is_some_and(|s| s.mode == u32::from(Mode::Failsafe));
-        live.show(rec, lp, stack, failsafe);
-        if rec.complete() {
-            break;
-        }
-        if shutdown.load(Ordering::Relaxed) {
-            ending.failures.push(se3_node::process::stop_description());
-            *ending.exit_code = EXIT_INTERRUPTED;
-            break;
-        }
-        // Wall-clock limits: the vehicle must start ticking, keep ticking, and
-        // (realtime) finish about on time.
-        let newest = rec.newest_truth().map(|t| t.header.tick);
-        if newest != last_seen.0 {
-            last_seen = (newest, Instant::now());
-        }
-        if stop_at.is_none() {
-            let limit_ms = |d: Duration| d.as_secs_f64() * 1e3;
-            let silence = resolved.stack.silence_timeout;
-            let why = match newest {
-                None if start_wait.elapsed() > resolved.stack.startup_timeout => Some((
-                    format!(
-                        "no tick from {} within stack.startup_timeout_ms = {:.0} ms of starting the stack \
-                         (is its simulator or device there?)",
-                        vehicle.executable(),
-                        limit_ms(resolved.stack.startup_timeout)
-                    ),
-                    EXIT_NOT_CONNECTED,
-                )),
-                Some(k) if last_seen.1.elapsed() > silence => Some((
-                    format!(
-                        "no new tick from {} for {:.0} ms after tick {k} (stack.silence_timeout_ms = {:.0}): \
-                         the vehicle or its simulator went silent",
-                        vehicle.executable(),
-                        limit_ms(last_seen.1.elapsed()),
-                        limit_ms(silence)
-                    ),
-                    EXIT_FLIGHT_FAILED,
-                )),
-                _ if !lockstep
-                    && wall_start.elapsed().as_secs_f64() > duration_s + silence.as_secs_f64() =>
-                {
-                    Some((
-                        format!(
-                            "the realtime run of {duration_s} s is still not done after {:.1} s \
-                             (stack.silence_timeout_ms = {:.0} past its duration), at tick {} of {last_tick}",
-                            wall_start.elapsed().as_secs_f64(),
-                            limit_ms(silence),
-                            newest.unwrap_or(0)
-                        ),
-                        EXIT_FLIGHT_FAILED,
-                    ))
-                }
-                _ => None,
-            };
-            if let Some((why, code)) = why {
-                tracing::error!("{why}");
-                ending.failures.push(why);
-                *ending.exit_code = code;
+            let failsafe = rec
+                .status(vehicle)
+                .is_some_and(|s| s.mode == u32::from(Mode::Failsafe));
+            live.show(rec, lp, processes, failsafe);
+            if rec.complete() {
                 break;
             }
-        }
-        for (kind, status, by_us) in kids.poll_exits() {
-            if by_us {
-                continue;
+            if shutdown.load(Ordering::Relaxed) {
+                ending.fail(se3_node::process::stop_description(), EXIT_INTERRUPTED);
+                break;
             }
-            let what = children::describe(&status);
-            let n = kids.restart_count(kind);
-            let why = match supervisor.decide(kind, n, Instant::now()) {
-                supervisor::Decision::RestartAt(at) => {
-                    tracing::warn!(
-                        "{} died: {what}; restarting it in {:.0} ms ({}/{})",
-                        kind.executable(),
-                        at.saturating_duration_since(Instant::now()).as_secs_f64() * 1e3,
-                        n + 1,
-                        supervisor.max_restarts
-                    );
-                    pending_restarts.push((kind, at));
+            // Wall-clock limits: the vehicle must start ticking, keep ticking, and
+            // (realtime) finish about on time.
+            let newest = rec.newest_truth().map(|t| t.header.tick);
+            if newest != last_seen.0 {
+                last_seen = (newest, Instant::now());
+            }
+            if stop_at.is_none() {
+                let limit_ms = |d: Duration| d.as_secs_f64() * 1e3;
+                let silence = resolved.stack.silence_timeout;
+                let why = match newest {
+                    None if self.spawned_at.elapsed() > resolved.stack.startup_timeout => Some((
+                        format!(
+                            "no tick from {} within stack.startup_timeout_ms = {:.0} ms of starting the stack \
+                             (is its simulator or device there?)",
+                            vehicle.executable(),
+                            limit_ms(resolved.stack.startup_timeout)
+                        ),
+                        EXIT_NOT_CONNECTED,
+                    )),
+                    Some(k) if last_seen.1.elapsed() > silence => Some((
+                        format!(
+                            "no new tick from {} for {:.0} ms after tick {k} (stack.silence_timeout_ms = {:.0}): \
+                             the vehicle or its simulator went silent",
+                            vehicle.executable(),
+                            limit_ms(last_seen.1.elapsed()),
+                            limit_ms(silence)
+                        ),
+                        EXIT_FLIGHT_FAILED,
+                    )),
+                    _ if !lockstep
+                        && wall_start.elapsed().as_secs_f64()
+                            > duration_s + silence.as_secs_f64() =>
+                    {
+                        Some((
+                            format!(
+                                "the realtime run of {duration_s} s is still not done after {:.1} s \
+                                 (stack.silence_timeout_ms = {:.0} past its duration), at tick {} of {last_tick}",
+                                wall_start.elapsed().as_secs_f64(),
+                                limit_ms(silence),
+                                newest.unwrap_or(0)
+                            ),
+                            EXIT_FLIGHT_FAILED,
+                        ))
+                    }
+                    _ => None,
+                };
+                if let Some((why, code)) = why {
+                    tracing::error!("{why}");
+                    ending.fail(why, code);
+                    break;
+                }
+            }
+            for (kind, status, by_us) in kids.poll_exits() {
+                if by_us {
                     continue;
                 }
-                supervisor::Decision::GiveUp => String::new(),
-                supervisor::Decision::Exhausted => {
-                    format!(" (after {n} restarts, the limit)")
-                }
-            };
-            {
+                let what = children::describe(&status);
+                let n = kids.restart_count(kind);
+                let why = match supervisor.decide(kind, n, Instant::now()) {
+                    supervisor::Decision::RestartAt(at) => {
+                        tracing::warn!(
+                            "{} died: {what}; restarting it in {:.0} ms ({}/{})",
+                            kind.executable(),
+                            at.saturating_duration_since(Instant::now()).as_secs_f64() * 1e3,
+                            n + 1,
+                            supervisor.max_restarts
+                        );
+                        pending_restarts.push((kind, at));
+                        continue;
+                    }
+                    supervisor::Decision::GiveUp => String::new(),
+                    supervisor::Decision::Exhausted => {
+                        format!(" (after {n} restarts, the limit)")
+                    }
+                };
                 tracing::error!("{} died: {what}{why}", kind.executable());
-                ending
-                    .failures
-                    .push(format!("{} died: {what}{why}", kind.executable()));
+                ending.fail(
+                    format!("{} died: {what}{why}", kind.executable()),
+                    EXIT_CHILD_DIED,
+                );
                 ending.unexpected.insert(kind, what);
-                *ending.exit_code = EXIT_CHILD_DIED;
                 // Keep recording briefly so the plant's reaction (failsafe) is on record.
                 stop_at.get_or_insert(Instant::now() + grace);
                 died_at_tick = died_at_tick.min(rec.newest_truth().map_or(0, |t| t.header.tick));
             }
-        }
-        let now = Instant::now();
-        for (kind, _) in pending_restarts.iter().filter(|(_, at)| *at <= now) {
-            // A driver resumes after the newest tick recorded (drained above).
-            match kids.respawn(*kind, rec.contiguous()) {
-                Ok(pid) => tracing::warn!("restarted {} as pid {pid}", kind.executable()),
-                Err(e) => {
-                    tracing::error!("{e:#}");
-                    ending.failures.push(format!("{e:#}"));
-                    *ending.exit_code = EXIT_CHILD_DIED;
-                    stop_at.get_or_insert(now);
+            let now = Instant::now();
+            for (kind, _) in pending_restarts.iter().filter(|(_, at)| *at <= now) {
+                // A driver resumes after the newest tick recorded (drained above).
+                match kids.respawn(*kind, rec.contiguous()) {
+                    Ok(pid) => tracing::warn!("restarted {} as pid {pid}", kind.executable()),
+                    Err(e) => {
+                        tracing::error!("{e:#}");
+                        ending.fail(format!("{e:#}"), EXIT_CHILD_DIED);
+                        stop_at.get_or_insert(now);
+                    }
                 }
             }
-        }
-        pending_restarts.retain(|(_, at)| *at > now);
-        let pending: Vec<ProcessKind> = pending_restarts.iter().map(|(k, _)| *k).collect();
-        heartbeat.check(rec, stack, |k| {
-            ending.unexpected.contains_key(&k) || pending.contains(&k)
-        });
-        peers.poll(node, |e| tracing::warn!("peer lost: {e}"));
-        if stop_at.is_some()
-            && rec
-                .last_failsafe_entry
-                .is_some_and(|t| t.header.tick > died_at_tick)
-        {
-            failsafe_seen_at.get_or_insert(Instant::now());
-        }
-        if stop_at.is_some_and(|t| Instant::now() >= t)
-            || failsafe_seen_at.is_some_and(|t| t.elapsed() >= after_failsafe)
-        {
-            break;
-        }
-        if rec
-            .status(vehicle)
-            .is_some_and(|s| s.mode == u32::from(Mode::Finished))
-        {
-            // The plant is done; the last command may still be on its way.
-            if finished_at.get_or_insert(Instant::now()).elapsed() > Duration::from_secs(2) {
-                ending
-                    .failures
-                    .push("the last tick's command never arrived".to_string());
+            pending_restarts.retain(|(_, at)| *at > now);
+            let pending: Vec<ProcessKind> = pending_restarts.iter().map(|(k, _)| *k).collect();
+            self.heartbeat.check(rec, processes, |k| {
+                ending.unexpected.contains_key(&k) || pending.contains(&k)
+            });
+            self.peers
+                .poll(&self.node, |e| tracing::warn!("peer lost: {e}"));
+            if stop_at.is_some()
+                && rec
+                    .last_failsafe_entry
+                    .is_some_and(|t| t.header.tick > died_at_tick)
+            {
+                failsafe_seen_at.get_or_insert(Instant::now());
+            }
+            if stop_at.is_some_and(|t| Instant::now() >= t)
+                || failsafe_seen_at.is_some_and(|t| t.elapsed() >= after_failsafe)
+            {
                 break;
             }
+            if rec
+                .status(vehicle)
+                .is_some_and(|s| s.mode == u32::from(Mode::Finished))
+            {
+                // The plant is done; the last command may still be on its way.
+                if finished_at.get_or_insert(Instant::now()).elapsed() > Duration::from_secs(2) {
+                    ending
+                        .failures
+                        .push("the last tick's command never arrived".to_string());
+                    break;
+                }
+            }
+            std::thread::sleep(poll_period);
         }
-        std::thread::sleep(poll_period);
+        live.finish();
+        Ok(())
     }
-    live.finish();
-    Ok(())
+
+    /// The stop phase: stops the children (SIGINT, then SIGKILL after a second),
+    /// records what they sent on the way out, finishes the recording and cleans up
+    /// what a killed child left in shared memory.
+    pub fn stop(&mut self) -> Result<()> {
+        self.wall_s = self.wall_start.elapsed().as_secs_f64();
+        self.kids.stop(Duration::from_secs(1));
+        // Statuses sent on the way out, then a cleanup of whatever a killed child left.
+        std::thread::sleep(Duration::from_millis(20));
+        self.rec.drain()?;
+        if let Some(r) = self.recording.take() {
+            let report = r.finish(&self.rec.detach_tap());
+            if let Some(e) = &report.error {
+                tracing::error!("the recording failed: {e}");
+            }
+            self.recording_report = Some(report);
+        }
+        let cleanup = self.node.try_cleanup_dead_nodes();
+        if cleanup.cleanups > 0 || cleanup.failed_cleanups > 0 {
+            tracing::info!(
+                cleanups = cleanup.cleanups,
+                failed = cleanup.failed_cleanups,
+                "dead-node cleanup"
+            );
+        }
+        Ok(())
+    }
+
+    /// The last phase: the records, the summary ([`summary::summarise`]) and the
+    /// verdict ([`verdict::flight_failures`]) of a stopped stack; the exit code.
+    pub fn summarise(mut self) -> Result<RunOutcome> {
+        let (rec, kids, plan) = (&self.rec, &self.kids, &self.plan);
+        let built = rec.records(&plan.lp);
+        let base = built
+            .summary
+            .as_ref()
+            .map(|s| s.finish(self.wall_s))
+            .context("no summary")?;
+        let processes = kids
+            .list
+            .iter()
+            .map(|c| ProcessRecord {
+                exit: c.exit.as_ref().map(children::describe),
+                unexpected: self.ending.unexpected.contains_key(&c.kind),
+                cpu_seconds: self.cpu_flying.get(&c.kind).copied(),
+                status: rec.status(c.kind).copied().unwrap_or_default(),
+                restarts: kids.restart_count(c.kind),
+                heartbeat_misses: self.heartbeat.misses(c.kind),
+                ..ProcessRecord::new(c.kind, c.child.id())
+            })
+            .collect();
+        let own = rec.own_counters();
+        let failsafe_latency_ms = rec.last_failsafe_entry.and_then(|t| {
+            let c = rec.last_command_before(t.header.publish_time_ns)?;
+            Some(
+                t.header
+                    .publish_time_ns
+                    .saturating_sub(c.header.publish_time_ns) as f64
+                    * 1e-6,
+            )
+        });
+        let mut summary = summary::summarise(RunRecord {
+            base,
+            preflight: plan.lp.preflight.clone(),
+            warnings: plan.warnings.clone(),
+            wall_s: self.wall_s,
+            dt_s: plan.lp.dt,
+            processes,
+            vehicle: rec.status(plan.vehicle).copied().unwrap_or_default(),
+            estimator: rec
+                .status(ProcessKind::Estimator)
+                .copied()
+                .unwrap_or_default(),
+            own: (own.received, own.rejected, own.lost),
+            tick_span: rec.tick_span(),
+            loop_latencies_us: rec.loop_latencies_us(),
+            hops: rec.hop_latencies_us(),
+            failsafe_latency_ms,
+            estimator_position_rms_m: built.estimator_position_rms_m,
+            ticks_missing: built.ticks_missing,
+            truth_from_estimate: self.truth_from_estimate,
+            lockstep: plan.lockstep,
+            pinned_cpu: plan.cpu,
+            instance: plan.instance.clone(),
+            seed: plan.resolved.run.seed,
+            connected: self.connected,
+            failures: std::mem::take(&mut self.ending.failures),
+            restarts: kids
+                .restarts
+                .iter()
+                .map(|(k, pid, how)| format!("{} pid {pid}: {how}", k.executable()))
+                .collect(),
+            recording: self.recording_report.take(),
+        });
+        let mut exit_code = self.ending.exit_code;
+        // A run that went to its end (or was ended by a wall-clock limit) is judged.
+        if self.connected && matches!(exit_code, 0 | EXIT_FLIGHT_FAILED) {
+            let verdict = verdict::flight_failures(&summary);
+            for f in &verdict {
+                tracing::error!("the flight failed: {f}");
+            }
+            summary.failures.extend(verdict);
+        }
+        if exit_code == 0 && !summary.failures.is_empty() {
+            exit_code = EXIT_FLIGHT_FAILED;
+        }
+        Ok(RunOutcome {
+            summary,
+            records: built.records,
+            extra: built.extra,
+            exit_code,
+            preflight_warning: plan.preflight_warning.clone(),
+        })
+    }
 }
 
 /// `--record`/`--foxglove`: starts the writer and taps the recorder. Lockstep
@@ -1082,110 +1021,5 @@ impl std::fmt::Display for ProcessReport {
             self.lost,
             self.late
         )
-    }
-}
-
-/// Removes the `global_mgmt` file of the iceoryx2 domain `stack.iceoryx_prefix`
-/// (`None`: iceoryx2's shared default, never touched) when dropped, if no node
-/// of the domain is left ([`shm::remove_domain_if_unused`]).
-struct DomainCleanup(Option<String>);
-
-impl Drop for DomainCleanup {
-    fn drop(&mut self) {
-        if let Some(prefix) = &self.0
-            && shm::remove_domain_if_unused(prefix)
-        {
-            tracing::debug!("removed the iceoryx2 domain {prefix}");
-        }
-    }
-}
-
-/// The launcher's heartbeat deadline on every child's `status` while the run goes on.
-#[derive(Default)]
-struct HeartbeatWatch {
-    deadline_ns: u64,
-    /// Per process slot: silent now, and silences so far.
-    silent: [bool; 8],
-    misses: [u64; 8],
-}
-
-impl HeartbeatWatch {
-    fn check(
-        &mut self,
-        rec: &Recorder<ipc::Service>,
-        stack: &[ProcessKind],
-        excused: impl Fn(ProcessKind) -> bool,
-    ) {
-        let now = monotonic_ns();
-        for &k in stack {
-            let i = k as usize % 8;
-            let rx = rec.status_rx_ns(k);
-            let silent_for = now.saturating_sub(rx);
-            let silent = rx > 0 && silent_for > self.deadline_ns && !excused(k);
-            if silent && !self.silent[i] {
-                self.misses[i] += 1;
-                tracing::warn!(
-                    "no heartbeat from {} for {:.0} ms (stalled or hung?)",
-                    k.executable(),
-                    silent_for as f64 * 1e-6
-                );
-            } else if !silent && self.silent[i] {
-                tracing::info!("{}: heartbeat back", k.executable());
-            }
-            self.silent[i] = silent;
-        }
-    }
-
-    fn misses(&self, k: ProcessKind) -> u64 {
-        self.misses[k as usize % 8]
-    }
-}
-
-/// Handles on every pub-sub service, to see who is connected.
-struct Connections {
-    truth: channel::Channel<ipc::Service, se3_core::msg::VehicleTruth>,
-    imu: channel::Channel<ipc::Service, se3_core::msg::ImuSample>,
-    pose: channel::Channel<ipc::Service, se3_core::msg::PoseFix>,
-    estimate: channel::Channel<ipc::Service, se3_core::msg::StateEstimate>,
-    command: channel::Channel<ipc::Service, se3_core::msg::ActuatorCommand>,
-    control: channel::Channel<ipc::Service, RunControl>,
-}
-
-impl Connections {
-    fn open(
-        node: &iceoryx2::node::Node<ipc::Service>,
-        instance: &str,
-    ) -> Result<Self, error::ContractError> {
-        Ok(Self {
-            truth: channel::open_channel(node, instance)?,
-            imu: channel::open_channel(node, instance)?,
-            pose: channel::open_channel(node, instance)?,
-            estimate: channel::open_channel(node, instance)?,
-            command: channel::open_channel(node, instance)?,
-            control: channel::open_channel(node, instance)?,
-        })
-    }
-
-    /// Every stream has its publisher and its subscribers (the recorder's included;
-    /// `sim`: se3-sensors subscribes to the truth too; `truth`: a truth is published).
-    fn ready(&self, passthrough: bool, sim: bool, truth: bool) -> bool {
-        let truth_subs = if passthrough {
-            3
-        } else if sim {
-            2
-        } else {
-            1
-        };
-        let (imu_subs, pose_subs) = if passthrough { (0, 0) } else { (1, 1) };
-        (!truth || (self.truth.publishers() == 1 && self.truth.subscribers() >= truth_subs))
-            && self.imu.publishers() == 1
-            && self.imu.subscribers() >= imu_subs
-            && self.pose.publishers() == 1
-            && self.pose.subscribers() >= pose_subs
-            && self.estimate.publishers() == 1
-            && self.estimate.subscribers() >= 2
-            && self.command.publishers() == 1
-            && self.command.subscribers() >= 2
-            && self.control.subscribers() >= 1
     }
 }

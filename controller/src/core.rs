@@ -1,9 +1,15 @@
 //! The controller's per-estimate logic, no I/O: the reference at the estimate's tick,
 //! the configured law, the `HOLD` command until the estimator is initialised, and the
 //! commands of the failsafe ladder. The node ([`crate::node`]) wires it to the stack.
+//!
+//! The reference is the configured one (`[reference]`), or with `kind = "commander"` the
+//! commander's intents ([`crate::schedule`]): disarmed (zero thrust, flag `DISARMED`, the
+//! law's integrators reset) until an armed intent is due, then its trajectory.
 
 use nalgebra::{Matrix3, Vector3};
-use se3_core::msg::{ActuatorCommand, StateEstimate, command_flags, estimate_flags};
+use se3_core::msg::{
+    ActuatorCommand, StateEstimate, TrajectoryUpload, command_flags, estimate_flags,
+};
 use se3_core::time::TimeBase;
 use se3_core::{Wrench, so3};
 use se3_node::config::ResolvedConfig;
@@ -15,11 +21,20 @@ use crate::config::ControllerConfig;
 use crate::flatness;
 use crate::law::TrackingController;
 use crate::reference::{ReferenceConfig, Trajectory};
+use crate::schedule::{IntentSchedule, UploadError};
+
+/// Where the reference comes from.
+enum Source {
+    /// `[reference]`, fixed before the run.
+    Configured(Box<dyn Trajectory>),
+    /// The commander's intents.
+    Commanded(Box<IntentSchedule>),
+}
 
 /// The controller's per-message logic.
 pub struct ControllerCore {
     law: AnyController,
-    trajectory: Box<dyn Trajectory>,
+    source: Source,
     m_hat: f64,
     j_hat: Matrix3<f64>,
     g: f64,
@@ -32,6 +47,8 @@ pub struct ControllerCore {
     pub holds: u64,
     /// Reference evaluations that failed (a `HOLD` was published instead).
     pub reference_failures: u64,
+    /// Commands published as `DISARMED`.
+    pub disarmed: u64,
 }
 
 impl ControllerCore {
@@ -41,12 +58,17 @@ impl ControllerCore {
         let rc: ReferenceConfig = cfg.section("reference")?;
         let law = cc.build().map_err(|e| NodeError::Config(e.to_string()))?;
         let trajectory = rc.build().map_err(|e| NodeError::Config(e.to_string()))?;
+        let source = if rc.is_commanded() {
+            Source::Commanded(Box::default())
+        } else {
+            Source::Configured(trajectory)
+        };
         let m_hat = cc.m_hat().map_err(|e| NodeError::Config(e.to_string()))?;
         let j_hat = cc.j_hat().map_err(|e| NodeError::Config(e.to_string()))?;
         let g = cc.g().map_err(|e| NodeError::Config(e.to_string()))?;
         Ok(Self {
             law,
-            trajectory,
+            source,
             m_hat,
             j_hat,
             g,
@@ -56,7 +78,44 @@ impl ControllerCore {
             late: 0,
             holds: 0,
             reference_failures: 0,
+            disarmed: 0,
         })
+    }
+
+    /// The reference comes from the commander.
+    pub fn commanded(&self) -> bool {
+        matches!(self.source, Source::Commanded(_))
+    }
+
+    /// Queues a commander's upload until its start time (refused: counted, nothing changes;
+    /// without a commander every upload is refused).
+    pub fn on_upload(&mut self, up: &TrajectoryUpload) -> Result<(), UploadError> {
+        match &mut self.source {
+            Source::Commanded(s) => s.offer(up),
+            Source::Configured(_) => Err(UploadError::NotCommanded { id: up.id }),
+        }
+    }
+
+    /// The commander's current intent is disarmed (or there is none yet).
+    pub fn disarmed_now(&self) -> bool {
+        self.schedule().is_some_and(|s| !s.armed())
+    }
+
+    /// The commander's schedule (`None`: a configured reference).
+    pub fn schedule(&self) -> Option<&IntentSchedule> {
+        match &self.source {
+            Source::Commanded(s) => Some(s),
+            Source::Configured(_) => None,
+        }
+    }
+
+    /// The command of a disarmed vehicle: zero thrust and torque (flag `DISARMED`).
+    fn disarmed_command(&mut self) -> ActuatorCommand {
+        self.disarmed += 1;
+        ActuatorCommand {
+            flags: command_flags::DISARMED,
+            ..Default::default()
+        }
     }
 
     /// Estimates refused as bogus jumps far ahead of the stream.
@@ -134,13 +193,23 @@ impl ControllerCore {
         self.last_tick = Some(k);
         let ready = est.flags & (estimate_flags::INITIALIZED | estimate_flags::PASSTHROUGH) != 0;
         let t = self.time.time_s(k);
-        let reference = flatness::reference_sample(
-            &self.trajectory.flat_output(t),
-            t,
-            self.m_hat,
-            &self.j_hat,
-            self.g,
-        );
+        let flat = match &mut self.source {
+            Source::Configured(trajectory) => Some(trajectory.flat_output(t)),
+            Source::Commanded(schedule) => {
+                if let Some(id) = schedule.advance(self.time.time_ns(k)) {
+                    tracing::debug!(tick = k, id, armed = schedule.armed(), "new intent");
+                }
+                schedule.armed().then(|| schedule.flat_output(t)).flatten()
+            }
+        };
+        let Some(flat) = flat else {
+            // Disarmed: nothing integrates while the vehicle sits on the ground.
+            self.law.reset();
+            let mut cmd = self.disarmed_command();
+            cmd.estimate_seq = est.header.seq;
+            return Some(cmd);
+        };
+        let reference = flatness::reference_sample(&flat, t, self.m_hat, &self.j_hat, self.g);
         let mut cmd = match (ready, reference) {
             (true, Ok(reference)) => {
                 let dt = self.time.dt_s * steps as f64;
@@ -186,6 +255,71 @@ mod tests {
         };
         e.set_state(&crate::reference::PaperTrajectory::vehicle_initial_state());
         e
+    }
+
+    fn commanded_core() -> ControllerCore {
+        let cfg =
+            ResolvedConfig::parse("[reference]\nkind = \"commander\"\n", "test").expect("parses");
+        ControllerCore::from_config(&cfg, TimeBase::from_rate_hz(500.0)).expect("valid")
+    }
+
+    /// Hover at the paper's initial position from `t0_ns`, armed or not.
+    fn hover_upload(id: u64, t0_ns: u64, armed: bool) -> TrajectoryUpload {
+        let p = crate::reference::PaperTrajectory::vehicle_initial_state().rho;
+        let intent = crate::schedule::Intent {
+            id,
+            t0_ns,
+            armed,
+            trajectory: crate::trajectory::PiecewisePolynomial::new(
+                t0_ns as f64 * 1e-9,
+                &[crate::trajectory::Segment::constant(&p, 0.0, 10.0)],
+            )
+            .expect("valid"),
+        };
+        crate::schedule::to_upload(&intent)
+    }
+
+    #[test]
+    fn a_commanded_controller_is_disarmed_until_an_armed_intent_is_due() {
+        let mut c = commanded_core();
+        assert!(c.commanded() && c.disarmed_now());
+        let ready = estimate_flags::INITIALIZED;
+        let cmd = c.on_estimate(&estimate(0, ready)).expect("command");
+        assert!(cmd.has_flag(command_flags::DISARMED));
+        assert_eq!((cmd.thrust_n, cmd.torque_nm.x), (0.0, 0.0));
+        assert_eq!(cmd.validate(), Ok(()));
+        // Armed from tick 10 (20 ms at 500 Hz): disarmed before, the law's command from then.
+        c.on_upload(&hover_upload(1, 20_000_000, true))
+            .expect("queued");
+        let before = c.on_estimate(&estimate(9, ready)).expect("command");
+        assert!(before.has_flag(command_flags::DISARMED));
+        let after = c.on_estimate(&estimate(10, ready)).expect("command");
+        assert!(!after.has_flag(command_flags::DISARMED));
+        assert!(after.thrust_n > 0.0);
+        // Disarmed again from tick 20.
+        c.on_upload(&hover_upload(2, 40_000_000, false))
+            .expect("queued");
+        assert!(
+            c.on_estimate(&estimate(20, ready))
+                .expect("command")
+                .has_flag(command_flags::DISARMED)
+        );
+        assert_eq!(c.disarmed, 3);
+        assert_eq!(c.schedule().map(|s| s.switches), Some(2));
+    }
+
+    #[test]
+    fn a_configured_reference_refuses_uploads() {
+        let mut c = core();
+        assert!(!c.commanded() && !c.disarmed_now());
+        assert!(matches!(
+            c.on_upload(&hover_upload(1, 0, true)),
+            Err(UploadError::NotCommanded { id: 1 })
+        ));
+        let cmd = c
+            .on_estimate(&estimate(0, estimate_flags::INITIALIZED))
+            .expect("command");
+        assert!(!cmd.has_flag(command_flags::DISARMED));
     }
 
     #[test]

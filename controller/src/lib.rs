@@ -20,6 +20,8 @@
 //! - [`validate`]: [`ConfigError`] and the checks every table uses.
 //! - [`recovery`]: the least excursion a recovery from a start can have under the
 //!   law's structure (thrust floor, bounded `u`).
+//! - [`schedule`]: the commander's intents (`reference.kind = "commander"`): queued until
+//!   their start time, then flown; disarmed until the first armed one.
 //! - [`ladder`]: the failsafe ladder for a stale estimate (`[failsafe]`):
 //!   hold → descend → motors off.
 //!
@@ -47,6 +49,7 @@ pub mod node;
 pub mod recovery;
 pub mod reference;
 pub mod remark11;
+pub mod schedule;
 pub mod trajectory;
 pub mod validate;
 

@@ -27,21 +27,113 @@
 //! published for it: in lockstep the plant then times out into its failsafe).
 //! Until the estimator reports `INITIALIZED`, the controller holds `m̂ g` thrust
 //! and zero torque (flag `HOLD`) and does not advance the law's integrators.
+//!
+//! With `reference.kind = "commander"` it also reads the commander's `trajectory` uploads
+//! (queued until their start, [`crate::schedule`]) before every estimate, and in lockstep
+//! it handles estimate `k` only once the commander's `mission` status says it has handled
+//! estimate `k − L` (`L` = the commander's lead in ticks): every upload due by tick `k` was
+//! decided by then and is in the queue, so a mission flies the same way on every run. A
+//! commander silent for `stack.lockstep_timeout_ms` is reported once and no longer waited
+//! for (the plant's lockstep timeout and the ladder keep their roles).
 
 use std::sync::atomic::AtomicBool;
 use std::time::Duration;
 
 use iceoryx2::prelude::*;
-use se3_core::msg::{ActuatorCommand, ClockMode, Header, Mode, ProcessKind, StateEstimate, Status};
+use se3_core::msg::Message;
+use se3_core::msg::{
+    ActuatorCommand, ClockMode, Header, MissionStatus, Mode, ProcessKind, StateEstimate, Status,
+    TrajectoryUpload,
+};
 use se3_core::time::monotonic_ns;
 use se3_core::topics::PIPELINE_BUFFER;
 use se3_node::context::{NodeContext, NodeError};
-use se3_node::ports::{InletCounters, Outlet, StatusReporter};
+use se3_node::ports::{Inlet, InletCounters, Outlet, StatusReporter};
 use se3_node::scaffold::{self, DEFAULT_WAIT, Scaffold, Stage};
 use se3_node::{os, timing};
 
 use crate::core::ControllerCore;
 use crate::ladder::{CommandClock, FailsafeConfig, Ladder, LadderParams, Rung, Transition};
+
+/// The commander's inputs of a controller that flies its intents.
+struct CommanderInputs<S: Service> {
+    trajectory_in: Inlet<S, TrajectoryUpload>,
+    mission_in: Inlet<S, MissionStatus>,
+    /// Lockstep: wait for the commander's status of estimate `k − lag_ticks`.
+    gate: Option<Gate>,
+    /// The newest estimate tick the commander has handled.
+    acked: Option<u64>,
+}
+
+/// The lockstep wait for the commander (see the module doc).
+struct Gate {
+    lag_ticks: u64,
+    timeout: Duration,
+    /// The commander went silent: not waited for until it reports again.
+    lost: bool,
+    waits: u64,
+}
+
+impl<S: Service> CommanderInputs<S> {
+    fn drain_mission(&mut self) -> Result<(), NodeError> {
+        while let Some(m) = self.mission_in.take()? {
+            self.acked = Some(self.acked.map_or(m.header.tick, |a| a.max(m.header.tick)));
+            if let Some(g) = &mut self.gate
+                && g.lost
+            {
+                tracing::info!(tick = m.header.tick, "the commander reports again");
+                g.lost = false;
+            }
+        }
+        Ok(())
+    }
+
+    /// Lockstep: until the commander has handled estimate `k − lag`, or its timeout.
+    fn wait_for_commander(&mut self, k: u64) -> Result<(), NodeError> {
+        self.drain_mission()?;
+        let Some(gate) = &self.gate else {
+            return Ok(());
+        };
+        let (lag, timeout) = (gate.lag_ticks, gate.timeout);
+        let needed = |acked: Option<u64>| k <= lag || acked.is_some_and(|a| a + lag >= k);
+        if gate.lost || needed(self.acked) {
+            return Ok(());
+        }
+        let start = std::time::Instant::now();
+        while !needed(self.acked) {
+            let left = timeout.saturating_sub(start.elapsed());
+            if left.is_zero() {
+                tracing::warn!(
+                    tick = k,
+                    acked = ?self.acked,
+                    "no mission status from se3-commander for {:.0} ms: flying on without waiting for it",
+                    timeout.as_secs_f64() * 1e3
+                );
+                if let Some(g) = &mut self.gate {
+                    g.lost = true;
+                }
+                break;
+            }
+            self.mission_in.wait(left.min(Duration::from_millis(10)))?;
+            self.drain_mission()?;
+        }
+        if let Some(g) = &mut self.gate {
+            g.waits += 1;
+        }
+        Ok(())
+    }
+
+    /// The uploads that arrived, into the core's schedule (refusals logged and counted there).
+    fn drain_uploads(&mut self, core: &mut ControllerCore) -> Result<(), NodeError> {
+        while let Some(up) = self.trajectory_in.take()? {
+            match core.on_upload(&up) {
+                Ok(()) => tracing::debug!(id = up.id, t0_ns = up.t0_ns, "trajectory queued"),
+                Err(e) => tracing::warn!("trajectory upload refused: {e}"),
+            }
+        }
+        Ok(())
+    }
+}
 
 /// The controller's wiring: its core, the failsafe ladder and the command outlet.
 struct ControllerStage<S: Service> {
@@ -51,6 +143,8 @@ struct ControllerStage<S: Service> {
     command_out: Outlet<S, ActuatorCommand>,
     /// `se3 latency`'s injected delay before each command, ns (0: none).
     delay_ns: u64,
+    /// With `reference.kind = "commander"`.
+    commander: Option<CommanderInputs<S>>,
 }
 
 impl<S: Service> Stage<S> for ControllerStage<S> {
@@ -73,6 +167,13 @@ impl<S: Service> Stage<S> for ControllerStage<S> {
         })
     }
 
+    fn clear_other_inputs(&mut self) -> Result<bool, NodeError> {
+        if let Some(c) = &self.commander {
+            c.mission_in.clear_events()?;
+        }
+        Ok(false)
+    }
+
     fn on_upstream_dead(&mut self, now_ns: u64, sc: &mut Scaffold<S>) -> Result<(), NodeError> {
         if let Some(t) = self.ladder.on_publisher_dead(now_ns) {
             ladder_step(&t, &mut sc.status, self.clock.last_estimate_tick())?;
@@ -88,6 +189,10 @@ impl<S: Service> Stage<S> for ControllerStage<S> {
     ) -> Result<Option<Header>, NodeError> {
         if self.ladder.active() {
             self.core.resume(self.ladder.rung() == Rung::MotorsOff);
+        }
+        if let Some(c) = &mut self.commander {
+            c.wait_for_commander(est.header.tick)?;
+            c.drain_uploads(&mut self.core)?;
         }
         let mut sent = None;
         if let Some(cmd) = self.core.on_estimate(est) {
@@ -114,7 +219,9 @@ impl<S: Service> Stage<S> for ControllerStage<S> {
         while let Some(t) = self.ladder.poll(now_ns) {
             ladder_step(&t, &mut sc.status, self.clock.last_estimate_tick())?;
         }
+        // A disarmed vehicle gets no failsafe thrust: the plant's watchdog keeps it at zero.
         if let Some(w) = self.ladder.wrench(self.core.hover_thrust_n())
+            && !self.core.disarmed_now()
             && let Some((k, seq_e)) = self.clock.due(now_ns)
         {
             let cmd = self.core.failsafe_command(&w, seq_e);
@@ -126,12 +233,28 @@ impl<S: Service> Stage<S> for ControllerStage<S> {
 
     fn report(&self, c: &InletCounters, s: &mut Status) {
         scaffold::report_input(s, c, self.core.rejected_jumps(), self.core.late);
+        if let (Some(inputs), Some(schedule)) = (&self.commander, self.core.schedule()) {
+            let t = inputs.trajectory_in.counters();
+            s.received += t.received;
+            s.rejected += t.rejected + schedule.refused;
+            s.lost += t.lost;
+        }
         s.published = self.command_out.published();
     }
 
     fn summary(&self) -> String {
+        let commanded = match (&self.commander, self.core.schedule()) {
+            (Some(inputs), Some(schedule)) => format!(
+                ", intents flown {}, uploads refused {}, disarmed commands {}, waits for the commander {}",
+                schedule.switches,
+                schedule.refused,
+                self.core.disarmed,
+                inputs.gate.as_ref().map_or(0, |g| g.waits)
+            ),
+            _ => String::new(),
+        };
         format!(
-            ", holds {}, failsafe entries {}",
+            ", holds {}, failsafe entries {}{commanded}",
             self.core.holds, self.ladder.entries
         )
     }
@@ -187,12 +310,35 @@ where
             "failsafe ladder off (lockstep: the plant's lockstep timeout rules)"
         );
     }
+    let commander = if core.commanded() {
+        let lag_ticks = crate::schedule::lead_ticks(ctx.time.dt_s);
+        tracing::info!(
+            lag_ticks,
+            "flying the commander's intents: disarmed until the first armed one"
+        );
+        Some(CommanderInputs {
+            trajectory_in: scaffold
+                .channel::<TrajectoryUpload>()?
+                .polled_inlet(TrajectoryUpload::TOPIC.qos().max_buffer_size)?,
+            mission_in: scaffold.inlet::<MissionStatus>(PIPELINE_BUFFER)?,
+            gate: (!realtime).then_some(Gate {
+                lag_ticks,
+                timeout: ctx.stack.lockstep_timeout,
+                lost: false,
+                waits: 0,
+            }),
+            acked: None,
+        })
+    } else {
+        None
+    };
     let stage = ControllerStage {
         core,
         ladder,
         clock: CommandClock::new(ctx.time.dt_ns),
         command_out,
         delay_ns: timing.params.controller_delay_ns,
+        commander,
     };
     scaffold::run_stage(ctx, scaffold, estimate_in, stage, timing, shutdown)
 }

@@ -13,6 +13,7 @@
 //! | `circle`    | [`Circle`]         | `c + r [cos ωt, sin ωt, 0]`, `ω = 2π / period`   | fixed or tangent    |
 //! | `lissajous` | [`Lissajous`]      | `c_i + a_i sin(w_i t + φ_i)` per axis            | 0                   |
 //! | `waypoints` | [`PiecewisePolynomial`] | minimum snap through the waypoints, from rest | given per waypoint |
+//! | `commander` | [`crate::schedule::IntentSchedule`] | the commander's uploads at run time (missions) | per upload |
 //!
 //! [`ReferenceConfig`] is the `[reference]` table of a scenario file
 //! (`kind = "paper"` by default); [`ReferenceConfig::build`] validates it.
@@ -272,6 +273,10 @@ pub enum ReferenceConfig {
         #[serde(default)]
         segment_durations_s: Option<Vec<f64>>,
     },
+    /// The commander's uploads (`se3-commander` flies missions, `se3 cmd` sends requests):
+    /// the controller starts disarmed (zero thrust) and flies each intent from its start
+    /// time ([`crate::schedule`]). Only a stack with a commander flies it.
+    Commander {},
 }
 
 /// One `[[reference.waypoints]]` entry.
@@ -433,6 +438,11 @@ fn waypoints_trajectory(
 
 impl ReferenceConfig {
     /// Validates the table and builds the trajectory.
+    /// The reference comes from the commander at run time (`kind = "commander"`).
+    pub fn is_commanded(&self) -> bool {
+        matches!(self, ReferenceConfig::Commander {})
+    }
+
     pub fn build(&self) -> Result<Box<dyn Trajectory>, ConfigError> {
         Ok(match *self {
             ReferenceConfig::Waypoints {
@@ -449,6 +459,11 @@ impl ReferenceConfig {
                 segment_durations_s.as_deref(),
             )?),
             ReferenceConfig::Paper {} => Box::new(PaperTrajectory),
+            // Never flown as such: the controller flies the commander's intents, disarmed
+            // until the first one (the origin is what a preflight samples).
+            ReferenceConfig::Commander {} => Box::new(Hover {
+                position: Vector3::zeros(),
+            }),
             ReferenceConfig::Hover { position_m } => Box::new(Hover {
                 position: finite_vec("reference.position_m", position_m)?,
             }),

@@ -40,7 +40,7 @@ use crate::state::{RigidBodyState, Wrench};
 use crate::topics::Topic;
 
 /// Version of this contract; part of every type name and a service attribute.
-pub const CONTRACT_VERSION: u32 = 3;
+pub const CONTRACT_VERSION: u32 = 4;
 
 /// Physical ranges outside of which a message is rejected.
 pub mod limits {
@@ -155,7 +155,7 @@ fn check_range(field: &'static str, value: f64, min: f64, max: f64) -> Result<()
 /// A 3-vector of `f64` (units and frame given by the field that holds it).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::Vec3/3")]
+#[type_name("se3::Vec3/4")]
 pub struct Vec3 {
     pub x: f64,
     pub y: f64,
@@ -201,7 +201,7 @@ impl From<Vec3> for Vector3<f64> {
 /// A unit quaternion `w + x i + y j + z k` (Hamilton), rotating body (FRD) to world (NED).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
-#[type_name("se3::Quaternion/3")]
+#[type_name("se3::Quaternion/4")]
 pub struct Quaternion {
     pub w: f64,
     pub x: f64,
@@ -273,7 +273,7 @@ impl From<UnitQuaternion<f64>> for Quaternion {
 /// The first field of every message.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, ZeroCopySend)]
-#[type_name("se3::Header/3")]
+#[type_name("se3::Header/4")]
 pub struct Header {
     /// Per-publisher sequence number, +1 per message; a gap is a lost message.
     pub seq: u64,
@@ -340,7 +340,7 @@ pub mod truth_flags {
 /// describe the rotors' initial state (hover thrust `m g / 4` each).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::VehicleTruth/3")]
+#[type_name("se3::VehicleTruth/4")]
 pub struct VehicleTruth {
     pub header: Header,
     /// Position ρ, NED, m.
@@ -455,7 +455,7 @@ pub mod imu_flags {
 /// onboard AHRS attitude when one is due (its own, lower rate).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::ImuSample/3")]
+#[type_name("se3::ImuSample/4")]
 pub struct ImuSample {
     pub header: Header,
     /// Measured body angular rate, FRD, rad/s.
@@ -505,7 +505,7 @@ impl_message!(ImuSample, Topic::Imu);
 /// at `measured_time_ns` (0.1 s before in the paper's scenario), 100 Hz.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::PoseFix/3")]
+#[type_name("se3::PoseFix/4")]
 pub struct PoseFix {
     pub header: Header,
     /// When the position was measured (run time base), ns; `≤ header.sample_time_ns`.
@@ -553,7 +553,7 @@ pub mod estimate_flags {
 /// `estimate`: the full state the controller needs, at tick `header.tick`, 500 Hz.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::StateEstimate/3")]
+#[type_name("se3::StateEstimate/4")]
 pub struct StateEstimate {
     pub header: Header,
     /// Position ρ̂, NED, m.
@@ -643,14 +643,17 @@ pub mod command_flags {
     /// last estimate's). Thrust `m̂ g` (hold), `descend_thrust_ratio · m̂ g`
     /// (descend) or zero (motors off), always zero torque. See docs/failsafe.md.
     pub const FAILSAFE: u32 = 1 << 3;
-    pub const ALL: u32 = ROTORS_VALID | THRUST_FLOOR_HIT | HOLD | FAILSAFE;
+    /// The commander's intent is disarmed: zero thrust and torque; a driver disarms its
+    /// vehicle's motors (MAVLink: `SAFETY_ARMED` cleared).
+    pub const DISARMED: u32 = 1 << 4;
+    pub const ALL: u32 = ROTORS_VALID | THRUST_FLOOR_HIT | HOLD | FAILSAFE | DISARMED;
 }
 
 /// `command`: the actuator command derived from estimate `header.tick`, one
 /// per estimate (500 Hz). Exactly one publisher (the controller).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::ActuatorCommand/3")]
+#[type_name("se3::ActuatorCommand/4")]
 pub struct ActuatorCommand {
     pub header: Header,
     /// Collective thrust f ≥ 0, N, along body −z.
@@ -761,6 +764,8 @@ u32_enum!(
         /// A hardware or external-simulator driver in place of `se3-plant` +
         /// `se3-sensors` (publishes `imu` and `pose`, subscribes `command`).
         Driver = 7 => "driver",
+        /// The flight state machine (`se3-commander`).
+        Commander = 8 => "commander",
     }
 );
 
@@ -775,6 +780,7 @@ impl ProcessKind {
             ProcessKind::Launcher => "se3",
             ProcessKind::Other => "other",
             ProcessKind::Driver => "driver",
+            ProcessKind::Commander => "se3-commander",
         }
     }
 }
@@ -822,7 +828,7 @@ u32_enum!(
 /// since start.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::Status/3")]
+#[type_name("se3::Status/4")]
 pub struct Status {
     /// `tick` = the last tick the process handled.
     pub header: Header,
@@ -911,7 +917,7 @@ pub const RECORDER_WINDOW_TICKS: u64 = 4096;
 /// `control`: launcher to plant: `Start`, then `Progress`; shutdown is by signal.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::RunControl/3")]
+#[type_name("se3::RunControl/4")]
 pub struct RunControl {
     pub header: Header,
     /// [`ControlCommand`].
@@ -928,6 +934,337 @@ impl RunControl {
     }
 }
 impl_message!(RunControl, Topic::Control);
+
+// ---------------------------------------------------------------------------
+// Missions: the commander's references and state, the operator's requests
+// ---------------------------------------------------------------------------
+
+/// Largest number of segments of a [`TrajectoryUpload`].
+pub const TRAJECTORY_MAX_SEGMENTS: usize = 32;
+/// Coefficients per axis of a [`TrajectorySegment`] (degree 9).
+pub const TRAJECTORY_COEFFICIENTS: usize = 10;
+/// Longest segment accepted, s (a hold at the end of a mission lasts up to an hour).
+pub const TRAJECTORY_MAX_SEGMENT_S: f64 = 3600.0;
+
+/// One segment of a piecewise-polynomial reference: per axis (`x, y, z` NED in m, then the
+/// heading `ψ` in rad) the coefficients `c_0 … c_9` of `p(s) = Σ c_i sⁱ` in the normalised
+/// time `s = (t − t_k) / duration_s ∈ [0, 1]` (docs/controller-math.md, "Piecewise-polynomial
+/// references").
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
+#[type_name("se3::TrajectorySegment/4")]
+pub struct TrajectorySegment {
+    /// Duration, s (> 0).
+    pub duration_s: f64,
+    /// `[x, y, z, ψ]`, each `c_0 … c_9`.
+    pub coefficients: [[f64; TRAJECTORY_COEFFICIENTS]; 4],
+}
+
+/// `trajectory`: commander to controller: what to fly from `t0_ns` on (on the stack's time
+/// base, `tick · dt`): armed (fly the reference) or disarmed (zero thrust at the actuator),
+/// and the reference as `n_segments` polynomial segments from `t0_ns`; before the first
+/// segment's start and after the last one's end the reference holds its end points at rest.
+/// Published when the intent changes; exactly one publisher (the commander). The controller
+/// switches at the first tick at or after `t0_ns`; ids increase by one per intent.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
+#[type_name("se3::TrajectoryUpload/4")]
+pub struct TrajectoryUpload {
+    pub header: Header,
+    /// The commander's id of this intent (1, 2, …).
+    pub id: u64,
+    /// When the controller switches to it, ns on the stack's time base.
+    pub t0_ns: u64,
+    /// 1: armed (fly the reference), 0: disarmed (zero thrust).
+    pub armed: u32,
+    /// Segments used, 1 ..= [`TRAJECTORY_MAX_SEGMENTS`].
+    pub n_segments: u32,
+    pub segments: [TrajectorySegment; TRAJECTORY_MAX_SEGMENTS],
+}
+
+impl TrajectoryUpload {
+    /// The segments in use.
+    pub fn used_segments(&self) -> &[TrajectorySegment] {
+        &self.segments[..(self.n_segments as usize).min(TRAJECTORY_MAX_SEGMENTS)]
+    }
+
+    pub fn validate(&self) -> Result<(), Invalid> {
+        if self.armed > 1 {
+            return Err(Invalid::UnknownValue {
+                field: "trajectory.armed",
+                value: self.armed,
+            });
+        }
+        if self.n_segments == 0 || self.n_segments as usize > TRAJECTORY_MAX_SEGMENTS {
+            return Err(Invalid::OutOfRange {
+                field: "trajectory.n_segments",
+                value: f64::from(self.n_segments),
+                limit: TRAJECTORY_MAX_SEGMENTS as f64,
+            });
+        }
+        for s in self.used_segments() {
+            check_range(
+                "trajectory.segments.duration_s",
+                s.duration_s,
+                1e-6,
+                TRAJECTORY_MAX_SEGMENT_S,
+            )?;
+            for c in s.coefficients.iter().flatten() {
+                check_scalar("trajectory.segments.coefficients", *c, limits::POSITION_M)?;
+            }
+        }
+        Ok(())
+    }
+}
+impl_message!(TrajectoryUpload, Topic::Trajectory);
+
+u32_enum!(
+    /// The commander's flight state, as published in [`MissionStatus`].
+    FlightMode, "mission.state" {
+        /// On the ground, zero thrust.
+        Disarmed = 1 => "disarmed",
+        /// On the ground, armed: the controller holds the vehicle where it stands.
+        Armed = 2 => "armed",
+        TakingOff = 3 => "taking_off",
+        /// At rest in the air.
+        Holding = 4 => "holding",
+        /// Flying a trajectory (goto, waypoints).
+        Flying = 5 => "flying",
+        Landing = 6 => "landing",
+        /// On the ground after a landing (disarmed next).
+        Landed = 7 => "landed",
+        /// Emergency stop: zero thrust, latched until a disarm at rest.
+        Emergency = 8 => "emergency",
+    }
+);
+
+/// `mission`: the commander's state: after every estimate it handles in lockstep (the
+/// controller waits for it, so a mission flies deterministically), in realtime at the
+/// status rate and on every change.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
+#[type_name("se3::MissionStatus/4")]
+pub struct MissionStatus {
+    /// `tick`: the last estimate's tick the commander has handled.
+    pub header: Header,
+    /// [`FlightMode`].
+    pub state: u32,
+    /// 1: the current intent is armed.
+    pub armed: u32,
+    /// Id of the newest [`TrajectoryUpload`] published (0: none yet).
+    pub trajectory_id: u64,
+    /// Operator requests accepted and refused so far.
+    pub accepted: u64,
+    pub refused: u64,
+}
+
+impl MissionStatus {
+    pub fn flight_mode(&self) -> Result<FlightMode, Invalid> {
+        FlightMode::try_from(self.state)
+    }
+
+    pub fn validate(&self) -> Result<(), Invalid> {
+        self.flight_mode()?;
+        if self.armed > 1 {
+            return Err(Invalid::UnknownValue {
+                field: "mission.armed",
+                value: self.armed,
+            });
+        }
+        Ok(())
+    }
+}
+impl_message!(MissionStatus, Topic::Mission);
+
+u32_enum!(
+    /// What an [`OperatorRequest`] asks the commander for.
+    RequestKind, "request.kind" {
+        Arm = 1 => "arm",
+        /// Take off to `height_m` above the ground.
+        Takeoff = 2 => "takeoff",
+        /// Fly to `position_m` (and `yaw_rad` when `has_yaw`).
+        Goto = 3 => "goto",
+        /// Fly through `waypoints[..n_waypoints]`.
+        Waypoints = 4 => "waypoints",
+        Hold = 5 => "hold",
+        Land = 6 => "land",
+        Disarm = 7 => "disarm",
+        /// Emergency stop: zero thrust at once, in any state.
+        Estop = 8 => "estop",
+    }
+);
+
+/// Largest number of waypoints of an [`OperatorRequest`].
+pub const REQUEST_MAX_WAYPOINTS: usize = 32;
+
+/// One waypoint of an [`OperatorRequest`].
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
+#[type_name("se3::RequestWaypoint/4")]
+pub struct RequestWaypoint {
+    /// NED, m.
+    pub position_m: Vec3,
+    /// Heading there, rad (only with `has_yaw`).
+    pub yaw_rad: f64,
+    /// Time to stand still there, s (≥ 0).
+    pub hold_s: f64,
+    /// 1: `yaw_rad` is given.
+    pub has_yaw: u32,
+    pub reserved: u32,
+}
+
+/// The operator's request to the commander (`se3 cmd`, a ground-station bridge), on the
+/// request-response service `operator`; answered by one [`RequestReply`].
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
+#[type_name("se3::OperatorRequest/4")]
+pub struct OperatorRequest {
+    pub header: Header,
+    /// [`RequestKind`].
+    pub kind: u32,
+    /// `Goto`: 1 when `yaw_rad` is given.
+    pub has_yaw: u32,
+    /// `Takeoff`: height above the ground, m.
+    pub height_m: f64,
+    /// `Goto`: target, NED, m.
+    pub position_m: Vec3,
+    /// `Goto`: heading, rad.
+    pub yaw_rad: f64,
+    /// `Goto`/`Waypoints`: cruise speed and acceleration, m/s and m/s² (0: the commander's default).
+    pub speed_m_s: f64,
+    pub acceleration_m_s2: f64,
+    /// `Waypoints`: count used.
+    pub n_waypoints: u32,
+    pub reserved: u32,
+    pub waypoints: [RequestWaypoint; REQUEST_MAX_WAYPOINTS],
+}
+
+impl OperatorRequest {
+    pub fn request_kind(&self) -> Result<RequestKind, Invalid> {
+        RequestKind::try_from(self.kind)
+    }
+
+    /// The waypoints in use.
+    pub fn used_waypoints(&self) -> &[RequestWaypoint] {
+        &self.waypoints[..(self.n_waypoints as usize).min(REQUEST_MAX_WAYPOINTS)]
+    }
+
+    pub fn validate(&self) -> Result<(), Invalid> {
+        let kind = self.request_kind()?;
+        check_scalar("request.height_m", self.height_m, limits::POSITION_M)?;
+        self.position_m
+            .check("request.position_m", limits::POSITION_M)?;
+        check_scalar("request.yaw_rad", self.yaw_rad, 100.0)?;
+        check_range(
+            "request.speed_m_s",
+            self.speed_m_s,
+            0.0,
+            limits::VELOCITY_M_S,
+        )?;
+        check_range(
+            "request.acceleration_m_s2",
+            self.acceleration_m_s2,
+            0.0,
+            limits::SPECIFIC_FORCE_M_S2,
+        )?;
+        if self.n_waypoints as usize > REQUEST_MAX_WAYPOINTS {
+            return Err(Invalid::OutOfRange {
+                field: "request.n_waypoints",
+                value: f64::from(self.n_waypoints),
+                limit: REQUEST_MAX_WAYPOINTS as f64,
+            });
+        }
+        if kind == RequestKind::Waypoints && self.n_waypoints == 0 {
+            return Err(Invalid::Inconsistent {
+                field: "request.n_waypoints",
+                reason: "a waypoints request needs at least one waypoint",
+            });
+        }
+        for w in self.used_waypoints() {
+            w.position_m
+                .check("request.waypoints.position_m", limits::POSITION_M)?;
+            check_scalar("request.waypoints.yaw_rad", w.yaw_rad, 100.0)?;
+            check_range("request.waypoints.hold_s", w.hold_s, 0.0, 3600.0)?;
+        }
+        Ok(())
+    }
+}
+impl_message!(OperatorRequest, Topic::Operator);
+
+/// Longest reason of a [`RequestReply`], bytes of UTF-8.
+pub const REPLY_REASON_BYTES: usize = 240;
+
+/// The commander's answer to an [`OperatorRequest`]: accepted, or refused with the reason
+/// (the one precondition that failed), and the flight state after it.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
+#[type_name("se3::RequestReply/4")]
+pub struct RequestReply {
+    /// 1: accepted.
+    pub accepted: u32,
+    /// [`FlightMode`] after the request.
+    pub state: u32,
+    /// Bytes of `reason` used.
+    pub reason_len: u32,
+    pub reserved: u32,
+    /// UTF-8, `reason_len` bytes (cut at a character boundary).
+    pub reason: [u8; REPLY_REASON_BYTES],
+}
+
+impl Default for RequestReply {
+    fn default() -> Self {
+        Self {
+            accepted: 0,
+            state: 0,
+            reason_len: 0,
+            reserved: 0,
+            reason: [0; REPLY_REASON_BYTES],
+        }
+    }
+}
+
+impl RequestReply {
+    /// A reply with `reason` (cut to [`REPLY_REASON_BYTES`] at a character boundary).
+    pub fn new(accepted: bool, state: FlightMode, reason: &str) -> Self {
+        let mut end = reason.len().min(REPLY_REASON_BYTES);
+        while !reason.is_char_boundary(end) {
+            end -= 1;
+        }
+        let mut out = Self {
+            accepted: u32::from(accepted),
+            state: state.into(),
+            reason_len: end as u32,
+            ..Default::default()
+        };
+        out.reason[..end].copy_from_slice(&reason.as_bytes()[..end]);
+        out
+    }
+
+    /// The reason (empty if not valid UTF-8).
+    pub fn reason(&self) -> &str {
+        let n = (self.reason_len as usize).min(REPLY_REASON_BYTES);
+        std::str::from_utf8(&self.reason[..n]).unwrap_or("")
+    }
+
+    pub fn validate(&self) -> Result<(), Invalid> {
+        FlightMode::try_from(self.state)?;
+        if self.accepted > 1 {
+            return Err(Invalid::UnknownValue {
+                field: "reply.accepted",
+                value: self.accepted,
+            });
+        }
+        if self.reason_len as usize > REPLY_REASON_BYTES
+            || std::str::from_utf8(&self.reason[..self.reason_len as usize]).is_err()
+        {
+            return Err(Invalid::Inconsistent {
+                field: "reply.reason",
+                reason: "not UTF-8 of at most 240 bytes",
+            });
+        }
+        Ok(())
+    }
+}
 
 #[cfg(test)]
 mod tests {

@@ -19,8 +19,15 @@
 //! | `command`  | [`crate::msg::ActuatorCommand`]     | 500 Hz          | se3-controller (**1**) | plant, launcher (6)               | 8192           | safe       |
 //! | `status`   | [`crate::msg::Status`]              | 10 Hz each      | every process (8)    | launcher, monitors (4)              | 256            | safe       |
 //! | `control`  | [`crate::msg::RunControl`]          | start, 100 Hz   | launcher (2)         | plant (4)                           | 8, history 1   | safe       |
+//! | `trajectory` | [`crate::msg::TrajectoryUpload`]  | on change       | se3-commander (**1**) | controller, launcher, monitors (6) | 16, history 1  | safe       |
+//! | `mission`  | [`crate::msg::MissionStatus`]       | lockstep: every tick; realtime: 10 Hz + changes | se3-commander (1) | controller, launcher, monitors (6) | 8192 | safe |
+//! | `operator` | [`crate::msg::OperatorRequest`] → [`crate::msg::RequestReply`] | on demand | clients: `se3 cmd`, bridges (8) | server: se3-commander (1) | request-response | — |
 //!
 //! ¹ only with estimator kind `passthrough`.
+//!
+//! `trajectory` and `mission` exist only in a stack with a commander (`[reference] kind =
+//! "commander"`). `operator` is a request-response service (one reply per request), not a
+//! stream: it is opened with `se3_node::channel::open_operator`.
 //!
 //! Buffers: a subscriber chooses its own queue up to the service's maximum
 //! ([`Qos::max_buffer_size`]). The recorder (launcher) asks for the maximum,
@@ -63,6 +70,10 @@ pub enum Topic {
     Command,
     Status,
     Control,
+    Trajectory,
+    Mission,
+    /// The request-response service of the operator's requests (not a stream).
+    Operator,
 }
 
 /// Quality of service of one topic (the same for every process that opens it).
@@ -81,7 +92,8 @@ pub struct Qos {
 }
 
 impl Topic {
-    pub const ALL: [Topic; 7] = [
+    /// Every publish-subscribe topic ([`Topic::Operator`] is request-response).
+    pub const ALL: [Topic; 9] = [
         Topic::Truth,
         Topic::Imu,
         Topic::Pose,
@@ -89,6 +101,8 @@ impl Topic {
         Topic::Command,
         Topic::Status,
         Topic::Control,
+        Topic::Trajectory,
+        Topic::Mission,
     ];
 
     /// The last component of the service name.
@@ -101,6 +115,9 @@ impl Topic {
             Topic::Command => "command",
             Topic::Status => "status",
             Topic::Control => "control",
+            Topic::Trajectory => "trajectory",
+            Topic::Mission => "mission",
+            Topic::Operator => "operator",
         }
     }
 
@@ -115,7 +132,26 @@ impl Topic {
             max_borrowed: 2,
         };
         match self {
-            Topic::Truth | Topic::Imu | Topic::Pose | Topic::Estimate | Topic::Command => stream,
+            Topic::Truth
+            | Topic::Imu
+            | Topic::Pose
+            | Topic::Estimate
+            | Topic::Command
+            | Topic::Mission => stream,
+            Topic::Trajectory => Qos {
+                max_buffer_size: 16,
+                history_size: 1,
+                ..stream
+            },
+            // Request-response: at most 8 clients, one server; a client has one request
+            // in flight, and a reply is one sample.
+            Topic::Operator => Qos {
+                max_publishers: 8,
+                max_subscribers: 1,
+                max_buffer_size: 1,
+                max_borrowed: 1,
+                ..stream
+            },
             Topic::Status => Qos {
                 max_publishers: 8,
                 max_subscribers: 4,

@@ -38,7 +38,7 @@ use std::time::Duration;
 
 use iceoryx2::prelude::*;
 use mavlink::dialects::common::{COMMAND_LONG_DATA, MavCmd, MavMessage};
-use se3_core::msg::{ClockMode, Mode};
+use se3_core::msg::{ClockMode, Mode, command_flags};
 use se3_core::time::monotonic_ns;
 use se3_node::context::{NodeContext, NodeError};
 use se3_node::driver::{DriverArgs, DriverPorts, EpochFile};
@@ -75,6 +75,8 @@ struct Driver<S: Service> {
     /// The last answer sent, held for messages after the end.
     controls: [f32; CHANNELS],
     armed: bool,
+    /// The newest command carried `DISARMED` (the commander's intent).
+    disarmed_by_command: bool,
     heartbeat_due_ns: u64,
     bad_input: RateLimit,
     link_errors: u64,
@@ -141,6 +143,7 @@ pub fn run<S: Service>(
         finished: false,
         controls: [0.0; CHANNELS],
         armed: false,
+        disarmed_by_command: false,
         heartbeat_due_ns: 0,
         bad_input: RateLimit::new(1_000_000_000),
         link_errors: 0,
@@ -409,8 +412,13 @@ impl<S: Service> Driver<S> {
         };
         let applied = self.ports.wrench_to_apply()?;
         let (controls, allocation) = self.motors.controls(&applied.wrench);
-        // Motors off (the failsafe's zero wrench) disarms, as PX4 would.
-        self.armed = !(applied.failsafe && applied.wrench.f <= 0.0);
+        // The commander's disarm (flag DISARMED on the newest command) and motors off (the
+        // failsafe's zero wrench) disarm, as PX4 would.
+        if let Some(c) = &command {
+            self.disarmed_by_command = c.has_flag(command_flags::DISARMED);
+        }
+        let motors_off = applied.failsafe && applied.wrench.f <= 0.0;
+        self.armed = !(self.disarmed_by_command || motors_off);
         self.controls = controls;
         let (seq, cmd_tick) = match command {
             Some(c) if !applied.failsafe => (c.header.seq, c.header.tick),

@@ -12,7 +12,10 @@ use iceoryx2::service::builder::event::{EventOpenError, EventOpenOrCreateError};
 use iceoryx2::service::builder::publish_subscribe::{
     PublishSubscribeOpenError, PublishSubscribeOpenOrCreateError,
 };
-use iceoryx2::service::port_factory::{event, publish_subscribe};
+use iceoryx2::service::builder::request_response::{
+    RequestResponseOpenError, RequestResponseOpenOrCreateError,
+};
+use iceoryx2::service::port_factory::{event, publish_subscribe, request_response};
 use se3_core::msg::{self, Message, ProcessKind};
 use se3_core::names::{NameError, node_name_string, service_name, validate_instance};
 use se3_core::topics::{CONTRACT_VERSION_KEY, EVENT_DATA, EVENT_PUBLISHER_DEAD, Topic};
@@ -124,6 +127,60 @@ pub fn open_channel<S: Service, M: Message>(
         pubsub,
         event,
     })
+}
+
+/// The operator's request-response service (`se3/<instance>/operator`): requests
+/// [`msg::OperatorRequest`], one reply [`msg::RequestReply`] each; one server (the
+/// commander), up to 8 clients (`se3 cmd`, bridges), one request in flight per client.
+pub type OperatorService<S> =
+    request_response::PortFactory<S, msg::OperatorRequest, (), msg::RequestReply, ()>;
+
+/// Opens (or creates) the operator service of `instance` with the contract-version check.
+pub fn open_operator<S: Service>(
+    node: &Node<S>,
+    instance: &str,
+) -> Result<OperatorService<S>, ContractError> {
+    let topic = Topic::Operator;
+    let name = service_name(instance, topic)?;
+    let service = name.as_str().to_string();
+    let qos = topic.qos();
+    let verifier = contract_verifier()?;
+    retry_while_in_creation(request_response_in_creation, || {
+        node.service_builder(&name)
+            .request_response::<msg::OperatorRequest, msg::RequestReply>()
+            .max_servers(qos.max_subscribers)
+            .max_clients(qos.max_publishers)
+            .max_active_requests_per_client(1)
+            .max_response_buffer_size(qos.max_buffer_size)
+            .max_borrowed_responses_per_pending_response(qos.max_borrowed)
+            .open_or_create_with_attributes(&verifier)
+    })
+    .map_err(|e| {
+        use RequestResponseOpenError as O;
+        match e {
+            RequestResponseOpenOrCreateError::RequestResponseOpenError(
+                o @ (O::IncompatibleRequestOrResponseType | O::IncompatibleAttributes),
+            ) => ContractError::Incompatible {
+                service,
+                detail: format!("{o:?}"),
+            },
+            other => ContractError::Open {
+                service,
+                detail: format!("{other:?}"),
+            },
+        }
+    })
+}
+
+fn request_response_in_creation(e: &RequestResponseOpenOrCreateError) -> bool {
+    use RequestResponseOpenError as O;
+    matches!(
+        e,
+        RequestResponseOpenOrCreateError::SystemInFlux
+            | RequestResponseOpenOrCreateError::RequestResponseOpenError(
+                O::DoesNotExist | O::HangsInCreation | O::Interrupt
+            )
+    )
 }
 
 /// How long an open of a service that another process is creating (or removing) at

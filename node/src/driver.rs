@@ -39,7 +39,7 @@ use std::time::Duration;
 use iceoryx2::prelude::*;
 use se3_core::msg::{
     ActuatorCommand, ControlCommand, Header, ImuSample, Invalid, Message, Mode, PoseFix,
-    ProcessKind, RECORDER_WINDOW_TICKS, RunControl, Status, VehicleTruth,
+    ProcessKind, RECORDER_WINDOW_TICKS, RunControl, Status, VehicleTruth, command_flags,
 };
 use se3_core::time::{TimeBase, monotonic_ns};
 use se3_core::topics::{PIPELINE_BUFFER, Topic};
@@ -606,7 +606,8 @@ impl CommandWatchdog {
     }
 
     /// The wrench to apply: the command's if it was received at most the
-    /// timeout ago (`age_ns`), the failsafe's otherwise.
+    /// timeout ago (`age_ns`), the failsafe's otherwise — zero when the newest
+    /// command was `DISARMED` (a disarmed vehicle stays disarmed when its commands stop).
     /// Before any command, `age_ns` is the time since the start: the stack
     /// gets the timeout's grace for its first command.
     pub fn check(&mut self, command: Option<&ActuatorCommand>, age_ns: u64) -> Applied {
@@ -624,8 +625,14 @@ impl CommandWatchdog {
         if self.engaged && !was {
             self.entries += 1;
         }
+        let disarmed = command.is_some_and(|c| c.has_flag(command_flags::DISARMED));
+        let failsafe = if disarmed {
+            Wrench::zero()
+        } else {
+            self.failsafe
+        };
         Applied {
-            wrench: fresh.map_or(self.failsafe, ActuatorCommand::wrench),
+            wrench: fresh.map_or(failsafe, ActuatorCommand::wrench),
             failsafe: self.engaged,
             transition: (self.engaged != was).then_some(self.engaged),
         }
@@ -1471,5 +1478,15 @@ mod tests {
         assert_eq!(w.entries, 2);
         let mut off = CommandWatchdog::new(Duration::from_millis(20), FailsafeMode::MotorsOff, 4.5);
         assert_eq!(off.check(None, u64::MAX).wrench.f, 0.0);
+        // A disarmed vehicle's failsafe is motors off, whatever the configured mode.
+        let mut w = CommandWatchdog::new(Duration::from_millis(20), FailsafeMode::Hover, 4.5);
+        let disarmed = ActuatorCommand {
+            flags: command_flags::DISARMED,
+            ..Default::default()
+        };
+        assert!(!w.check(Some(&disarmed), 1_000_000).failsafe);
+        let stale = w.check(Some(&disarmed), 30_000_000);
+        assert!(stale.failsafe);
+        assert_eq!(stale.wrench, Wrench::zero());
     }
 }

@@ -233,6 +233,8 @@ enum AnyInlet {
     Estimate(Inlet<ipc::Service, StateEstimate>),
     Command(Inlet<ipc::Service, ActuatorCommand>),
     Status(Inlet<ipc::Service, Status>),
+    Trajectory(Inlet<ipc::Service, se3_core::msg::TrajectoryUpload>),
+    Mission(Inlet<ipc::Service, se3_core::msg::MissionStatus>),
 }
 
 /// A message taken by an [`AnyInlet`]: its header and its fields as JSON.
@@ -259,6 +261,11 @@ impl AnyInlet {
             Topic::Control => anyhow::bail!(
                 "the control topic is the launcher's own (start/progress); it has no typed view here"
             ),
+            Topic::Trajectory => AnyInlet::Trajectory(polled(a)?),
+            Topic::Mission => AnyInlet::Mission(polled(a)?),
+            Topic::Operator => anyhow::bail!(
+                "operator is the commander's request-response service, not a stream: send requests with se3 cmd"
+            ),
         })
     }
 
@@ -282,6 +289,8 @@ impl AnyInlet {
             AnyInlet::Estimate(i) => wrap::<_, schema::StateEstimate>(i.take()?),
             AnyInlet::Command(i) => wrap::<_, schema::ActuatorCommand>(i.take()?),
             AnyInlet::Status(i) => wrap::<_, schema::Status>(i.take()?),
+            AnyInlet::Trajectory(i) => wrap::<_, schema::TrajectoryUpload>(i.take()?),
+            AnyInlet::Mission(i) => wrap::<_, schema::MissionStatus>(i.take()?),
         }
     }
 
@@ -293,6 +302,8 @@ impl AnyInlet {
             AnyInlet::Estimate(i) => i.counters(),
             AnyInlet::Command(i) => i.counters(),
             AnyInlet::Status(i) => i.counters(),
+            AnyInlet::Trajectory(i) => i.counters(),
+            AnyInlet::Mission(i) => i.counters(),
         }
     }
 }
@@ -496,6 +507,9 @@ fn type_label(t: Topic) -> &'static str {
         Topic::Command => "se3::ActuatorCommand",
         Topic::Status => "se3::Status",
         Topic::Control => "se3::RunControl",
+        Topic::Trajectory => "se3::TrajectoryUpload",
+        Topic::Mission => "se3::MissionStatus",
+        Topic::Operator => "se3::OperatorRequest",
     }
 }
 
@@ -538,6 +552,9 @@ pub fn topics(args: &TopicsArgs, shutdown: &AtomicBool) -> Result<i32> {
             Topic::Command => counts::<ActuatorCommand>(&a)?,
             Topic::Status => counts::<Status>(&a)?,
             Topic::Control => counts::<se3_core::msg::RunControl>(&a)?,
+            Topic::Trajectory => counts::<se3_core::msg::TrajectoryUpload>(&a)?,
+            Topic::Mission => counts::<se3_core::msg::MissionStatus>(&a)?,
+            Topic::Operator => (0, 0),
         };
         let ours = usize::from(measured.contains(t));
         rows.push(TopicInfo {

@@ -14,7 +14,8 @@ use anyhow::{Context as _, Result};
 use iceoryx2::node::Node;
 use iceoryx2::prelude::{Service, ipc};
 use se3_core::msg::{
-    ActuatorCommand, ImuSample, Message, PoseFix, ProcessKind, StateEstimate, Status, VehicleTruth,
+    ActuatorCommand, ImuSample, Message, MissionStatus, PoseFix, ProcessKind, StateEstimate,
+    Status, TrajectoryUpload, VehicleTruth,
 };
 use se3_core::names;
 use se3_core::topics::Topic;
@@ -64,6 +65,8 @@ pub struct Inlets<S: Service> {
     pub estimate: Option<Inlet<S, StateEstimate>>,
     pub command: Option<Inlet<S, ActuatorCommand>>,
     pub status: Option<Inlet<S, Status>>,
+    pub trajectory: Option<Inlet<S, TrajectoryUpload>>,
+    pub mission: Option<Inlet<S, MissionStatus>>,
 }
 
 fn polled<S: Service, M: Message>(
@@ -93,6 +96,8 @@ impl<S: Service> Inlets<S> {
             estimate: polled(node, instance, want(Topic::Estimate))?,
             command: polled(node, instance, want(Topic::Command))?,
             status: polled(node, instance, want(Topic::Status))?,
+            trajectory: polled(node, instance, want(Topic::Trajectory))?,
+            mission: polled(node, instance, want(Topic::Mission))?,
         })
     }
 
@@ -116,6 +121,13 @@ impl<S: Service> Inlets<S> {
         take_all!(self.estimate, Estimate);
         take_all!(self.command, Command);
         take_all!(self.status, Status);
+        take_all!(self.mission, Mission);
+        if let Some(i) = &self.trajectory {
+            while let Some(m) = i.take()? {
+                tap.offer(Sample::Trajectory(Box::new(m)));
+                n += 1;
+            }
+        }
         Ok(n)
     }
 
@@ -135,6 +147,8 @@ impl<S: Service> Inlets<S> {
         lost!(self.estimate, Topic::Estimate);
         lost!(self.command, Topic::Command);
         lost!(self.status, Topic::Status);
+        lost!(self.trajectory, Topic::Trajectory);
+        lost!(self.mission, Topic::Mission);
         v
     }
 }

@@ -14,6 +14,8 @@ pub mod topics {
     pub const ESTIMATE: &str = "/se3/estimate";
     pub const COMMAND: &str = "/se3/command";
     pub const STATUS: &str = "/se3/status";
+    pub const TRAJECTORY: &str = "/se3/trajectory";
+    pub const MISSION: &str = "/se3/mission";
     pub const TRACKING: &str = "/se3/tracking";
     pub const TF: &str = "/tf";
     pub const POSE_TRUTH: &str = "/se3/viz/pose_truth";
@@ -31,6 +33,8 @@ pub(super) struct Channels {
     pub(super) estimate: Channel<schema::StateEstimate>,
     pub(super) command: Channel<schema::ActuatorCommand>,
     pub(super) status: Channel<schema::Status>,
+    pub(super) trajectory: Channel<schema::TrajectoryUpload>,
+    pub(super) mission: Channel<schema::MissionStatus>,
     pub(super) tracking: Channel<schema::Tracking>,
     pub(super) tf: Channel<foxglove::schemas::FrameTransforms>,
     pub(super) pose_truth: Channel<foxglove::schemas::PoseInFrame>,
@@ -48,6 +52,8 @@ impl Channels {
             estimate: ctx.channel_builder(topics::ESTIMATE).build(),
             command: ctx.channel_builder(topics::COMMAND).build(),
             status: ctx.channel_builder(topics::STATUS).build(),
+            trajectory: ctx.channel_builder(topics::TRAJECTORY).build(),
+            mission: ctx.channel_builder(topics::MISSION).build(),
             tracking: ctx.channel_builder(topics::TRACKING).build(),
             tf: ctx.channel_builder(topics::TF).build(),
             pose_truth: ctx.channel_builder(topics::POSE_TRUTH).build(),

@@ -378,3 +378,76 @@ impl From<&msg::Status> for Status {
         }
     }
 }
+
+/// One segment of a [`TrajectoryUpload`]: its duration and the coefficients `c_0 … c_9`
+/// of each axis.
+#[derive(Clone, Debug, Default, PartialEq, Encode, serde::Serialize)]
+pub struct TrajectorySegment {
+    pub duration_s: f64,
+    pub x: Vec<f64>,
+    pub y: Vec<f64>,
+    pub z: Vec<f64>,
+    pub yaw: Vec<f64>,
+}
+
+/// `trajectory`: [`msg::TrajectoryUpload`] (only the segments in use).
+#[derive(Clone, Debug, Default, PartialEq, Encode, serde::Serialize)]
+pub struct TrajectoryUpload {
+    pub header: Header,
+    pub id: u64,
+    pub t0_ns: u64,
+    pub armed: u32,
+    pub n_segments: u32,
+    pub segments: Vec<TrajectorySegment>,
+}
+
+impl From<&msg::TrajectoryUpload> for TrajectoryUpload {
+    fn from(m: &msg::TrajectoryUpload) -> Self {
+        Self {
+            header: m.header.into(),
+            id: m.id,
+            t0_ns: m.t0_ns,
+            armed: m.armed,
+            n_segments: m.n_segments,
+            segments: m
+                .used_segments()
+                .iter()
+                .map(|s| TrajectorySegment {
+                    duration_s: s.duration_s,
+                    x: s.coefficients[0].to_vec(),
+                    y: s.coefficients[1].to_vec(),
+                    z: s.coefficients[2].to_vec(),
+                    yaw: s.coefficients[3].to_vec(),
+                })
+                .collect(),
+        }
+    }
+}
+
+/// `mission`: [`msg::MissionStatus`] (the flight state also by name).
+#[derive(Clone, Debug, Default, PartialEq, Encode, serde::Serialize)]
+pub struct MissionStatus {
+    pub header: Header,
+    pub state: u32,
+    pub armed: u32,
+    pub trajectory_id: u64,
+    pub accepted: u64,
+    pub refused: u64,
+    pub state_name: String,
+}
+
+impl From<&msg::MissionStatus> for MissionStatus {
+    fn from(m: &msg::MissionStatus) -> Self {
+        Self {
+            header: m.header.into(),
+            state: m.state,
+            armed: m.armed,
+            trajectory_id: m.trajectory_id,
+            accepted: m.accepted,
+            refused: m.refused,
+            state_name: m
+                .flight_mode()
+                .map_or_else(|_| format!("unknown {}", m.state), |k| k.to_string()),
+        }
+    }
+}

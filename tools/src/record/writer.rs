@@ -11,7 +11,10 @@ use std::thread::JoinHandle;
 
 use anyhow::{Context as _, Result};
 use foxglove::{Context, McapCompression, McapWriteOptions, WebSocketServer};
-use se3_core::msg::{ActuatorCommand, ImuSample, PoseFix, StateEstimate, Status, VehicleTruth};
+use se3_core::msg::{
+    ActuatorCommand, ImuSample, MissionStatus, PoseFix, StateEstimate, Status, TrajectoryUpload,
+    VehicleTruth,
+};
 use se3_core::topics::Topic;
 use serde::Serialize;
 
@@ -28,13 +31,15 @@ pub const METADATA_RECORDER: &str = "se3.recorder";
 pub const DEFAULT_QUEUE: usize = 65_536;
 
 /// The recorded topics (every stream of the contract; `control` is the launcher's own).
-pub const RECORDED: [Topic; 6] = [
+pub const RECORDED: [Topic; 8] = [
     Topic::Truth,
     Topic::Imu,
     Topic::Pose,
     Topic::Estimate,
     Topic::Command,
     Topic::Status,
+    Topic::Trajectory,
+    Topic::Mission,
 ];
 
 /// The MCAP channel of a topic.
@@ -46,12 +51,14 @@ pub fn channel_of(topic: Topic) -> Option<&'static str> {
         Topic::Estimate => Some(topics::ESTIMATE),
         Topic::Command => Some(topics::COMMAND),
         Topic::Status => Some(topics::STATUS),
-        Topic::Control => None,
+        Topic::Trajectory => Some(topics::TRAJECTORY),
+        Topic::Mission => Some(topics::MISSION),
+        Topic::Control | Topic::Operator => None,
     }
 }
 
 /// One message taken from the stack.
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Debug)]
 pub enum Sample {
     Truth(VehicleTruth),
     Imu(ImuSample),
@@ -59,6 +66,9 @@ pub enum Sample {
     Estimate(StateEstimate),
     Command(ActuatorCommand),
     Status(Status),
+    /// Boxed: an upload is about 10 kB, every other message a few hundred bytes.
+    Trajectory(Box<TrajectoryUpload>),
+    Mission(MissionStatus),
 }
 
 impl Sample {
@@ -70,6 +80,8 @@ impl Sample {
             Sample::Estimate(_) => Topic::Estimate,
             Sample::Command(_) => Topic::Command,
             Sample::Status(_) => Topic::Status,
+            Sample::Trajectory(_) => Topic::Trajectory,
+            Sample::Mission(_) => Topic::Mission,
         }
     }
 
@@ -81,6 +93,8 @@ impl Sample {
             Sample::Estimate(m) => &m.header,
             Sample::Command(m) => &m.header,
             Sample::Status(m) => &m.header,
+            Sample::Trajectory(m) => &m.header,
+            Sample::Mission(m) => &m.header,
         }
     }
 }
@@ -101,13 +115,16 @@ pub enum QueuePolicy {
 /// Counters shared by the [`Tap`] and the writer, per topic.
 #[derive(Debug, Default)]
 pub struct Counters {
-    offered: [AtomicU64; 7],
-    dropped: [AtomicU64; 7],
-    written: [AtomicU64; 7],
+    offered: [AtomicU64; SLOTS],
+    dropped: [AtomicU64; SLOTS],
+    written: [AtomicU64; SLOTS],
 }
 
+/// One counter per topic.
+const SLOTS: usize = Topic::ALL.len() + 1;
+
 impl Counters {
-    fn get(a: &[AtomicU64; 7], t: Topic) -> u64 {
+    fn get(a: &[AtomicU64; SLOTS], t: Topic) -> u64 {
         a[slot(t)].load(Ordering::Relaxed)
     }
     pub fn offered(&self, t: Topic) -> u64 {
@@ -473,6 +490,8 @@ fn writer_loop(
                 viz.on_command(m, log_time, &ch);
             }
             Sample::Status(m) => ch.status.log_with_time(&m.into(), log_time),
+            Sample::Trajectory(m) => ch.trajectory.log_with_time(&m.as_ref().into(), log_time),
+            Sample::Mission(m) => ch.mission.log_with_time(&m.into(), log_time),
         }
         counters.written[slot(s.topic())].fetch_add(1, Ordering::Relaxed);
     }

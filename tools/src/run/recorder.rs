@@ -7,8 +7,8 @@
 use iceoryx2::node::Node;
 use iceoryx2::prelude::Service;
 use se3_core::msg::{
-    ActuatorCommand, ImuSample, PoseFix, ProcessKind, StateEstimate, Status, VehicleTruth,
-    command_flags, truth_flags,
+    ActuatorCommand, ImuSample, MissionStatus, PoseFix, ProcessKind, StateEstimate, Status,
+    TrajectoryUpload, VehicleTruth, command_flags, truth_flags,
 };
 use se3_core::{so3, topics};
 use se3_node::ports::{Inlet, InletCounters};
@@ -91,9 +91,11 @@ pub struct Recorder<S: Service> {
     truth_from_estimate: bool,
     /// `--record`/`--foxglove`: every message taken also goes to the recording.
     tap: Option<Tap>,
-    /// The sensor topics, subscribed only while recording.
+    /// The sensor and mission topics, subscribed only while recording.
     imu_in: Option<Inlet<S, ImuSample>>,
     pose_in: Option<Inlet<S, PoseFix>>,
+    trajectory_in: Option<Inlet<S, TrajectoryUpload>>,
+    mission_in: Option<Inlet<S, MissionStatus>>,
 }
 
 fn slot(kind: ProcessKind) -> usize {
@@ -131,6 +133,8 @@ impl<S: Service> Recorder<S> {
             tap: None,
             imu_in: None,
             pose_in: None,
+            trajectory_in: None,
+            mission_in: None,
         })
     }
 
@@ -151,6 +155,14 @@ impl<S: Service> Recorder<S> {
             channel::open_channel::<S, PoseFix>(node, instance)?
                 .polled_inlet(max(topics::Topic::Pose))?,
         );
+        self.trajectory_in = Some(
+            channel::open_channel::<S, TrajectoryUpload>(node, instance)?
+                .polled_inlet(max(topics::Topic::Trajectory))?,
+        );
+        self.mission_in = Some(
+            channel::open_channel::<S, MissionStatus>(node, instance)?
+                .polled_inlet(max(topics::Topic::Mission))?,
+        );
         self.tap = Some(tap);
         Ok(())
     }
@@ -169,6 +181,12 @@ impl<S: Service> Recorder<S> {
         }
         if let Some(i) = &self.pose_in {
             lost.push((topics::Topic::Pose, i.counters().lost));
+        }
+        if let Some(i) = &self.trajectory_in {
+            lost.push((topics::Topic::Trajectory, i.counters().lost));
+        }
+        if let Some(i) = &self.mission_in {
+            lost.push((topics::Topic::Mission, i.counters().lost));
         }
         lost
     }
@@ -242,6 +260,16 @@ impl<S: Service> Recorder<S> {
             self.offer(Sample::Command(c));
             if let Some(s) = self.commands.get_mut(c.header.tick as usize) {
                 *s = Some(c);
+            }
+        }
+        if let Some(i) = &self.trajectory_in {
+            while let Some(t) = i.take()? {
+                self.offer(Sample::Trajectory(Box::new(t)));
+            }
+        }
+        if let Some(i) = &self.mission_in {
+            while let Some(m) = i.take()? {
+                self.offer(Sample::Mission(m));
             }
         }
         while let Some(s) = self.status_in.take()? {

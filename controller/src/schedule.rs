@@ -5,10 +5,14 @@
 //! starts every new reference from the current one at `t0` (position through snap, yaw
 //! through `ψ''`), the switch makes no jump in `f_r`, `ω_r` or `τ_r`.
 //!
+//! A newer intent replaces every earlier one from its `t0` on: queued intents that would
+//! start at or after it are dropped (superseded before they were due), earlier ones still
+//! fly until its `t0`. One whose `t0` has passed when it arrives (an emergency stop, sent
+//! without lead) is flown from the next tick.
+//!
 //! An upload is refused (counted, the schedule unchanged) when its id is not newer than
-//! every id seen, when its polynomial is invalid ([`PiecewisePolynomial::new`]), when its
-//! `t0` is earlier than that of an intent queued or flown before it, or when the queue is
-//! full. No allocation after [`IntentSchedule::new`].
+//! every id seen, when its polynomial is invalid ([`PiecewisePolynomial::new`]), or when
+//! the queue is full. No allocation after [`IntentSchedule::new`].
 
 use se3_core::msg::{
     TRAJECTORY_COEFFICIENTS, TRAJECTORY_MAX_SEGMENTS, TrajectorySegment, TrajectoryUpload,
@@ -55,15 +59,6 @@ pub enum UploadError {
     NotNewer { id: u64, newest: u64 },
     #[error("trajectory id {id}: {source}")]
     Polynomial { id: u64, source: PolynomialError },
-    #[error(
-        "trajectory id {id} starts at {t0_ns} ns, before intent {before} queued or flown at {before_ns} ns"
-    )]
-    OutOfOrder {
-        id: u64,
-        t0_ns: u64,
-        before: u64,
-        before_ns: u64,
-    },
     #[error("trajectory id {id}: {QUEUE} uploads already wait for their start time")]
     QueueFull { id: u64 },
     #[error(
@@ -158,16 +153,8 @@ impl IntentSchedule {
             });
         }
         let intent = from_upload(up)?;
-        if let Some(last) = self.queued.last().or(self.current.as_ref())
-            && intent.t0_ns < last.t0_ns
-        {
-            return Err(UploadError::OutOfOrder {
-                id: intent.id,
-                t0_ns: intent.t0_ns,
-                before: last.id,
-                before_ns: last.t0_ns,
-            });
-        }
+        // Superseded before they were due.
+        self.queued.retain(|q| q.t0_ns < intent.t0_ns);
         if self.queued.len() == QUEUE {
             return Err(UploadError::QueueFull { id: intent.id });
         }
@@ -301,7 +288,7 @@ mod tests {
     }
 
     #[test]
-    fn stale_invalid_out_of_order_and_excess_uploads_are_refused() {
+    fn stale_invalid_and_excess_uploads_are_refused_and_a_newer_intent_supersedes() {
         let mut s = IntentSchedule::new();
         let a = intent(5, 1.0, &rest(Vector3::zeros()), Vector3::new(1.0, 0.0, 0.0));
         s.offer(&to_upload(&a)).expect("accepted");
@@ -311,16 +298,9 @@ mod tests {
             s.offer(&to_upload(&old)),
             Err(UploadError::NotNewer { id: 5, newest: 5 })
         ));
-        // Starts before the one queued.
+        // Starts before the one queued: supersedes it (an emergency stop without lead).
         let early = intent(6, 0.5, &rest(Vector3::zeros()), Vector3::new(1.0, 0.0, 0.0));
-        assert!(matches!(
-            s.offer(&to_upload(&early)),
-            Err(UploadError::OutOfOrder {
-                id: 6,
-                before: 5,
-                ..
-            })
-        ));
+        s.offer(&to_upload(&early)).expect("accepted");
         // A bad duration (what validate() would refuse too) never reaches the schedule.
         let mut bad = to_upload(&intent(
             7,
@@ -352,7 +332,7 @@ mod tests {
             s.offer(&to_upload(&full)),
             Err(UploadError::QueueFull { id: 11 })
         ));
-        assert_eq!(s.refused, 4);
+        assert_eq!(s.refused, 3);
         // The queue flies in order: the newest due intent wins.
         assert_eq!(s.advance(12_000_000_000), Some(10));
     }

@@ -10,9 +10,11 @@
 //! - [`driver_check`]: the driver-contract conformance check (`se3 driver-check`).
 //! - [`record`]: MCAP recordings and the Foxglove live view (`se3 run --record/--foxglove`, `se3 record`, `se3 view`).
 //! - [`topics`]: typed topic tools (`se3 topics`, `se3 echo`, `se3 hz`).
+//! - [`cmd`]: one request to a running stack's commander (`se3 cmd`).
 //! - [`replay`]: a recording's imu/pose through the estimator and controller (`se3 replay`).
 
 pub mod cli;
+pub mod cmd;
 pub mod driver_check;
 pub mod latency;
 pub mod metrics;

@@ -44,6 +44,9 @@ enum Command {
     Echo(se3_tools::topics::EchoArgs),
     /// Rate and interval statistics of topics of a running stack.
     Hz(se3_tools::topics::HzArgs),
+    /// Sends one request to the commander of a running mission stack (arm, takeoff H,
+    /// goto X Y Z, waypoints FILE, hold, land, disarm, estop) and prints its answer.
+    Cmd(se3_tools::cmd::CmdArgs),
 }
 
 #[derive(clap::Args)]
@@ -152,6 +155,7 @@ fn main() -> ExitCode {
             se3_tools::topics::echo(&a, deferred(stop), &mut std::io::stdout().lock())
         }
         Command::Hz(a) => se3_tools::topics::hz(&a, deferred(stop)),
+        Command::Cmd(a) => se3_tools::cmd::main(&a),
     };
     match result {
         Ok(code) => ExitCode::from(code.clamp(0, 255) as u8),

@@ -248,7 +248,7 @@ pub fn main(args: &CmdArgs) -> Result<i32> {
 pub enum Sent {
     NoCommander,
     NoReply,
-    Reply(RequestReply),
+    Reply(Box<RequestReply>),
 }
 
 /// Sends `request` to the commander of `target` and waits up to `timeout` for its reply.
@@ -285,7 +285,7 @@ pub fn send(target: &Target, mut request: OperatorRequest, timeout: Duration) ->
             reply
                 .validate()
                 .map_err(|e| anyhow::anyhow!("the commander's reply is invalid: {e}"))?;
-            return Ok(Sent::Reply(reply));
+            return Ok(Sent::Reply(Box::new(reply)));
         }
         std::thread::sleep(Duration::from_millis(1));
     }

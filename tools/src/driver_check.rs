@@ -235,6 +235,7 @@ fn check(
         plant_args: extra.to_vec(),
         epoch_file: None,
         quiet: false,
+        commander: false,
     };
     // Stopped with its whole process group on every way out of the check.
     let mut driver = Children::spawn_only(&launch, &[ProcessKind::Driver])?;

@@ -483,7 +483,7 @@ pub fn run(
             Some(d) => d.clone(),
             None => run::children::own_bin_dir()?,
         };
-        run::children::check_binaries_for(&bin_dir, &PlantChoice::Sim)?;
+        run::children::check_binaries_for(&bin_dir, &PlantChoice::Sim, false)?;
     }
     let shared = Shared {
         exp,

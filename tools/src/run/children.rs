@@ -35,6 +35,23 @@ pub const DRIVER_STACK: [ProcessKind; 3] = [
     ProcessKind::Driver,
 ];
 
+/// The simulated stack flying missions (`reference.kind = "commander"`).
+pub const MISSION_STACK: [ProcessKind; 5] = [
+    ProcessKind::Sensors,
+    ProcessKind::Estimator,
+    ProcessKind::Commander,
+    ProcessKind::Controller,
+    ProcessKind::Plant,
+];
+
+/// A driver's stack flying missions.
+pub const MISSION_DRIVER_STACK: [ProcessKind; 4] = [
+    ProcessKind::Estimator,
+    ProcessKind::Commander,
+    ProcessKind::Controller,
+    ProcessKind::Driver,
+];
+
 /// The MAVLink driver's executable (`stack.plant = "mavlink"`).
 pub const MAVLINK_DRIVER: &str = "se3-mavlink";
 
@@ -46,13 +63,13 @@ pub fn own_bin_dir() -> Result<PathBuf> {
         .context("the running executable has no directory")
 }
 
-/// Checks that every binary of the stack is in `dir`.
+/// Checks that every binary of the stack (with a commander) is in `dir`.
 pub fn check_binaries(dir: &Path) -> Result<()> {
-    check_binaries_for(dir, &PlantChoice::Sim)
+    check_binaries_for(dir, &PlantChoice::Sim, true)
 }
 
-/// Checks that every binary of the stack flying `plant` exists.
-pub fn check_binaries_for(dir: &Path, plant: &PlantChoice) -> Result<()> {
+/// Checks that every binary of the stack flying `plant` (`commander`: with one) exists.
+pub fn check_binaries_for(dir: &Path, plant: &PlantChoice, commander: bool) -> Result<()> {
     if let PlantChoice::Driver(path) = plant {
         if !path.is_file() {
             bail!(
@@ -73,7 +90,7 @@ pub fn check_binaries_for(dir: &Path, plant: &PlantChoice) -> Result<()> {
             );
         }
     }
-    let missing: Vec<_> = processes(plant)
+    let missing: Vec<_> = processes(plant, commander)
         .iter()
         .filter(|k| **k != ProcessKind::Driver || *plant == PlantChoice::Mavlink)
         .map(|k| executable(plant, *k))
@@ -155,11 +172,13 @@ pub fn signal_group(pgid: u32, signal: i32) -> bool {
     pgid > 1 && send_signal(0u32.wrapping_sub(pgid), signal)
 }
 
-/// The processes `se3 run` starts for `plant`, in start order.
-pub fn processes(plant: &PlantChoice) -> &'static [ProcessKind] {
-    match plant {
-        PlantChoice::Sim => &STACK,
-        PlantChoice::Mavlink | PlantChoice::Driver(_) => &DRIVER_STACK,
+/// The processes `se3 run` starts for `plant` (`commander`: a mission stack), in start order.
+pub fn processes(plant: &PlantChoice, commander: bool) -> &'static [ProcessKind] {
+    match (plant, commander) {
+        (PlantChoice::Sim, false) => &STACK,
+        (PlantChoice::Sim, true) => &MISSION_STACK,
+        (PlantChoice::Mavlink | PlantChoice::Driver(_), false) => &DRIVER_STACK,
+        (PlantChoice::Mavlink | PlantChoice::Driver(_), true) => &MISSION_DRIVER_STACK,
     }
 }
 
@@ -209,6 +228,8 @@ pub struct Launch {
     pub epoch_file: Option<PathBuf>,
     /// The children log errors only, unless `SE3_LOG` is set.
     pub quiet: bool,
+    /// A mission stack: `se3-commander` too.
+    pub commander: bool,
 }
 
 /// The epoch file of a run's driver: next to its resolved config.
@@ -286,8 +307,8 @@ impl Children {
     /// Starts the processes of the stack flying `launch.plant`. Each dies with the
     /// launcher (`PR_SET_PDEATHSIG`).
     pub fn spawn(launch: &Launch) -> Result<Self> {
-        check_binaries_for(&launch.bin_dir, &launch.plant)?;
-        Self::spawn_only(launch, processes(&launch.plant))
+        check_binaries_for(&launch.bin_dir, &launch.plant, launch.commander)?;
+        Self::spawn_only(launch, processes(&launch.plant, launch.commander))
     }
 
     /// Starts only `kinds` (`se3 driver-check` starts the driver and plays the rest
@@ -481,6 +502,7 @@ mod tests {
             plant_args: vec!["--extra".into()],
             epoch_file: Some(epoch_file_for(Path::new("/tmp/se3-run-x-1.toml"))),
             quiet: false,
+            commander: false,
         };
         let first = args(&launch.command(ProcessKind::Driver, None));
         assert!(first.contains(&"--wait-for-start".to_string()), "{first:?}");

@@ -302,6 +302,8 @@ struct Plan {
     quiet: bool,
     /// The CPU every child is pinned to.
     cpu: Option<usize>,
+    /// A mission stack (`reference.kind = "commander"`): `se3-commander` flies it.
+    commander: bool,
 }
 
 impl Plan {
@@ -363,7 +365,8 @@ impl Plan {
             ),
             other => other.clone(),
         };
-        children::check_binaries_for(&bin_dir, &plant)?;
+        let commander = resolved.scenario.reference.is_commanded();
+        children::check_binaries_for(&bin_dir, &plant, commander)?;
         let supervisor = resolved
             .scenario
             .supervisor
@@ -392,7 +395,8 @@ impl Plan {
             preflight_warning,
             instance,
             bin_dir,
-            processes: children::processes(&plant),
+            processes: children::processes(&plant, commander),
+            commander,
             vehicle: children::vehicle(&plant),
             plant,
             supervisor,
@@ -490,7 +494,7 @@ impl Stack {
         }
         let mut rec = Recorder::<ipc::Service>::new(&node, instance, plan.last_tick)?;
         let recording = start_recording(args, &plan.resolved, &node, &mut rec)?;
-        let channels = watch::Connections::open(&node, instance)?;
+        let channels = watch::Connections::open(&node, instance, plan.commander)?;
         let control_out =
             channel::open_channel::<ipc::Service, RunControl>(&node, instance)?.outlet()?;
 
@@ -516,6 +520,7 @@ impl Stack {
             plant_args: plan.resolved.stack.plant_args.clone(),
             epoch_file,
             quiet: args.quiet,
+            commander: plan.commander,
         })?;
         for (kind, pid) in kids.pids() {
             tracing::info!(process = kind.executable(), pid, "started");

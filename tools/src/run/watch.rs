@@ -72,12 +72,18 @@ pub struct Connections {
     estimate: channel::Channel<ipc::Service, se3_core::msg::StateEstimate>,
     command: channel::Channel<ipc::Service, se3_core::msg::ActuatorCommand>,
     control: channel::Channel<ipc::Service, RunControl>,
+    /// A mission stack's: the commander's uploads and status.
+    mission: Option<(
+        channel::Channel<ipc::Service, se3_core::msg::TrajectoryUpload>,
+        channel::Channel<ipc::Service, se3_core::msg::MissionStatus>,
+    )>,
 }
 
 impl Connections {
     pub fn open(
         node: &iceoryx2::node::Node<ipc::Service>,
         instance: &str,
+        commander: bool,
     ) -> Result<Self, error::ContractError> {
         Ok(Self {
             truth: channel::open_channel(node, instance)?,
@@ -86,6 +92,14 @@ impl Connections {
             estimate: channel::open_channel(node, instance)?,
             command: channel::open_channel(node, instance)?,
             control: channel::open_channel(node, instance)?,
+            mission: if commander {
+                Some((
+                    channel::open_channel(node, instance)?,
+                    channel::open_channel(node, instance)?,
+                ))
+            } else {
+                None
+            },
         })
     }
 
@@ -110,5 +124,11 @@ impl Connections {
             && self.command.publishers() == 1
             && self.command.subscribers() >= 2
             && self.control.subscribers() >= 1
+            && self.mission.as_ref().is_none_or(|(t, m)| {
+                t.publishers() == 1
+                    && t.subscribers() >= 1
+                    && m.publishers() == 1
+                    && m.subscribers() >= 1
+            })
     }
 }

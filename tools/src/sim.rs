@@ -146,8 +146,16 @@ impl Loop {
 
     /// The reference sample at `t`.
     pub fn reference(&self, t: f64) -> Result<ReferenceSample, SimError> {
-        let flat = self.trajectory.flat_output(t);
-        flatness::reference_sample(&flat, t, self.m_hat, &self.j_hat, self.g)
+        self.reference_of(&self.trajectory.flat_output(t), t)
+    }
+
+    /// The reference (7) of the flat output `flat` at `t` for the loop's model.
+    pub fn reference_of(
+        &self,
+        flat: &se3_controller::FlatOutput,
+        t: f64,
+    ) -> Result<ReferenceSample, SimError> {
+        flatness::reference_sample(flat, t, self.m_hat, &self.j_hat, self.g)
             .map_err(|e| SimError::Reference(e.to_string()))
     }
 

@@ -58,8 +58,17 @@ impl LiveLine {
             .iter()
             .filter_map(|k| rec.status(*k))
             .fold((0, 0), |(l, r), s| (l + s.lost, r + s.rejected));
+        // A mission's reference is the commander's: the position and flight state instead.
+        let tracking = match rec.mission.map(|m| m.flight_mode()) {
+            Some(mode) => {
+                let p = t.state().rho;
+                let mode = mode.map_or("?".to_string(), |m| m.to_string());
+                format!("ρ = ({:.2}, {:.2}, {:.2}) m  {mode}", p.x, p.y, p.z)
+            }
+            None => format!("|ρ−ρ_r| = {err:.4} m"),
+        };
         let line = format!(
-            "t = {time:7.2} s  |ρ−ρ_r| = {err:.4} m  loop {rate:7.1} Hz  late {late}  lost {lost}  rejected {rejected}{}",
+            "t = {time:7.2} s  {tracking}  loop {rate:7.1} Hz  late {late}  lost {lost}  rejected {rejected}{}",
             if failsafe { "  FAILSAFE" } else { "" }
         );
         if self.tty {

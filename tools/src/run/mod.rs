@@ -493,6 +493,9 @@ impl Stack {
             );
         }
         let mut rec = Recorder::<ipc::Service>::new(&node, instance, plan.last_tick)?;
+        if plan.commander {
+            rec.watch_mission(&node, instance)?;
+        }
         let recording = start_recording(args, &plan.resolved, &node, &mut rec)?;
         let channels = watch::Connections::open(&node, instance, plan.commander)?;
         let control_out =

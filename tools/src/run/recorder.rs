@@ -17,6 +17,7 @@ use se3_node::{channel, error};
 use crate::metrics::{self, SummaryBuilder, TickRecord};
 use crate::record::{Sample, Tap};
 use crate::sim::Loop;
+use se3_controller::Trajectory;
 
 /// Extra CSV columns of `se3 run` (after the 24 of `se3 sim`).
 pub const EXTRA_CSV_HEADER: &str = "est_x,est_y,est_z,est_vx_body,est_vy_body,est_vz_body,est_err_m,\
@@ -91,11 +92,16 @@ pub struct Recorder<S: Service> {
     truth_from_estimate: bool,
     /// `--record`/`--foxglove`: every message taken also goes to the recording.
     tap: Option<Tap>,
-    /// The sensor and mission topics, subscribed only while recording.
+    /// The sensor topics, subscribed only while recording.
     imu_in: Option<Inlet<S, ImuSample>>,
     pose_in: Option<Inlet<S, PoseFix>>,
+    /// A mission stack's commander topics ([`Recorder::watch_mission`]).
     trajectory_in: Option<Inlet<S, TrajectoryUpload>>,
     mission_in: Option<Inlet<S, MissionStatus>>,
+    /// Every upload, in the order published: the reference the controller flew.
+    uploads: Vec<TrajectoryUpload>,
+    /// The commander's newest status.
+    pub mission: Option<MissionStatus>,
 }
 
 fn slot(kind: ProcessKind) -> usize {
@@ -135,7 +141,28 @@ impl<S: Service> Recorder<S> {
             pose_in: None,
             trajectory_in: None,
             mission_in: None,
+            uploads: Vec::new(),
+            mission: None,
         })
+    }
+
+    /// A mission stack: subscribes to the commander's uploads (the tracking figures are
+    /// against the intents flown, not `[reference]`) and its status.
+    pub fn watch_mission(
+        &mut self,
+        node: &Node<S>,
+        instance: &str,
+    ) -> Result<(), error::ContractError> {
+        let max = |t: topics::Topic| t.qos().max_buffer_size;
+        self.trajectory_in = Some(
+            channel::open_channel::<S, TrajectoryUpload>(node, instance)?
+                .polled_inlet(max(topics::Topic::Trajectory))?,
+        );
+        self.mission_in = Some(
+            channel::open_channel::<S, MissionStatus>(node, instance)?
+                .polled_inlet(max(topics::Topic::Mission))?,
+        );
+        Ok(())
     }
 
     /// Sends every message taken from now on to `tap` as well, the sensor
@@ -154,14 +181,6 @@ impl<S: Service> Recorder<S> {
         self.pose_in = Some(
             channel::open_channel::<S, PoseFix>(node, instance)?
                 .polled_inlet(max(topics::Topic::Pose))?,
-        );
-        self.trajectory_in = Some(
-            channel::open_channel::<S, TrajectoryUpload>(node, instance)?
-                .polled_inlet(max(topics::Topic::Trajectory))?,
-        );
-        self.mission_in = Some(
-            channel::open_channel::<S, MissionStatus>(node, instance)?
-                .polled_inlet(max(topics::Topic::Mission))?,
         );
         self.tap = Some(tap);
         Ok(())
@@ -265,11 +284,13 @@ impl<S: Service> Recorder<S> {
         if let Some(i) = &self.trajectory_in {
             while let Some(t) = i.take()? {
                 self.offer(Sample::Trajectory(Box::new(t)));
+                self.uploads.push(t);
             }
         }
         if let Some(i) = &self.mission_in {
             while let Some(m) = i.take()? {
                 self.offer(Sample::Mission(m));
+                self.mission = Some(m);
             }
         }
         while let Some(s) = self.status_in.take()? {
@@ -405,13 +426,40 @@ impl<S: Service> Recorder<S> {
         let n = self.truths.len();
         let mut summary = SummaryBuilder::new((n.saturating_sub(1)) as f64 * lp.dt);
         let (mut sq, mut count) = (0.0, 0u64);
+        // A mission: the intents as the controller flew them (offered at the tick the
+        // commander decided them, switched at their start).
+        let mut schedule = se3_controller::schedule::IntentSchedule::new();
+        let mut next_upload = 0;
+        let dt_ns = (lp.dt * 1e9).round() as u64;
         for k in 0..n {
             let (Some(truth), Some(cmd)) = (&self.truths[k], &self.commands[k]) else {
                 out.ticks_missing += 1;
                 continue;
             };
             let t = k as f64 * lp.dt;
-            let Ok(reference) = lp.reference(t) else {
+            let reference = if self.trajectory_in.is_some() {
+                while let Some(u) = self.uploads.get(next_upload)
+                    && u.header.tick <= k as u64
+                {
+                    let _ = schedule.offer(u);
+                    next_upload += 1;
+                }
+                schedule.advance(k as u64 * dt_ns);
+                // Before the first intent: where the vehicle stands.
+                let flat = schedule.current().map_or_else(
+                    || {
+                        se3_controller::reference::Hover {
+                            position: truth.state().rho,
+                        }
+                        .flat_output(t)
+                    },
+                    |i| i.trajectory.flat_output(t),
+                );
+                lp.reference_of(&flat, t)
+            } else {
+                lp.reference(t)
+            };
+            let Ok(reference) = reference else {
                 out.ticks_missing += 1;
                 continue;
             };

@@ -4,21 +4,34 @@
 //! A scenario file carries the plant in four top-level tables, each of which
 //! deserialises and validates on its own:
 //!
-//! | table           | type                  | validated into     |
-//! |-----------------|-----------------------|--------------------|
-//! | `[vehicle]`     | [`VehicleConfig`]     | [`VehicleParams`]  |
-//! | `[actuator]`    | [`ActuatorConfig`]    | [`ActuatorParams`] |
-//! | `[disturbance]` | [`DisturbanceConfig`] | [`Disturbance`]    |
-//! | `[plant]`       | `substeps`            | (in [`PlantParams`]) |
+//! | table            | type                  | validated into     |
+//! |------------------|-----------------------|--------------------|
+//! | `[vehicle]`      | [`VehicleConfig`]     | [`VehicleParams`]  |
+//! | `[actuator]`     | [`ActuatorConfig`]    | [`ActuatorParams`] |
+//! | `[disturbance]`  | [`DisturbanceConfig`] | [`Disturbance`]    |
+//! | `[plant]`        | `substeps`            | (in [`PlantParams`]) |
+//! | `[plant.ground]` | [`GroundConfig`]      | [`GroundParams`] (in [`PlantParams`], [`PlantParams::with_ground`]) |
 //!
-//! [`PlantConfig`] gathers them; [`PlantConfig::validate`] returns the
-//! [`PlantParams`] that [`crate::Plant::new`] takes. Parsing is strict
+//! `[plant.ground]` keys (all optional; the ground is off by default, so a
+//! scenario without the table is the paper's mid-air start, unchanged):
+//!
+//! | key                     | default | meaning |
+//! |-------------------------|---------|---------|
+//! | `enabled`               | `false` | simulate the ground plane and its contact ([`crate::ground`]) |
+//! | `height_m`              | `0.0`   | the plane's inertial down-coordinate `z_g`, m (NED: a vehicle 1 m above a ground at 0 is at `ρ_z = -1`) |
+//! | `friction`              | `0.6`   | Coulomb friction coefficient `μ ≥ 0`, static and kinetic |
+//! | `yaw_friction_radius_m` | `0.1`   | effective radius `r_f ≥ 0` of the legs' contact: the friction torque about the vertical is at most `μ N r_f` |
+//!
+//! [`PlantConfig`] gathers the first four; [`PlantConfig::validate`] returns the
+//! [`PlantParams`] that [`crate::Plant::new`] takes, without a ground;
+//! [`PlantParams::with_ground`] adds a validated `[plant.ground]`
+//! ([`crate::core::plant_params`] does both from a scenario). Parsing is strict
 //! (`deny_unknown_fields`), every key has a default, and the defaults are the
-//! paper's true vehicle (Section VII) with an ideal actuator. Errors name the
-//! offending key as `table.key`.
+//! paper's true vehicle (Section VII) with an ideal actuator and no ground.
+//! Errors name the offending key as `table.key`.
 
 use nalgebra::{Matrix3, Vector3};
-use se3_core::STANDARD_GRAVITY;
+use se3_core::{RigidBodyState, STANDARD_GRAVITY, so3};
 use serde::{Deserialize, Serialize};
 
 /// A configuration value that cannot be used; the message names the key.
@@ -374,6 +387,117 @@ impl Default for Disturbance {
 }
 
 // ---------------------------------------------------------------------------
+// [plant.ground]
+// ---------------------------------------------------------------------------
+
+/// `[plant.ground]`: a horizontal ground plane the vehicle can rest on, take
+/// off from and land on (the model: [`crate::ground`]). Off by default.
+#[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GroundConfig {
+    /// Simulate the ground (default false: free flight everywhere, the
+    /// paper's mid-air start).
+    pub enabled: bool,
+    /// The plane's inertial down-coordinate `z_g`, m (default 0). NED: the
+    /// vehicle is on the ground at `ρ_z = z_g` and above it for `ρ_z < z_g`;
+    /// 1 m above a ground at 0 is `ρ_z = -1`.
+    pub height_m: f64,
+    /// Coulomb friction coefficient `μ` between the legs and the ground, used
+    /// for static and kinetic friction, ≥ 0 (default 0.6).
+    pub friction: f64,
+    /// Effective radius `r_f` of the legs' contact, m, ≥ 0 (default 0.1): the
+    /// friction torque about the vertical is at most `μ N r_f`.
+    pub yaw_friction_radius_m: f64,
+}
+
+impl Default for GroundConfig {
+    fn default() -> Self {
+        Self {
+            enabled: false,
+            height_m: 0.0,
+            friction: 0.6,
+            yaw_friction_radius_m: 0.1,
+        }
+    }
+}
+
+impl GroundConfig {
+    /// Checks a finite `height_m` and finite, non-negative `friction` and
+    /// `yaw_friction_radius_m` (also when `enabled = false`, so a bad value
+    /// is caught before someone switches the ground on).
+    pub fn validate(&self) -> Result<GroundParams, ConfigError> {
+        Ok(GroundParams {
+            enabled: self.enabled,
+            height: finite("plant.ground.height_m", self.height_m)?,
+            friction: non_negative("plant.ground.friction", self.friction)?,
+            yaw_friction_radius: non_negative(
+                "plant.ground.yaw_friction_radius_m",
+                self.yaw_friction_radius_m,
+            )?,
+        })
+    }
+}
+
+/// Validated ground parameters (SI). The default is no ground.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct GroundParams {
+    enabled: bool,
+    height: f64,
+    friction: f64,
+    yaw_friction_radius: f64,
+}
+
+impl Default for GroundParams {
+    fn default() -> Self {
+        Self::disabled()
+    }
+}
+
+impl GroundParams {
+    /// No ground (the defaults of [`GroundConfig`] with `enabled = false`).
+    pub fn disabled() -> Self {
+        Self {
+            enabled: false,
+            height: 0.0,
+            friction: 0.6,
+            yaw_friction_radius: 0.1,
+        }
+    }
+
+    /// Whether the ground is simulated.
+    pub fn enabled(&self) -> bool {
+        self.enabled
+    }
+
+    /// The plane's inertial down-coordinate `z_g`, m.
+    pub fn height(&self) -> f64 {
+        self.height
+    }
+
+    /// Coulomb friction coefficient `μ` (static and kinetic).
+    pub fn friction(&self) -> f64 {
+        self.friction
+    }
+
+    /// Effective contact radius `r_f` of the yaw friction torque `μ N r_f`, m.
+    pub fn yaw_friction_radius(&self) -> f64 {
+        self.yaw_friction_radius
+    }
+
+    /// A vehicle resting on this ground: `ρ = (north, east, z_g)`, level with
+    /// yaw `yaw_rad` (`R = R_z(ψ)`), at rest. The initial state of a mission
+    /// that starts landed.
+    pub fn resting_state(&self, north_m: f64, east_m: f64, yaw_rad: f64) -> RigidBodyState {
+        RigidBodyState {
+            rho: Vector3::new(north_m, east_m, self.height),
+            r: so3::rot_z(yaw_rad),
+            nu: Vector3::zeros(),
+            omega: Vector3::zeros(),
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------
 // The whole plant
 // ---------------------------------------------------------------------------
 
@@ -401,6 +525,7 @@ impl Default for PlantConfig {
 
 impl PlantConfig {
     /// Validates every section (see their `validate`) and `1 ≤ substeps ≤ 1000`.
+    /// The parameters have no ground; see [`PlantParams::with_ground`].
     pub fn validate(&self) -> Result<PlantParams, ConfigError> {
         if self.substeps == 0 || self.substeps > MAX_SUBSTEPS {
             return Err(ConfigError::Substeps {
@@ -413,6 +538,7 @@ impl PlantConfig {
             actuator: self.actuator.validate()?,
             disturbance: self.disturbance.validate()?,
             substeps: self.substeps,
+            ground: GroundParams::disabled(),
         })
     }
 }
@@ -424,6 +550,7 @@ pub struct PlantParams {
     actuator: ActuatorParams,
     disturbance: Disturbance,
     substeps: u32,
+    ground: GroundParams,
 }
 
 impl PlantParams {
@@ -445,6 +572,18 @@ impl PlantParams {
     /// Integrator substeps per [`crate::Plant::step`] call (≥ 1).
     pub fn substeps(&self) -> u32 {
         self.substeps
+    }
+
+    /// The ground plane (`[plant.ground]`; disabled unless set with
+    /// [`PlantParams::with_ground`]).
+    pub fn ground(&self) -> &GroundParams {
+        &self.ground
+    }
+
+    /// The same parameters with the ground `ground`.
+    #[must_use]
+    pub fn with_ground(self, ground: GroundParams) -> Self {
+        Self { ground, ..self }
     }
 }
 
@@ -609,5 +748,73 @@ mod tests {
         assert_eq!((p.substeps(), p.vehicle().mass()), (8, 0.5));
         let empty: PlantConfig = toml::from_str("").expect("empty is valid");
         assert_eq!(empty, PlantConfig::default());
+    }
+
+    #[test]
+    fn the_ground_is_off_by_default_and_its_keys_have_documented_defaults() {
+        let p = PlantConfig::default().validate().expect("defaults");
+        assert_eq!(*p.ground(), GroundParams::disabled());
+        let g = GroundConfig::default().validate().expect("defaults");
+        assert_eq!(g, GroundParams::disabled());
+        assert!(!g.enabled());
+        assert_eq!(
+            (g.height(), g.friction(), g.yaw_friction_radius()),
+            (0.0, 0.6, 0.1)
+        );
+        let on: GroundConfig =
+            toml::from_str("enabled = true\nheight_m = -1.5\nfriction = 0.9\n").expect("valid");
+        let on = on.validate().expect("valid");
+        assert!(on.enabled() && on.height() == -1.5 && on.friction() == 0.9);
+        assert_eq!(on.yaw_friction_radius(), 0.1);
+        let p = p.with_ground(on);
+        assert_eq!(*p.ground(), on);
+        assert_eq!(p.substeps(), 4);
+        let rest = on.resting_state(1.0, 2.0, 0.5);
+        assert_eq!(rest.rho, Vector3::new(1.0, 2.0, -1.5));
+        assert_eq!(rest.r, so3::rot_z(0.5));
+        assert_eq!((rest.nu, rest.omega), (Vector3::zeros(), Vector3::zeros()));
+    }
+
+    #[test]
+    fn bad_ground_values_and_unknown_ground_keys_are_refused_with_their_name() {
+        let cases: [(GroundConfig, &str); 4] = [
+            (
+                GroundConfig {
+                    friction: -0.1,
+                    ..GroundConfig::default()
+                },
+                "plant.ground.friction must be non-negative, got -0.1",
+            ),
+            (
+                GroundConfig {
+                    friction: f64::INFINITY,
+                    ..GroundConfig::default()
+                },
+                "plant.ground.friction must be finite, got inf",
+            ),
+            (
+                GroundConfig {
+                    height_m: f64::NAN,
+                    ..GroundConfig::default()
+                },
+                "plant.ground.height_m must be finite, got NaN",
+            ),
+            (
+                GroundConfig {
+                    enabled: true,
+                    yaw_friction_radius_m: -1.0,
+                    ..GroundConfig::default()
+                },
+                "plant.ground.yaw_friction_radius_m must be non-negative, got -1",
+            ),
+        ];
+        for (cfg, expected) in cases {
+            let e = cfg.validate().expect_err("must be refused").to_string();
+            assert_eq!(e, expected);
+        }
+        let e = toml::from_str::<GroundConfig>("height = 1.0\n").expect_err("missing unit");
+        assert!(e.to_string().contains("height"), "{e}");
+        let e = toml::from_str::<GroundConfig>("mu = 0.5\n").expect_err("unknown");
+        assert!(e.to_string().contains("mu"), "{e}");
     }
 }

@@ -2,8 +2,9 @@
 //! Lie-group integrator and actuator model. Pure logic: no I/O, no clock, no
 //! allocation or panics in the per-step code.
 //!
-//! - [`config`]: `[vehicle]`, `[actuator]`, `[disturbance]` and the plant's
-//!   `substeps`, parsed strictly and validated into typed SI parameters.
+//! - [`config`]: `[vehicle]`, `[actuator]`, `[disturbance]`, the plant's
+//!   `substeps` and `[plant.ground]`, parsed strictly and validated into typed
+//!   SI parameters.
 //! - [`dynamics`]: the model (6) of the paper as plain functions
 //!   ([`dynamics::derivatives`], [`dynamics::specific_force_body`]).
 //! - [`integrator`]: one RKMK4 step on SO(3) × R⁹ that keeps `R` a rotation.
@@ -26,8 +27,8 @@ pub mod plant;
 
 pub use actuator::{Allocation, Mixer, SaturationReport};
 pub use config::{
-    ActuatorConfig, ActuatorParams, ConfigError, Disturbance, DisturbanceConfig, PlantConfig,
-    PlantParams, VehicleConfig, VehicleParams,
+    ActuatorConfig, ActuatorParams, ConfigError, Disturbance, DisturbanceConfig, GroundConfig,
+    GroundParams, PlantConfig, PlantParams, VehicleConfig, VehicleParams,
 };
 pub use dynamics::{StateDerivative, derivatives, specific_force_body};
 pub use integrator::rkmk4_step;

@@ -10,6 +10,8 @@
 //! - [`integrator`]: one RKMK4 step on SO(3) × R⁹ that keeps `R` a rotation.
 //! - [`actuator`]: the PX4 quad-X mixer, its saturation policy (roll/pitch
 //!   first, then collective thrust, then yaw) and first-order motor lag.
+//! - [`ground`]: the optional ground plane (`[plant.ground]`, off by default):
+//!   resting, Coulomb friction, lift-off and inelastic touch-down.
 //! - [`plant`]: [`Plant`], which steps all of it one control period at a time
 //!   under a zero-order-held wrench command and reports what was achieved.
 //!
@@ -21,6 +23,7 @@ pub mod actuator;
 pub mod config;
 pub mod core;
 pub mod dynamics;
+pub mod ground;
 pub mod integrator;
 pub mod node;
 pub mod plant;
@@ -31,5 +34,6 @@ pub use config::{
     GroundParams, PlantConfig, PlantParams, VehicleConfig, VehicleParams,
 };
 pub use dynamics::{StateDerivative, derivatives, specific_force_body};
+pub use ground::Touchdown;
 pub use integrator::rkmk4_step;
 pub use plant::{Plant, StateError, StepReport};

@@ -37,3 +37,9 @@ pub use dynamics::{StateDerivative, derivatives, specific_force_body};
 pub use ground::Touchdown;
 pub use integrator::rkmk4_step;
 pub use plant::{Plant, StateError, StepReport};
+
+// The tests check that stepping never allocates (see se3_node::alloc_counter).
+#[cfg(test)]
+#[global_allocator]
+static ALLOCATOR: se3_node::alloc_counter::CountingAllocator =
+    se3_node::alloc_counter::CountingAllocator;

@@ -9,38 +9,56 @@ use se3_core::{RigidBodyState, Wrench};
 use se3_node::config::{self, FailsafeMode};
 use se3_node::context::NodeError;
 
-use crate::config::{ActuatorConfig, DisturbanceConfig, PlantConfig, PlantParams, VehicleConfig};
+use crate::config::{
+    ActuatorConfig, DisturbanceConfig, GroundConfig, PlantConfig, PlantParams, VehicleConfig,
+};
+use crate::ground::Touchdown;
 use crate::plant::{Plant, StepReport};
 
-/// `[plant]` of the scenario file (the integrator's substeps).
+/// `[plant]` of the scenario file: the integrator's substeps and the ground
+/// (`[plant.ground]`, off by default).
 #[derive(Clone, Debug, serde::Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PlantSection {
     pub substeps: u32,
+    pub ground: GroundConfig,
 }
 
 impl Default for PlantSection {
     fn default() -> Self {
         Self {
             substeps: PlantConfig::default().substeps,
+            ground: GroundConfig::default(),
         }
     }
 }
 
-/// The plant configuration from the tables `[vehicle]`, `[actuator]`, `[disturbance]`, `[plant]`.
+/// The plant configuration from the tables `[vehicle]`, `[actuator]`, `[disturbance]`, `[plant]`
+/// (with `[plant.ground]`).
 pub fn plant_params(cfg: &config::ResolvedConfig) -> Result<PlantParams, NodeError> {
     let vehicle: VehicleConfig = cfg.section("vehicle")?;
     let actuator: ActuatorConfig = cfg.section("actuator")?;
     let disturbance: DisturbanceConfig = cfg.section("disturbance")?;
     let plant: PlantSection = cfg.section("plant")?;
-    PlantConfig {
+    plant_params_of(vehicle, actuator, disturbance, &plant)
+}
+
+fn plant_params_of(
+    vehicle: VehicleConfig,
+    actuator: ActuatorConfig,
+    disturbance: DisturbanceConfig,
+    plant: &PlantSection,
+) -> Result<PlantParams, NodeError> {
+    let config_error = |e: crate::config::ConfigError| NodeError::Config(e.to_string());
+    let params = PlantConfig {
         vehicle,
         actuator,
         disturbance,
         substeps: plant.substeps,
     }
     .validate()
-    .map_err(|e| NodeError::Config(e.to_string()))
+    .map_err(config_error)?;
+    Ok(params.with_ground(plant.ground.validate().map_err(config_error)?))
 }
 
 /// The plant's per-tick logic, no I/O.
@@ -104,6 +122,16 @@ impl PlantCore {
         self.plant.state()
     }
 
+    /// The vehicle is in contact with the ground (always false without one).
+    pub fn on_ground(&self) -> bool {
+        self.plant.on_ground()
+    }
+
+    /// The most recent touch-down (its time, impact speed and tilt), if any.
+    pub fn last_touchdown(&self) -> Option<Touchdown> {
+        self.plant.last_touchdown()
+    }
+
     /// The truth message of the current tick (header stamped by the outlet).
     pub fn truth(&self) -> VehicleTruth {
         let mut m = VehicleTruth::default();
@@ -113,13 +141,7 @@ impl PlantCore {
             None => {
                 let rotors = self.plant.rotor_thrusts();
                 let w = self.plant.mixer().wrench(&rotors);
-                let sf = crate::dynamics::specific_force_body(
-                    self.plant.params().vehicle(),
-                    &w,
-                    self.plant.disturbance(),
-                    &self.plant.state().r,
-                );
-                (w, rotors, sf)
+                (w, rotors, self.plant.specific_force_body(&w))
             }
         };
         m.achieved_thrust_n = achieved.f;
@@ -228,5 +250,101 @@ mod tests {
         assert_eq!(c.stale_commands, 1);
         assert!(c.truth().has_flag(truth_flags::STALE_COMMAND));
         assert_eq!(c.tick(), 2);
+    }
+
+    fn grounded_core(section: &str, initial: RigidBodyState, failsafe: FailsafeMode) -> PlantCore {
+        let plant: PlantSection = toml::from_str(section).expect("valid [plant]");
+        let params = plant_params_of(
+            VehicleConfig::default(),
+            ActuatorConfig::default(),
+            DisturbanceConfig::default(),
+            &plant,
+        )
+        .expect("valid");
+        PlantCore::new(params, initial, TimeBase::from_rate_hz(500.0), failsafe).expect("core")
+    }
+
+    #[test]
+    fn the_plant_table_carries_the_ground_strictly() {
+        let plant: PlantSection = toml::from_str("substeps = 2\n").expect("valid");
+        assert!(!plant.ground.enabled && plant.substeps == 2);
+        let plant: PlantSection =
+            toml::from_str("substeps = 2\n[ground]\nenabled = true\nheight_m = 0.25\n")
+                .expect("valid");
+        let p = plant_params_of(
+            VehicleConfig::default(),
+            ActuatorConfig::default(),
+            DisturbanceConfig::default(),
+            &plant,
+        )
+        .expect("valid");
+        assert!(p.ground().enabled() && p.ground().height() == 0.25 && p.substeps() == 2);
+        let e = toml::from_str::<PlantSection>("[ground]\nfrictoin = 0.5\n").expect_err("typo");
+        assert!(e.to_string().contains("frictoin"), "{e}");
+        let plant: PlantSection = toml::from_str("[ground]\nfriction = -1\n").expect("parses");
+        let e = plant_params_of(
+            VehicleConfig::default(),
+            ActuatorConfig::default(),
+            DisturbanceConfig::default(),
+            &plant,
+        )
+        .expect_err("negative friction");
+        assert!(
+            e.to_string()
+                .contains("plant.ground.friction must be non-negative"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn a_core_on_the_ground_reports_contact_rests_and_reads_minus_g() {
+        let section = "[ground]\nenabled = true\n";
+        let rest = crate::GroundParams::disabled().resting_state(1.0, 2.0, 0.5);
+        // Motors off on the ground: it stays put, and the accelerometer still reads -g.
+        let mut c = grounded_core(section, rest, FailsafeMode::MotorsOff);
+        assert!(c.on_ground() && c.last_touchdown().is_none());
+        for _ in 0..100 {
+            let report = c.step(None);
+            assert!(report.on_ground && report.touchdown.is_none());
+        }
+        assert_eq!(*c.state(), rest);
+        assert!((c.truth().specific_force_body_m_s2.z + 9.81).abs() < 1e-12);
+        // Released 5 cm above it: lands, and the touch-down is kept.
+        let above = RigidBodyState {
+            rho: nalgebra::Vector3::new(0.0, 0.0, -0.05),
+            ..RigidBodyState::at_rest()
+        };
+        let mut c = grounded_core(section, above, FailsafeMode::MotorsOff);
+        // Tick 0 in the air with the hover rotors: -g as before.
+        assert!((c.truth().specific_force_body_m_s2.z + 9.81).abs() < 1e-12);
+        assert!(!c.on_ground());
+        for _ in 0..100 {
+            c.step(None);
+        }
+        let td = c.last_touchdown().expect("landed");
+        assert!(c.on_ground());
+        assert!((td.speed_m_s / (2.0 * 9.81 * 0.05f64).sqrt() - 1.0).abs() < 0.01);
+        // An initial state below the ground is a configuration error.
+        let below = RigidBodyState {
+            rho: nalgebra::Vector3::new(0.0, 0.0, 0.1),
+            ..RigidBodyState::at_rest()
+        };
+        let plant: PlantSection = toml::from_str(section).expect("valid");
+        let params = plant_params_of(
+            VehicleConfig::default(),
+            ActuatorConfig::default(),
+            DisturbanceConfig::default(),
+            &plant,
+        )
+        .expect("valid");
+        let e = PlantCore::new(
+            params,
+            below,
+            TimeBase::from_rate_hz(500.0),
+            FailsafeMode::Hover,
+        )
+        .err()
+        .expect("refused");
+        assert!(e.to_string().contains("below the ground"), "{e}");
     }
 }

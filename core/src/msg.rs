@@ -329,8 +329,10 @@ pub mod truth_flags {
     pub const SATURATED: u32 = 1 << 2;
     /// The command applied over the last step was not derived from the previous tick (held longer).
     pub const STALE_COMMAND: u32 = 1 << 3;
+    /// The vehicle rests on the ground (`[plant.ground]`: the normal force holds it).
+    pub const ON_GROUND: u32 = 1 << 4;
     /// Every defined bit.
-    pub const ALL: u32 = FAILSAFE | COMMAND_REJECTED | SATURATED | STALE_COMMAND;
+    pub const ALL: u32 = FAILSAFE | COMMAND_REJECTED | SATURATED | STALE_COMMAND | ON_GROUND;
 }
 
 /// `truth`: the plant's true state at tick `header.tick`, 500 Hz.

@@ -149,6 +149,9 @@ impl PlantCore {
         m.rotor_thrusts_n = rotors;
         m.specific_force_body_m_s2 = specific_force.into();
         m.flags = self.last_flags;
+        if self.plant.on_ground() {
+            m.flags |= truth_flags::ON_GROUND;
+        }
         (m.applied_command_seq, m.applied_command_tick) =
             self.applied.unwrap_or((u64::MAX, u64::MAX));
         m

@@ -89,11 +89,17 @@ pub fn read_config_text(path: &Path) -> Result<String, ScenarioError> {
 pub struct PlantSection {
     /// Integrator substeps per control period (default 4: 0.5 ms at 500 Hz).
     pub substeps: u32,
+    /// `[plant.ground]`: the ground plane the vehicle rests on (default off: free flight
+    /// everywhere, the paper's mid-air start); see [`se3_plant::config::GroundConfig`].
+    pub ground: se3_plant::config::GroundConfig,
 }
 
 impl Default for PlantSection {
     fn default() -> Self {
-        Self { substeps: 4 }
+        Self {
+            substeps: 4,
+            ground: se3_plant::config::GroundConfig::default(),
+        }
     }
 }
 
@@ -323,9 +329,7 @@ impl Scenario {
             origin: origin.to_string(),
             message,
         };
-        self.plant_config()
-            .validate()
-            .map_err(|e| section(e.to_string()))?;
+        self.plant_params().map_err(|e| section(e.to_string()))?;
         self.controller
             .build()
             .map_err(|e| section(e.to_string()))?;
@@ -383,6 +387,16 @@ impl Scenario {
     }
 
     /// The plant configuration assembled from its tables.
+    /// The validated plant, its ground included.
+    pub fn plant_params(
+        &self,
+    ) -> Result<se3_plant::config::PlantParams, se3_plant::config::ConfigError> {
+        Ok(self
+            .plant_config()
+            .validate()?
+            .with_ground(self.plant.ground.validate()?))
+    }
+
     pub fn plant_config(&self) -> se3_plant::config::PlantConfig {
         se3_plant::config::PlantConfig {
             vehicle: self.vehicle.clone(),

@@ -76,8 +76,7 @@ impl Loop {
     /// Builds the plant, controller and reference and runs the preflight checks.
     pub fn new(scenario: &Scenario) -> Result<Self, SimError> {
         let plant_params = scenario
-            .plant_config()
-            .validate()
+            .plant_params()
             .map_err(|e| SimError::Plant(e.to_string()))?;
         let initial = scenario
             .initial

@@ -128,6 +128,7 @@ pub fn run_args(config: &Path, tag: &str) -> RunArgs {
         busy_poll: false,
         restart: 0,
         plant: None,
+        mission: None,
         bin_dir: Some(ensure_binaries()),
         record: Default::default(),
         quiet: false,

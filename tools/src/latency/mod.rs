@@ -403,6 +403,7 @@ pub fn measure(args: &LatencyArgs, shutdown: &AtomicBool) -> Result<Measurement>
         busy_poll: false,
         restart: 0,
         plant: None,
+        mission: None,
         bin_dir: Some(bin_dir.clone()),
         record: Default::default(),
         quiet: false,

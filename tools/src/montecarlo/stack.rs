@@ -390,6 +390,7 @@ impl Shared<'_> {
                 busy_poll: false,
                 restart: 0,
                 plant: None,
+                mission: None,
                 bin_dir: exp.bin_dir.clone(),
                 record: Default::default(),
                 quiet: true,

@@ -128,6 +128,11 @@ pub struct RunArgs {
     /// or the path of a driver executable (default: stack.plant, `sim`).
     #[arg(long, value_name = "sim|mavlink|PATH")]
     pub plant: Option<String>,
+    /// Fly a mission (TOML: take-off height, waypoints, speeds, holds, landing; see
+    /// config/mission.toml) with se3-commander: from the ground, landed and disarmed, on a
+    /// ground plane; requests from `se3 cmd` are answered while it flies.
+    #[arg(long, value_name = "FILE")]
+    pub mission: Option<PathBuf>,
     /// Directory of the stack's binaries (default: next to this executable).
     #[arg(long, value_name = "DIR", hide = true)]
     pub bin_dir: Option<PathBuf>,
@@ -314,6 +319,7 @@ impl Plan {
             instance: args.instance.clone(),
             iceoryx_prefix: args.iceoryx_prefix.clone(),
             plant: args.plant.clone(),
+            mission: args.mission.clone(),
         };
         let mut resolved: Resolved = resolve::resolve(&args.scenario, &overrides)?;
         if let Some(l) = latency {

@@ -67,6 +67,8 @@ pub struct Overrides {
     pub iceoryx_prefix: Option<String>,
     /// `--plant`: `stack.plant`.
     pub plant: Option<String>,
+    /// `--mission`: the mission file, flown by se3-commander from the ground.
+    pub mission: Option<PathBuf>,
 }
 
 /// The scenario `se3 run` flies without `--config`.
@@ -149,6 +151,9 @@ pub fn resolve_text(
     if let Some(p) = &overrides.plant {
         set(&mut table, "stack", "plant", toml::Value::String(p.clone()))?;
     }
+    if let Some(path) = &overrides.mission {
+        apply_mission(&mut table, path)?;
+    }
     // The whole file, the stack's tables included, is validated by `Scenario`.
     let resolved_text = toml::to_string(&table).context("cannot re-serialise the config")?;
     let scenario = Scenario::from_toml(&resolved_text, origin)?;
@@ -191,6 +196,55 @@ pub fn resolve_text(
         run,
         table,
     })
+}
+
+/// `--mission FILE`: the file becomes `[mission]`, the reference the commander's
+/// (`reference.kind = "commander"`), the ground plane on (`plant.ground.enabled`, unless the
+/// scenario sets it), and the start landed: at rest, level, heading north, on the ground under
+/// `[initial].position_m`'s north and east (the origin when the scenario has no `[initial]`).
+fn apply_mission(table: &mut toml::Table, path: &Path) -> Result<()> {
+    let text = crate::scenario::read_config_text(path)?;
+    let mission: toml::Table = toml::from_str(&text)
+        .with_context(|| format!("invalid mission file {}", path.display()))?;
+    if table.contains_key("mission") {
+        bail!(
+            "--mission {}: the scenario has a [mission] table already; give one of them",
+            path.display()
+        );
+    }
+    table.insert("mission".to_string(), toml::Value::Table(mission));
+    let mut reference = toml::Table::new();
+    reference.insert("kind".into(), toml::Value::String("commander".into()));
+    table.insert("reference".to_string(), toml::Value::Table(reference));
+    let ground = table_mut(table_mut(table, "plant")?, "ground")?;
+    ground
+        .entry("enabled")
+        .or_insert(toml::Value::Boolean(true));
+    let height = ground
+        .get("height_m")
+        .and_then(toml::Value::as_float)
+        .unwrap_or(0.0);
+    let pad = table
+        .get("initial")
+        .and_then(|i| i.get("position_m"))
+        .and_then(toml::Value::as_array)
+        .map(|p| [0, 1].map(|i| p.get(i).and_then(toml::Value::as_float).unwrap_or(0.0)))
+        .unwrap_or([0.0, 0.0]);
+    let vec = |v: [f64; 3]| toml::Value::Array(v.map(toml::Value::Float).to_vec());
+    let mut initial = toml::Table::new();
+    initial.insert("position_m".into(), vec([pad[0], pad[1], height]));
+    initial.insert("velocity_body_m_s".into(), vec([0.0; 3]));
+    initial.insert("angular_velocity_rad_s".into(), vec([0.0; 3]));
+    initial.insert(
+        "attitude_rows".into(),
+        toml::Value::Array(
+            [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+                .map(vec)
+                .to_vec(),
+        ),
+    );
+    table.insert("initial".to_string(), toml::Value::Table(initial));
+    Ok(())
 }
 
 /// Where the resolved file goes: the temp dir, per instance and launcher pid.
@@ -297,6 +351,7 @@ mod tests {
             instance: Some("x1".into()),
             iceoryx_prefix: None,
             plant: Some("mavlink".into()),
+            mission: None,
         };
         let r = resolve_text("[sensors]\nideal = true\n", "t", &a, &o).expect("valid");
         let text = toml::to_string(&r.table).expect("toml");

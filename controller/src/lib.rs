@@ -22,6 +22,7 @@
 //!   law's structure (thrust floor, bounded `u`).
 //! - [`ladder`]: the failsafe ladder for a stale estimate (`[failsafe]`):
 //!   hold → descend → motors off.
+//! - [`commander`]: the flight state machine and the mission script of `se3-commander`.
 //!
 //! ```
 //! use se3_controller::{TrackingController, config::ControllerConfig, flatness, reference::{PaperTrajectory, Trajectory}};
@@ -35,6 +36,7 @@
 //! ```
 
 pub mod any;
+pub mod commander;
 pub mod config;
 pub mod core;
 pub mod flat_output;

@@ -7,6 +7,8 @@
 //! - [`machine`]: [`Commander`], [`FlightState`], [`Request`], [`Observation`], [`Intent`],
 //!   [`Refusal`].
 //! - [`plan`]: the rules that make each new reference (stop, take-off, land, goto, waypoints).
+//! - [`mission`]: a mission file ([`MissionFile`] → [`Mission`]) and the [`MissionScript`]
+//!   that flies it one request at a time.
 //!
 //! # States
 //!
@@ -78,6 +80,7 @@
 
 pub mod config;
 pub mod machine;
+pub mod mission;
 pub mod plan;
 
 #[cfg(test)]
@@ -87,4 +90,7 @@ pub use config::{CommanderConfig, CommanderParams};
 pub use machine::{
     Commander, CommanderModel, EstimateView, FlightState, Intent, Observation, Refusal, Request,
     RotorModel, Transition,
+};
+pub use mission::{
+    Mission, MissionEvent, MissionFile, MissionScript, MissionStatus, MissionStep, MissionWaypoint,
 };

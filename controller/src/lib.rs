@@ -24,6 +24,7 @@
 //!   their start time, then flown; disarmed until the first armed one.
 //! - [`ladder`]: the failsafe ladder for a stale estimate (`[failsafe]`):
 //!   hold → descend → motors off.
+//! - [`commander`]: the flight state machine and the mission script of `se3-commander`.
 //!
 //! ```
 //! use se3_controller::{TrackingController, config::ControllerConfig, flatness, reference::{PaperTrajectory, Trajectory}};
@@ -37,6 +38,7 @@
 //! ```
 
 pub mod any;
+pub mod commander;
 pub mod config;
 pub mod core;
 pub mod flat_output;

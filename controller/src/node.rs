@@ -311,7 +311,13 @@ where
         );
     }
     let commander = if core.commanded() {
-        let lag_ticks = crate::schedule::lead_ticks(ctx.time.dt_s);
+        let lead_s = ctx
+            .config
+            .section::<crate::commander::CommanderConfig>("commander")?
+            .validate()
+            .map_err(|e| NodeError::Config(e.to_string()))?
+            .lead_s;
+        let lag_ticks = crate::schedule::lead_ticks(lead_s, ctx.time.dt_s);
         tracing::info!(
             lag_ticks,
             "flying the commander's intents: disarmed until the first armed one"

@@ -29,15 +29,13 @@ const _: () = assert!(TRAJECTORY_MAX_SEGMENTS == MAX_SEGMENTS);
 /// Uploads waiting for their start time, at most.
 pub const QUEUE: usize = 4;
 
-/// How far ahead of the estimate that caused it a new intent starts, s: the commander
-/// publishes intents decided at estimate `k` with `t0 ≥ t_k + LEAD_S`, so in realtime they
-/// reach the controller before they are due, and in lockstep the controller waits for the
-/// commander only [`lead_ticks`] behind.
-pub const LEAD_S: f64 = 0.02;
-
-/// [`LEAD_S`] in whole ticks of `dt_s` (rounded down; at least 1).
-pub fn lead_ticks(dt_s: f64) -> u64 {
-    ((LEAD_S / dt_s).floor() as u64).max(1)
+/// The commander's lead (`commander.lead_s`: it publishes an intent decided at estimate
+/// `k` with `t0 ≥ t_k + lead_s`) in whole ticks of `dt_s`, rounded down: in lockstep the
+/// controller handles estimate `k` once the commander has handled `k − lead_ticks`, and
+/// every intent due by tick `k` has been decided by then.
+pub fn lead_ticks(lead_s: f64, dt_s: f64) -> u64 {
+    // The tolerance keeps 0.02 s / 0.002 s at 10 ticks despite rounding.
+    ((lead_s / dt_s) * (1.0 + 1e-9)).floor().max(0.0) as u64
 }
 
 /// What the controller must fly from `t0_ns` on.

@@ -16,6 +16,8 @@
 //! | `[stack]`       | [`se3_node::config::StackConfig`]   | every process (stack)   |
 //! | `[failsafe]`    | [`se3_controller::ladder::FailsafeConfig`] | `se3-controller` (stack) |
 //! | `[faults]`      | [`se3_node::faults::FaultsConfig`]    | every process (tests only) |
+//! | `[commander]`   | [`se3_controller::commander::CommanderConfig`] | `se3-commander` (mission stack) |
+//! | `[mission]`     | [`se3_controller::commander::mission::MissionFile`] | `se3-commander` (`se3 run --mission`) |
 //!
 //! Parsing is strict: an unknown or misspelled key anywhere is an error that
 //! names it. Every key has a documented default; the defaults together are the
@@ -266,6 +268,12 @@ pub struct Scenario {
     pub mavlink: toml::Table,
     /// `[supervisor]`: restart policies of `se3 run`.
     pub supervisor: crate::run::supervisor::SupervisorConfig,
+    /// `[commander]`: the flight state machine of a mission stack (`reference.kind =
+    /// "commander"`).
+    pub commander: se3_controller::commander::CommanderConfig,
+    /// `[mission]`: what the commander flies on its own (`se3 run --mission FILE` puts the
+    /// file here); none: it waits for the operator's requests.
+    pub mission: Option<se3_controller::commander::mission::MissionFile>,
 }
 
 impl Scenario {
@@ -349,6 +357,18 @@ impl Scenario {
         self.failsafe
             .validate()
             .map_err(|e| section(e.to_string()))?;
+        self.commander
+            .validate()
+            .map_err(|e| section(e.to_string()))?;
+        if let Some(m) = &self.mission {
+            m.validate().map_err(|e| section(format!("mission: {e}")))?;
+            if !self.reference.is_commanded() {
+                return Err(section(
+                    "a [mission] is flown by the commander: set reference.kind = \"commander\" (se3 run --mission FILE does)"
+                        .to_string(),
+                ));
+            }
+        }
         let dt_ns = (1e9 / self.sim.control_rate_hz).round() as u64;
         self.faults
             .validate(dt_ns)

@@ -217,5 +217,12 @@ pub fn simulate(
     record: bool,
     progress: impl FnMut(f64),
 ) -> Result<SimRun, SimError> {
+    if scenario.reference.is_commanded() {
+        return Err(SimError::Reference(
+            "reference.kind = \"commander\" flies the commander's intents, which only a mission stack has: \
+             fly it with se3 run (se3 run --mission FILE)"
+                .to_string(),
+        ));
+    }
     Loop::new(scenario)?.run(record, metrics::SETTLE_EPSILON, progress)
 }

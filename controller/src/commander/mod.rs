@@ -81,6 +81,7 @@
 pub mod config;
 pub mod machine;
 pub mod mission;
+pub mod node;
 pub mod plan;
 
 #[cfg(test)]

@@ -141,7 +141,11 @@ pub fn land(
         segments.extend_from_slice(descent.segments());
     }
     if segments.is_empty() {
-        segments.push(Segment::constant(&from.rho[0], from.psi[0], CONSTANT_SEGMENT_S));
+        segments.push(Segment::constant(
+            &from.rho[0],
+            from.psi[0],
+            CONSTANT_SEGMENT_S,
+        ));
     }
     Ok(PiecewisePolynomial::new(t0, &segments)?)
 }

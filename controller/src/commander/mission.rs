@@ -546,7 +546,8 @@ mod tests {
     use crate::flat_output::Trajectory;
     use nalgebra::Vector3;
 
-    const SHIPPED: &str = include_str!("../../../config/mission.toml");
+    /// `config/missions/square.toml` (a directory of its own: every `config/*.toml` is a scenario).
+    const SHIPPED: &str = include_str!("../../../config/missions/square.toml");
 
     fn parse(text: &str) -> Result<Mission, String> {
         toml::from_str::<MissionFile>(text)
@@ -604,7 +605,7 @@ mod tests {
 
     #[test]
     fn the_shipped_mission_is_a_takeoff_a_two_metre_square_and_a_landing() {
-        let m = parse(SHIPPED).expect("config/mission.toml is valid");
+        let m = parse(SHIPPED).expect("config/missions/square.toml is valid");
         assert_eq!(m.takeoff_height_m, 1.5);
         assert!(m.land && m.arm_after_s == 0.5 && m.max_attempts == 3);
         let corners: Vec<[f64; 2]> = m

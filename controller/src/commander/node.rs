@@ -360,10 +360,11 @@ where
     };
     let scaffold = Scaffold::<S>::new(ctx, ProcessKind::Commander)?;
     let operator = channel::open_operator(&scaffold.node, ctx.instance())?;
-    let server = operator
-        .server_builder()
-        .create()
-        .map_err(|e| NodeError::Runtime(format!("cannot serve the operator service: {e:?} (another commander on this instance?)")))?;
+    let server = operator.server_builder().create().map_err(|e| {
+        NodeError::Runtime(format!(
+            "cannot serve the operator service: {e:?} (another commander on this instance?)"
+        ))
+    })?;
     let trajectory_out = scaffold.outlet::<TrajectoryUpload>()?;
     let mission_out = scaffold.outlet::<MissionStatus>()?;
     let status_in = scaffold

@@ -1,7 +1,8 @@
 //! Missions through the whole stack with se3-commander: from the ground, armed, a take-off,
-//! waypoints, a landing and the disarm, flown by the commander's mission script in lockstep;
-//! and the operator's requests (`se3 cmd`'s library call) to a realtime stack, each answered
-//! accepted or refused with the precondition that failed.
+//! waypoints, a landing and the disarm, flown by the commander's mission script in lockstep
+//! (on the simulated plant, and through se3-mavlink against se3-hil-sim); and the operator's
+//! requests (`se3 cmd`'s library call) to a realtime stack, each answered accepted or refused
+//! with the precondition that failed.
 
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
@@ -25,6 +26,27 @@ const SQUARE: [[f64; 3]; 4] = [
     [0.0, 0.0, -1.5],
 ];
 
+/// Every waypoint of the square in order within `tolerance_m` of the recorded positions;
+/// the index of the last one's closest tick.
+fn assert_square_flown(states: &[se3_core::RigidBodyState], tolerance_m: f64) -> usize {
+    let mut from = 0;
+    for (i, w) in SQUARE.iter().enumerate() {
+        let w = Vector3::from(*w);
+        let (k, d) = states[from..]
+            .iter()
+            .enumerate()
+            .map(|(k, s)| (from + k, (s.rho - w).norm()))
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+            .expect("samples");
+        assert!(
+            d < tolerance_m,
+            "waypoint {i} {w:?}: closest {d:.3} m at tick {k}"
+        );
+        from = k;
+    }
+    from
+}
+
 fn mission_run(tag: &str) -> run::RunOutcome {
     let mut args = run_args(&config("stack.toml"), tag);
     args.mission = Some(config("missions/square.toml"));
@@ -44,18 +66,7 @@ fn a_mission_takes_off_from_the_ground_passes_every_waypoint_lands_on_its_pad_an
     assert_eq!(states[0].rho, Vector3::zeros());
     assert!(first.extra[0].command_flags & command_flags::DISARMED != 0);
     // Every waypoint, in order, within 10 cm (the estimate's noise and the stack's delays).
-    let mut from = 0;
-    for (i, w) in SQUARE.iter().enumerate() {
-        let w = Vector3::from(*w);
-        let (k, d) = states[from..]
-            .iter()
-            .enumerate()
-            .map(|(k, s)| (from + k, (s.rho - w).norm()))
-            .min_by(|a, b| a.1.total_cmp(&b.1))
-            .expect("samples");
-        assert!(d < 0.10, "waypoint {i} {w:?}: closest {d:.3} m at tick {k}");
-        from = k;
-    }
+    let from = assert_square_flown(&states, 0.10);
     // Never below the ground, never above the take-off height by more than 20 cm.
     let highest = states.iter().map(|s| -s.rho.z).fold(f64::MIN, f64::max);
     assert!(states.iter().all(|s| s.rho.z <= 0.0), "no penetration");
@@ -101,6 +112,67 @@ fn a_mission_takes_off_from_the_ground_passes_every_waypoint_lands_on_its_pad_an
             .all(|(a, b)| a.state == b.state && a.command == b.command),
         "the second run differs"
     );
+}
+
+#[test]
+fn the_square_mission_flies_through_se3_mavlink_against_se3_hil_sim() {
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .map(|a| a.port())
+        .expect("a free port");
+    // The simulator's vehicle stands on its pad; the driver's side gets the same from --mission.
+    let landed = |t: &mut toml::Table| {
+        let ground: toml::Table = toml::from_str("enabled = true").expect("toml");
+        t.get_mut("plant")
+            .and_then(toml::Value::as_table_mut)
+            .expect("[plant]")
+            .insert("ground".into(), toml::Value::Table(ground));
+        let initial: toml::Table = toml::from_str(
+            "position_m = [0.0, 0.0, 0.0]\nvelocity_body_m_s = [0.0, 0.0, 0.0]\n\
+             angular_velocity_rad_s = [0.0, 0.0, 0.0]\n\
+             attitude_rows = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]",
+        )
+        .expect("toml");
+        t.insert("initial".into(), toml::Value::Table(initial));
+    };
+    let simulator = se3_tests::stack::mavlink_scenario("msms", port, 46.0, |_| {}, landed);
+    let driver = se3_tests::stack::mavlink_scenario("msmd", port, 46.0, |_| {}, |_| {});
+    let dir = se3_tests::stack::ensure_binaries();
+    let mut sim = std::process::Command::new(dir.join("se3-hil-sim"))
+        .arg("--config")
+        .arg(&simulator)
+        .arg("--listen")
+        .arg(format!("127.0.0.1:{port}"))
+        .args(["--connect-timeout-s", "60", "--step-timeout-s", "20"])
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .expect("start se3-hil-sim");
+    let mut args = run_args(&driver, "msm");
+    args.plant = Some("mavlink".into());
+    args.mission = Some(config("missions/square.toml"));
+    let out = run::launch(&args, &AtomicBool::new(false)).expect("runs");
+    let status = sim.wait().expect("se3-hil-sim exits");
+    let mut line = String::new();
+    if let Some(mut s) = sim.stdout.take() {
+        std::io::Read::read_to_string(&mut s, &mut line).expect("summary");
+    }
+    assert!(status.success(), "se3-hil-sim: {line}");
+    assert_eq!(out.exit_code, 0, "{:?}", out.summary.failures);
+    let states: Vec<_> = out.records.iter().map(|r| r.state).collect();
+    assert_square_flown(&states, 0.10);
+    // Landed on the pad in the simulator (its own state) and disarmed at the end.
+    let last = states.last().expect("states");
+    assert!(
+        last.rho.z.abs() < 1e-3 && last.rho.xy().norm() < 0.10,
+        "{last:?}"
+    );
+    assert!(line.contains("0 frames lost"), "{line}");
+    assert!(
+        line.trim_end().ends_with("0.0000] m"),
+        "on the ground: {line}"
+    );
+    let end = out.extra.last().expect("extra");
+    assert!(end.command_flags & command_flags::DISARMED != 0);
 }
 
 /// The commander's newest state on `mission`.

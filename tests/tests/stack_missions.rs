@@ -175,6 +175,47 @@ fn the_square_mission_flies_through_se3_mavlink_against_se3_hil_sim() {
     assert!(end.command_flags & command_flags::DISARMED != 0);
 }
 
+#[test]
+fn an_estimate_lost_in_flight_ends_in_a_landing_where_the_vehicle_is_when_it_returns() {
+    // Realtime (the controller's failsafe ladder holds while estimates are missing): the
+    // estimator's output is NaN for 0.4 s from 12 s, while the square's first leg is flown.
+    let cfg = se3_tests::stack::config_with(
+        "ms4",
+        "[[faults.inject]]\ntopic = \"estimate\"\nkind = \"nan\"\nfrom_tick = 6000\ncount = 200\n",
+    );
+    let mut args = run_args(&cfg, "ms4");
+    (args.lockstep, args.realtime, args.quiet) = (false, true, true);
+    args.mission = Some(config("missions/square.toml"));
+    args.scenario.duration = Some(28.0);
+    let out = run::launch(&args, &AtomicBool::new(false)).expect("runs");
+    let states: Vec<_> = out.records.iter().map(|r| r.state).collect();
+    assert!(
+        out.summary.failsafe_entries >= 1 || out.summary.rejected_messages >= 100,
+        "the outage was seen: {:?}",
+        out.summary.failures
+    );
+    // The square was left on its first leg: its third waypoint never reached.
+    let third = Vector3::from(SQUARE[2]);
+    let closest = states
+        .iter()
+        .map(|s| (s.rho - third).norm())
+        .fold(f64::MAX, f64::min);
+    assert!(
+        closest > 1.0,
+        "the mission went on to {third:?} ({closest:.2} m)"
+    );
+    // Landed (on the ground, at rest) and disarmed well before the mission's own landing
+    // (about 42 s), where the vehicle was: away from the pad, near the first leg.
+    let last = states.last().expect("states");
+    assert!(
+        last.rho.z == 0.0 && last.nu.norm() < 1e-9,
+        "not landed: {last:?}"
+    );
+    assert!(last.rho.x > 0.5, "landed where it flew: {:?}", last.rho);
+    let end = out.extra.last().expect("extra");
+    assert!(end.command_flags & command_flags::DISARMED != 0, "disarmed");
+}
+
 /// The commander's newest state on `mission`.
 struct MissionWatch {
     _node: iceoryx2::node::Node<iceoryx2::prelude::ipc::Service>,

@@ -325,6 +325,21 @@ fn operator_requests_are_answered_refused_out_of_order_with_their_reason_and_flo
     };
     assert!(!accepted && state == FlightMode::Disarmed, "{reason}");
     assert!(reason.contains("arm first"), "{reason}");
+    // The same through the `se3 cmd` command line: the refusal printed, exit code 3.
+    let out = std::process::Command::new(se3_tests::stack::ensure_binaries().join("se3"))
+        .args(["cmd", "takeoff", "1.0", "--instance", &target.instance])
+        .args([
+            "--iceoryx-prefix",
+            target.iceoryx_prefix.as_deref().expect("prefix"),
+        ])
+        .output()
+        .expect("se3 cmd runs");
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(out.status.code(), Some(cmd::EXIT_REFUSED), "{text}");
+    assert!(
+        text.starts_with("takeoff: refused (state disarmed): "),
+        "{text}"
+    );
     let mut watch = MissionWatch::open(&target);
     // Disarm while disarmed, land on the ground: refused and named.
     let (accepted, _, reason) = ask(&target, request(RequestKind::Land));

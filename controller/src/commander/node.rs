@@ -4,6 +4,8 @@
 //! the scenario has a `[mission]`, lets the commander make its own transitions, publishes
 //! every new intent on `trajectory` and its state on `mission` (in lockstep after every
 //! estimate: the controller waits for it; in realtime at the status rate and on changes).
+//! A failsafe is active for the commander while the controller's ladder (its status mode `hold`,
+//! `descend`, `motors_off`) or the plant's or driver's own failsafe (`failsafe`, `motors_off`) is.
 //! The only module of the commander that does I/O.
 //!
 //! Without estimates (lost, or not yet there) it still answers requests every
@@ -122,6 +124,8 @@ struct CommanderStage<S: Service> {
     status_in: Inlet<S, Status>,
     /// The controller's failsafe ladder is active (from its status).
     controller_failsafe: bool,
+    /// The plant's or driver's own failsafe is active (from its status).
+    vehicle_failsafe: bool,
     /// The newest estimate: its tick, time and when it arrived (wall clock).
     last: Option<(u64, f64, u64)>,
     last_state: FlightState,
@@ -203,13 +207,24 @@ impl<S: Service> CommanderStage<S> {
     /// mission's next step, the commander's own transitions, the mission status.
     fn step(&mut self, obs: &Observation, tick: u64, now_ns: u64) -> Result<(), NodeError> {
         while let Some(s) = self.status_in.take()? {
-            if s.process_kind() == Ok(ProcessKind::Controller) {
-                self.controller_failsafe = matches!(
-                    s.mode_kind(),
-                    Ok(Mode::Hold | Mode::Descend | Mode::MotorsOff)
-                );
+            match s.process_kind() {
+                Ok(ProcessKind::Controller) => {
+                    self.controller_failsafe = matches!(
+                        s.mode_kind(),
+                        Ok(Mode::Hold | Mode::Descend | Mode::MotorsOff)
+                    );
+                }
+                Ok(ProcessKind::Plant | ProcessKind::Driver) => {
+                    self.vehicle_failsafe =
+                        matches!(s.mode_kind(), Ok(Mode::Failsafe | Mode::MotorsOff));
+                }
+                _ => {}
             }
         }
+        let obs = &Observation {
+            failsafe_active: self.controller_failsafe || self.vehicle_failsafe,
+            ..*obs
+        };
         while let Some(active) = self
             .server
             .receive()
@@ -390,6 +405,7 @@ where
         mission_out,
         status_in,
         controller_failsafe: false,
+        vehicle_failsafe: false,
         last: None,
         mission_rate: RateLimit::new(ctx.stack.status_period.as_nanos() as u64),
         accepted: 0,

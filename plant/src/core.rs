@@ -49,16 +49,28 @@ fn plant_params_of(
     disturbance: DisturbanceConfig,
     plant: &PlantSection,
 ) -> Result<PlantParams, NodeError> {
-    let config_error = |e: crate::config::ConfigError| NodeError::Config(e.to_string());
-    let params = PlantConfig {
-        vehicle,
-        actuator,
-        disturbance,
-        substeps: plant.substeps,
+    plant
+        .params(vehicle, actuator, disturbance)
+        .map_err(|e| NodeError::Config(e.to_string()))
+}
+
+impl PlantSection {
+    /// The validated plant of these tables, its ground included.
+    pub fn params(
+        &self,
+        vehicle: VehicleConfig,
+        actuator: ActuatorConfig,
+        disturbance: DisturbanceConfig,
+    ) -> Result<PlantParams, crate::config::ConfigError> {
+        let params = PlantConfig {
+            vehicle,
+            actuator,
+            disturbance,
+            substeps: self.substeps,
+        }
+        .validate()?;
+        Ok(params.with_ground(self.ground.validate()?))
     }
-    .validate()
-    .map_err(config_error)?;
-    Ok(params.with_ground(plant.ground.validate().map_err(config_error)?))
 }
 
 /// The plant's per-tick logic, no I/O.

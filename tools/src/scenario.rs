@@ -5,7 +5,7 @@
 //! | `[vehicle]`     | [`se3_plant::config::VehicleConfig`]  | plant (true vehicle)    |
 //! | `[actuator]`    | [`se3_plant::config::ActuatorConfig`] | plant                   |
 //! | `[disturbance]` | [`se3_plant::config::DisturbanceConfig`] | plant                |
-//! | `[plant]`       | [`PlantSection`]                      | plant (integrator)      |
+//! | `[plant]`       | [`se3_plant::core::PlantSection`]     | plant (integrator, ground) |
 //! | `[controller]`  | [`se3_controller::config::ControllerConfig`] | controller       |
 //! | `[reference]`   | [`se3_controller::reference::ReferenceConfig`] | controller     |
 //! | `[initial]`     | [`InitialConfig`]                     | plant (initial state)   |
@@ -83,26 +83,6 @@ pub fn read_config_text(path: &Path) -> Result<String, ScenarioError> {
         )));
     }
     Ok(text)
-}
-
-/// `[plant]`: the plant's integrator.
-#[derive(Clone, Debug, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct PlantSection {
-    /// Integrator substeps per control period (default 4: 0.5 ms at 500 Hz).
-    pub substeps: u32,
-    /// `[plant.ground]`: the ground plane the vehicle rests on (default off: free flight
-    /// everywhere, the paper's mid-air start); see [`se3_plant::config::GroundConfig`].
-    pub ground: se3_plant::config::GroundConfig,
-}
-
-impl Default for PlantSection {
-    fn default() -> Self {
-        Self {
-            substeps: 4,
-            ground: se3_plant::config::GroundConfig::default(),
-        }
-    }
 }
 
 /// `[initial]`: the vehicle's initial state (default: the paper's).
@@ -252,7 +232,7 @@ pub struct Scenario {
     pub vehicle: se3_plant::config::VehicleConfig,
     pub actuator: se3_plant::config::ActuatorConfig,
     pub disturbance: se3_plant::config::DisturbanceConfig,
-    pub plant: PlantSection,
+    pub plant: se3_plant::core::PlantSection,
     pub controller: se3_controller::config::ControllerConfig,
     pub reference: se3_controller::reference::ReferenceConfig,
     pub initial: InitialConfig,
@@ -411,19 +391,11 @@ impl Scenario {
     pub fn plant_params(
         &self,
     ) -> Result<se3_plant::config::PlantParams, se3_plant::config::ConfigError> {
-        Ok(self
-            .plant_config()
-            .validate()?
-            .with_ground(self.plant.ground.validate()?))
-    }
-
-    pub fn plant_config(&self) -> se3_plant::config::PlantConfig {
-        se3_plant::config::PlantConfig {
-            vehicle: self.vehicle.clone(),
-            actuator: self.actuator.clone(),
-            disturbance: self.disturbance.clone(),
-            substeps: self.plant.substeps,
-        }
+        self.plant.params(
+            self.vehicle.clone(),
+            self.actuator.clone(),
+            self.disturbance.clone(),
+        )
     }
 }
 

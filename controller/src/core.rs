@@ -7,9 +7,7 @@
 //! law's integrators reset) until an armed intent is due, then its trajectory.
 
 use nalgebra::{Matrix3, Vector3};
-use se3_core::msg::{
-    ActuatorCommand, StateEstimate, TrajectoryUpload, command_flags, estimate_flags,
-};
+use se3_core::msg::{ActuatorCommand, StateEstimate, TrajectoryUpload, command_flags};
 use se3_core::time::TimeBase;
 use se3_core::{Wrench, so3};
 use se3_node::config::ResolvedConfig;
@@ -191,7 +189,7 @@ impl ControllerCore {
             .last_tick
             .map_or(1, |last| k.saturating_sub(last).clamp(1, MAX_TICK_JUMP));
         self.last_tick = Some(k);
-        let ready = est.flags & (estimate_flags::INITIALIZED | estimate_flags::PASSTHROUGH) != 0;
+        let ready = est.usable();
         let t = self.time.time_s(k);
         let flat = match &mut self.source {
             Source::Configured(trajectory) => Some(trajectory.flat_output(t)),
@@ -237,6 +235,7 @@ impl ControllerCore {
 mod tests {
     use super::*;
     use se3_core::msg::Header;
+    use se3_core::msg::estimate_flags;
 
     fn core() -> ControllerCore {
         let cfg = ResolvedConfig::default();

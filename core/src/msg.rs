@@ -598,6 +598,11 @@ impl StateEstimate {
         self.flags & estimate_flags::INITIALIZED != 0
     }
 
+    /// Fit to fly on: initialised, or the truth passed through.
+    pub fn usable(&self) -> bool {
+        self.flags & (estimate_flags::INITIALIZED | estimate_flags::PASSTHROUGH) != 0
+    }
+
     pub fn validate(&self) -> Result<(), Invalid> {
         self.position_m
             .check("estimate.position_m", limits::POSITION_M)?;

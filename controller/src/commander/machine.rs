@@ -624,12 +624,8 @@ impl Commander {
             Request::Arm => {
                 let e = self.estimate_for(name, obs, true)?;
                 self.at_rest(name, e, "wait until it is at rest")?;
-                let traj =
-                    plan::constant(t0, &e.position, e.yaw).map_err(|error| Refusal::Plan {
-                        request: name,
-                        error: error.into(),
-                    })?;
-                self.feasible(name, &traj)?;
+                let planned = plan::constant(t0, &e.position, e.yaw).map_err(Into::into);
+                let traj = self.checked(name, planned, None)?;
                 Ok(Some(self.issue(
                     true,
                     t0,
@@ -664,11 +660,7 @@ impl Commander {
                         ),
                     });
                 }
-                let traj = plan::takeoff(t0, &start, h, &p).map_err(|error| Refusal::Plan {
-                    request: name,
-                    error,
-                })?;
-                self.feasible(name, &traj)?;
+                let traj = self.checked(name, plan::takeoff(t0, &start, h, &p), None)?;
                 Ok(Some(self.issue(
                     true,
                     t0,
@@ -687,13 +679,9 @@ impl Commander {
                 let speed = self.option_positive(name, "speed", *speed, p.speed_m_s)?;
                 self.target_height(name, "position", position)?;
                 let start = self.reference_at(t0, obs);
-                let traj = plan::goto(t0, &start, position, *yaw, speed, p.acceleration_m_s2, &p)
-                    .map_err(|error| Refusal::Plan {
-                    request: name,
-                    error,
-                })?;
-                self.clearance(name, &traj, &start)?;
-                self.feasible(name, &traj)?;
+                let planned =
+                    plan::goto(t0, &start, position, *yaw, speed, p.acceleration_m_s2, &p);
+                let traj = self.checked(name, planned, Some(&start))?;
                 Ok(Some(self.issue(
                     true,
                     t0,
@@ -736,13 +724,8 @@ impl Commander {
                     self.target_height(name, &format!("waypoints[{i}].position"), &w.position)?;
                 }
                 let start = self.reference_at(t0, obs);
-                let traj = plan::waypoints(t0, &start, waypoints, speed, acceleration, &p)
-                    .map_err(|error| Refusal::Plan {
-                        request: name,
-                        error,
-                    })?;
-                self.clearance(name, &traj, &start)?;
-                self.feasible(name, &traj)?;
+                let planned = plan::waypoints(t0, &start, waypoints, speed, acceleration, &p);
+                let traj = self.checked(name, planned, Some(&start))?;
                 Ok(Some(self.issue(
                     true,
                     t0,
@@ -754,11 +737,7 @@ impl Commander {
             }
             Request::Hold => {
                 let start = self.reference_at(t0, obs);
-                let traj = plan::brake(t0, &start, &p).map_err(|error| Refusal::Plan {
-                    request: name,
-                    error,
-                })?;
-                self.feasible(name, &traj)?;
+                let traj = self.checked(name, plan::brake(t0, &start, &p), None)?;
                 Ok(Some(self.issue(
                     true,
                     t0,
@@ -1042,11 +1021,23 @@ impl Commander {
     /// The landing from the current reference at `t0`, checked.
     fn plan_landing(&self, t0: f64, obs: &Observation) -> Result<PiecewisePolynomial, Refusal> {
         let start = self.reference_at(t0, obs);
-        let traj = plan::land(t0, &start, &self.params).map_err(|error| Refusal::Plan {
-            request: "land",
-            error,
-        })?;
-        self.feasible("land", &traj)?;
+        self.checked("land", plan::land(t0, &start, &self.params), None)
+    }
+
+    /// A planned trajectory, or the refusal: the plan failed, it goes too near the ground
+    /// (`clearance_from`: checked against the reference it starts from), or it is
+    /// infeasible.
+    fn checked(
+        &self,
+        request: &'static str,
+        planned: Result<PiecewisePolynomial, MinSnapError>,
+        clearance_from: Option<&FlatOutput>,
+    ) -> Result<PiecewisePolynomial, Refusal> {
+        let traj = planned.map_err(|error| Refusal::Plan { request, error })?;
+        if let Some(start) = clearance_from {
+            self.clearance(request, &traj, start)?;
+        }
+        self.feasible(request, &traj)?;
         Ok(traj)
     }
 

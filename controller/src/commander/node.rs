@@ -18,7 +18,7 @@ use iceoryx2::port::server::Server;
 use iceoryx2::prelude::*;
 use se3_core::msg::{
     FlightMode, Header, Message, MissionStatus, Mode, OperatorRequest, ProcessKind, RequestKind,
-    RequestReply, StateEstimate, Status, TrajectoryUpload, estimate_flags,
+    RequestReply, StateEstimate, Status, TrajectoryUpload,
 };
 use se3_core::time::TimeBase;
 use se3_core::topics::PIPELINE_BUFFER;
@@ -99,7 +99,7 @@ pub fn estimate_view(e: &StateEstimate) -> EstimateView {
         velocity: s.r * s.nu,
         yaw: s.r[(1, 0)].atan2(s.r[(0, 0)]),
         position_std_m: p.x.max(p.y).max(p.z),
-        initialized: e.flags & (estimate_flags::INITIALIZED | estimate_flags::PASSTHROUGH) != 0,
+        initialized: e.usable(),
     }
 }
 
@@ -137,25 +137,39 @@ struct CommanderStage<S: Service> {
 }
 
 impl<S: Service> CommanderStage<S> {
+    /// What the commander sees now: `estimate`, or none at the time extrapolated from the
+    /// last one; a failsafe as the statuses drained last reported it.
     fn observation(&self, estimate: Option<&StateEstimate>, now_ns: u64) -> Observation {
-        match (estimate, self.last) {
-            (Some(e), _) => Observation {
-                t_s: self.time.time_s(e.header.tick),
-                estimate: Some(estimate_view(e)),
-                failsafe_active: self.controller_failsafe,
-            },
-            // No estimate now: the time extrapolated from the last one.
-            (None, Some((_, t, at))) => Observation {
-                t_s: t + now_ns.saturating_sub(at) as f64 * 1e-9,
-                estimate: None,
-                failsafe_active: self.controller_failsafe,
-            },
-            (None, None) => Observation {
-                t_s: 0.0,
-                estimate: None,
-                failsafe_active: self.controller_failsafe,
-            },
+        let t_s = match (estimate, self.last) {
+            (Some(e), _) => self.time.time_s(e.header.tick),
+            (None, Some((_, t, at))) => t + now_ns.saturating_sub(at) as f64 * 1e-9,
+            (None, None) => 0.0,
+        };
+        Observation {
+            t_s,
+            estimate: estimate.map(estimate_view),
+            failsafe_active: self.controller_failsafe || self.vehicle_failsafe,
         }
+    }
+
+    /// The controller's and the vehicle's failsafes from their statuses.
+    fn drain_statuses(&mut self) -> Result<(), NodeError> {
+        while let Some(s) = self.status_in.take()? {
+            match s.process_kind() {
+                Ok(ProcessKind::Controller) => {
+                    self.controller_failsafe = matches!(
+                        s.mode_kind(),
+                        Ok(Mode::Hold | Mode::Descend | Mode::MotorsOff)
+                    );
+                }
+                Ok(ProcessKind::Plant | ProcessKind::Driver) => {
+                    self.vehicle_failsafe =
+                        matches!(s.mode_kind(), Ok(Mode::Failsafe | Mode::MotorsOff));
+                }
+                _ => {}
+            }
+        }
+        Ok(())
     }
 
     fn publish(&mut self, intent: Option<Intent>, tick: u64) -> Result<(), NodeError> {
@@ -183,10 +197,6 @@ impl<S: Service> CommanderStage<S> {
         tick: u64,
     ) -> Result<Result<(), Refusal>, NodeError> {
         let out = self.commander.request(req, obs);
-        let result = match &out {
-            Ok(_) => Ok(()),
-            Err(r) => Err(r.clone()),
-        };
         if let Some(script) = &mut self.script {
             script.report(obs, &out);
         }
@@ -194,37 +204,27 @@ impl<S: Service> CommanderStage<S> {
             Ok(intent) => {
                 self.accepted += 1;
                 self.publish(intent, tick)?;
+                Ok(Ok(()))
             }
-            Err(ref r) => {
+            Err(r) => {
                 self.refused += 1;
                 tracing::warn!("{} refused: {r}", req.name());
+                Ok(Err(r))
             }
         }
-        Ok(result)
     }
 
-    /// Everything of one instant: the controller's mode, the operator's requests, the
-    /// mission's next step, the commander's own transitions, the mission status.
-    fn step(&mut self, obs: &Observation, tick: u64, now_ns: u64) -> Result<(), NodeError> {
-        while let Some(s) = self.status_in.take()? {
-            match s.process_kind() {
-                Ok(ProcessKind::Controller) => {
-                    self.controller_failsafe = matches!(
-                        s.mode_kind(),
-                        Ok(Mode::Hold | Mode::Descend | Mode::MotorsOff)
-                    );
-                }
-                Ok(ProcessKind::Plant | ProcessKind::Driver) => {
-                    self.vehicle_failsafe =
-                        matches!(s.mode_kind(), Ok(Mode::Failsafe | Mode::MotorsOff));
-                }
-                _ => {}
-            }
-        }
-        let obs = &Observation {
-            failsafe_active: self.controller_failsafe || self.vehicle_failsafe,
-            ..*obs
-        };
+    /// Everything of one instant (`estimate`: a new one, or none): the failsafes, the
+    /// operator's requests, the mission's next step, the commander's own transitions, the
+    /// mission status.
+    fn step(
+        &mut self,
+        estimate: Option<&StateEstimate>,
+        tick: u64,
+        now_ns: u64,
+    ) -> Result<(), NodeError> {
+        self.drain_statuses()?;
+        let obs = &self.observation(estimate, now_ns);
         while let Some(active) = self
             .server
             .receive()
@@ -318,8 +318,7 @@ impl<S: Service> Stage<S> for CommanderStage<S> {
             return Ok(None);
         }
         self.last = Some((k, self.time.time_s(k), received_ns));
-        let obs = self.observation(Some(est), received_ns);
-        self.step(&obs, k, received_ns)?;
+        self.step(Some(est), k, received_ns)?;
         Ok(None)
     }
 
@@ -329,9 +328,8 @@ impl<S: Service> Stage<S> for CommanderStage<S> {
             .last
             .is_none_or(|(_, _, at)| now_ns.saturating_sub(at) > ESTIMATE_STALE.as_nanos() as u64);
         if stale && !self.lockstep {
-            let obs = self.observation(None, now_ns);
             let tick = self.last.map_or(0, |(k, _, _)| k);
-            self.step(&obs, tick, now_ns)?;
+            self.step(None, tick, now_ns)?;
         }
         Ok(())
     }

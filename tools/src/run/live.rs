@@ -47,9 +47,6 @@ impl LiveLine {
             / now.duration_since(self.last_at).as_secs_f64().max(1e-9);
         (self.last_tick, self.last_at) = (k, now);
         let time = k as f64 * lp.dt;
-        let err = lp
-            .reference(time)
-            .map_or(f64::NAN, |r| (r.rho_r[0] - t.state().rho).norm());
         let late = rec
             .status(ProcessKind::Plant)
             .or(rec.status(ProcessKind::Driver))
@@ -65,7 +62,12 @@ impl LiveLine {
                 let mode = mode.map_or("?".to_string(), |m| m.to_string());
                 format!("ρ = ({:.2}, {:.2}, {:.2}) m  {mode}", p.x, p.y, p.z)
             }
-            None => format!("|ρ−ρ_r| = {err:.4} m"),
+            None => {
+                let err = lp
+                    .reference(time)
+                    .map_or(f64::NAN, |r| (r.rho_r[0] - t.state().rho).norm());
+                format!("|ρ−ρ_r| = {err:.4} m")
+            }
         };
         let line = format!(
             "t = {time:7.2} s  {tracking}  loop {rate:7.1} Hz  late {late}  lost {lost}  rejected {rejected}{}",

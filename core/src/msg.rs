@@ -40,7 +40,7 @@ use crate::state::{RigidBodyState, Wrench};
 use crate::topics::Topic;
 
 /// Version of this contract; part of every type name and a service attribute.
-pub const CONTRACT_VERSION: u32 = 4;
+pub const CONTRACT_VERSION: u32 = 5;
 
 /// Physical ranges outside of which a message is rejected.
 pub mod limits {
@@ -201,7 +201,7 @@ impl From<Vec3> for Vector3<f64> {
 /// A unit quaternion `w + x i + y j + z k` (Hamilton), rotating body (FRD) to world (NED).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
-#[type_name("se3::Quaternion/4")]
+#[type_name("se3::Quaternion/5")]
 pub struct Quaternion {
     pub w: f64,
     pub x: f64,
@@ -273,7 +273,7 @@ impl From<UnitQuaternion<f64>> for Quaternion {
 /// The first field of every message.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, ZeroCopySend)]
-#[type_name("se3::Header/4")]
+#[type_name("se3::Header/5")]
 pub struct Header {
     /// Per-publisher sequence number, +1 per message; a gap is a lost message.
     pub seq: u64,
@@ -342,7 +342,7 @@ pub mod truth_flags {
 /// describe the rotors' initial state (hover thrust `m g / 4` each).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::VehicleTruth/4")]
+#[type_name("se3::VehicleTruth/5")]
 pub struct VehicleTruth {
     pub header: Header,
     /// Position ρ, NED, m.
@@ -457,7 +457,7 @@ pub mod imu_flags {
 /// onboard AHRS attitude when one is due (its own, lower rate).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::ImuSample/4")]
+#[type_name("se3::ImuSample/5")]
 pub struct ImuSample {
     pub header: Header,
     /// Measured body angular rate, FRD, rad/s.
@@ -507,7 +507,7 @@ impl_message!(ImuSample, Topic::Imu);
 /// at `measured_time_ns` (0.1 s before in the paper's scenario), 100 Hz.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::PoseFix/4")]
+#[type_name("se3::PoseFix/5")]
 pub struct PoseFix {
     pub header: Header,
     /// When the position was measured (run time base), ns; `≤ header.sample_time_ns`.
@@ -555,7 +555,7 @@ pub mod estimate_flags {
 /// `estimate`: the full state the controller needs, at tick `header.tick`, 500 Hz.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::StateEstimate/4")]
+#[type_name("se3::StateEstimate/5")]
 pub struct StateEstimate {
     pub header: Header,
     /// Position ρ̂, NED, m.
@@ -660,7 +660,7 @@ pub mod command_flags {
 /// per estimate (500 Hz). Exactly one publisher (the controller).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::ActuatorCommand/4")]
+#[type_name("se3::ActuatorCommand/5")]
 pub struct ActuatorCommand {
     pub header: Header,
     /// Collective thrust f ≥ 0, N, along body −z.
@@ -773,6 +773,8 @@ u32_enum!(
         Driver = 7 => "driver",
         /// The flight state machine (`se3-commander`).
         Commander = 8 => "commander",
+        /// The Zenoh bridge (`se3-bridge`): telemetry and operator requests off the host.
+        Bridge = 9 => "bridge",
     }
 );
 
@@ -788,6 +790,7 @@ impl ProcessKind {
             ProcessKind::Other => "other",
             ProcessKind::Driver => "driver",
             ProcessKind::Commander => "se3-commander",
+            ProcessKind::Bridge => "se3-bridge",
         }
     }
 }
@@ -835,7 +838,7 @@ u32_enum!(
 /// since start.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::Status/4")]
+#[type_name("se3::Status/5")]
 pub struct Status {
     /// `tick` = the last tick the process handled.
     pub header: Header,
@@ -924,7 +927,7 @@ pub const RECORDER_WINDOW_TICKS: u64 = 4096;
 /// `control`: launcher to plant: `Start`, then `Progress`; shutdown is by signal.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::RunControl/4")]
+#[type_name("se3::RunControl/5")]
 pub struct RunControl {
     pub header: Header,
     /// [`ControlCommand`].
@@ -959,7 +962,7 @@ pub const TRAJECTORY_MAX_SEGMENT_S: f64 = 3600.0;
 /// references").
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::TrajectorySegment/4")]
+#[type_name("se3::TrajectorySegment/5")]
 pub struct TrajectorySegment {
     /// Duration, s (> 0).
     pub duration_s: f64,
@@ -975,7 +978,7 @@ pub struct TrajectorySegment {
 /// switches at the first tick at or after `t0_ns`; ids increase by one per intent.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::TrajectoryUpload/4")]
+#[type_name("se3::TrajectoryUpload/5")]
 pub struct TrajectoryUpload {
     pub header: Header,
     /// The commander's id of this intent (1, 2, …).
@@ -1050,7 +1053,7 @@ u32_enum!(
 /// status rate and on every change.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::MissionStatus/4")]
+#[type_name("se3::MissionStatus/5")]
 pub struct MissionStatus {
     /// `tick`: the last estimate's tick the commander has handled.
     pub header: Header,
@@ -1107,7 +1110,7 @@ pub const REQUEST_MAX_WAYPOINTS: usize = 32;
 /// One waypoint of an [`OperatorRequest`].
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::RequestWaypoint/4")]
+#[type_name("se3::RequestWaypoint/5")]
 pub struct RequestWaypoint {
     /// NED, m.
     pub position_m: Vec3,
@@ -1124,7 +1127,7 @@ pub struct RequestWaypoint {
 /// request-response service `operator`; answered by one [`RequestReply`].
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::OperatorRequest/4")]
+#[type_name("se3::OperatorRequest/5")]
 pub struct OperatorRequest {
     pub header: Header,
     /// [`RequestKind`].
@@ -1205,7 +1208,7 @@ pub const REPLY_REASON_BYTES: usize = 240;
 /// (the one precondition that failed), and the flight state after it.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
-#[type_name("se3::RequestReply/4")]
+#[type_name("se3::RequestReply/5")]
 pub struct RequestReply {
     /// 1: accepted.
     pub accepted: u32,

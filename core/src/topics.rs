@@ -154,7 +154,7 @@ impl Topic {
             },
             Topic::Status => Qos {
                 max_publishers: 8,
-                max_subscribers: 4,
+                max_subscribers: 8,
                 max_buffer_size: 256,
                 ..stream
             },

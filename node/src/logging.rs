@@ -11,9 +11,15 @@ pub fn quiet_iceoryx_logs() {
 /// Logging of a node binary: `tracing` to stderr, level from `SE3_LOG`
 /// (default `info`), iceoryx2's own logging at `Error`.
 pub fn init_process_logging() {
+    init_logging("info");
+}
+
+/// Logging to stderr at `default` (an `EnvFilter` directive such as `"warn"`) unless
+/// `SE3_LOG` says otherwise; iceoryx2's own logging at `Error`.
+pub fn init_logging(default: &str) {
     quiet_iceoryx_logs();
     let filter = tracing_subscriber::EnvFilter::try_from_env("SE3_LOG")
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_ansi(stderr_colour())

@@ -129,6 +129,7 @@ pub fn run_args(config: &Path, tag: &str) -> RunArgs {
         restart: 0,
         plant: None,
         mission: None,
+        bridge: None,
         bin_dir: Some(ensure_binaries()),
         record: Default::default(),
         quiet: false,

@@ -119,3 +119,23 @@ pub fn print_human(title: &str, value: &impl serde::Serialize) -> Result<()> {
     }
     Ok(())
 }
+
+/// Replaces this process with `se3-bridge ARGS` (next to `se3`); returns only the
+/// reason it could not.
+pub fn exec_bridge(args: &[std::ffi::OsString]) -> anyhow::Error {
+    use std::os::unix::process::CommandExt;
+    let dir = match crate::run::children::own_bin_dir() {
+        Ok(d) => d,
+        Err(e) => return e,
+    };
+    crate::run::children::build_if_run_by_cargo(&dir);
+    let exe = dir.join(se3_core::msg::ProcessKind::Bridge.executable());
+    if !exe.is_file() {
+        return anyhow::anyhow!(
+            "cannot find {} next to se3: build the whole workspace (`cargo build --release`)",
+            exe.display()
+        );
+    }
+    let e = std::process::Command::new(&exe).args(args).exec();
+    anyhow::Error::new(e).context(format!("cannot run {}", exe.display()))
+}

@@ -11,6 +11,7 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
+use iceoryx2::node::Node;
 use iceoryx2::prelude::*;
 use se3_core::msg::{
     FlightMode, OperatorRequest, ProcessKind, REQUEST_MAX_WAYPOINTS, RequestKind, RequestReply,
@@ -45,6 +46,15 @@ pub struct CmdArgs {
     /// The reply as one JSON object.
     #[arg(long, global = true)]
     pub json: bool,
+    /// Send the request through a Zenoh bridge instead (this Zenoh client config file,
+    /// JSON5, with the operator's credentials; runs `se3-bridge cmd`; see docs/bridge.md).
+    #[arg(
+        long,
+        value_name = "FILE",
+        global = true,
+        conflicts_with = "iceoryx_prefix"
+    )]
+    pub zenoh: Option<PathBuf>,
     #[command(subcommand)]
     pub request: CmdRequest,
 }
@@ -150,25 +160,7 @@ pub fn build_request(request: &CmdRequest, file_text: Option<&str>) -> Result<Op
             let text = file_text.context("no waypoints file text")?;
             let f: WaypointsFile = toml::from_str(text)
                 .with_context(|| format!("invalid waypoints file {}", file.display()))?;
-            if f.waypoints.is_empty() || f.waypoints.len() > REQUEST_MAX_WAYPOINTS {
-                anyhow::bail!(
-                    "{}: {} waypoints; give 1 to {REQUEST_MAX_WAYPOINTS}",
-                    file.display(),
-                    f.waypoints.len()
-                );
-            }
-            for (w, e) in r.waypoints.iter_mut().zip(&f.waypoints) {
-                *w = RequestWaypoint {
-                    position_m: nalgebra::Vector3::from(e.position_m).into(),
-                    yaw_rad: e.yaw_rad.unwrap_or(0.0),
-                    hold_s: e.hold_s,
-                    has_yaw: u32::from(e.yaw_rad.is_some()),
-                    reserved: 0,
-                };
-            }
-            r.n_waypoints = f.waypoints.len() as u32;
-            r.speed_m_s = f.speed_m_s.unwrap_or(0.0);
-            r.acceleration_m_s2 = f.acceleration_m_s2.unwrap_or(0.0);
+            fill_waypoints(&mut r, &f).with_context(|| file.display().to_string())?;
             RequestKind::Waypoints
         }
         CmdRequest::Hold => RequestKind::Hold,
@@ -180,6 +172,38 @@ pub fn build_request(request: &CmdRequest, file_text: Option<&str>) -> Result<Op
     r.validate()
         .map_err(|e| anyhow::anyhow!("invalid {} request: {e}", kind.as_str()))?;
     Ok(r)
+}
+
+/// A waypoints request from its parsed file (also the form a remote operator sends).
+pub fn waypoints_request(f: &WaypointsFile) -> Result<OperatorRequest> {
+    let mut r = OperatorRequest::default();
+    fill_waypoints(&mut r, f)?;
+    r.kind = RequestKind::Waypoints.into();
+    r.validate()
+        .map_err(|e| anyhow::anyhow!("invalid waypoints request: {e}"))?;
+    Ok(r)
+}
+
+fn fill_waypoints(r: &mut OperatorRequest, f: &WaypointsFile) -> Result<()> {
+    if f.waypoints.is_empty() || f.waypoints.len() > REQUEST_MAX_WAYPOINTS {
+        anyhow::bail!(
+            "{} waypoints; give 1 to {REQUEST_MAX_WAYPOINTS}",
+            f.waypoints.len()
+        );
+    }
+    for (w, e) in r.waypoints.iter_mut().zip(&f.waypoints) {
+        *w = RequestWaypoint {
+            position_m: nalgebra::Vector3::from(e.position_m).into(),
+            yaw_rad: e.yaw_rad.unwrap_or(0.0),
+            hold_s: e.hold_s,
+            has_yaw: u32::from(e.yaw_rad.is_some()),
+            reserved: 0,
+        };
+    }
+    r.n_waypoints = f.waypoints.len() as u32;
+    r.speed_m_s = f.speed_m_s.unwrap_or(0.0);
+    r.acceleration_m_s2 = f.acceleration_m_s2.unwrap_or(0.0);
+    Ok(())
 }
 
 /// `se3 cmd`: sends the request, prints the reply; returns the exit code.
@@ -252,44 +276,81 @@ pub enum Sent {
 }
 
 /// Sends `request` to the commander of `target` and waits up to `timeout` for its reply.
-pub fn send(target: &Target, mut request: OperatorRequest, timeout: Duration) -> Result<Sent> {
-    logging::quiet_iceoryx_logs();
-    names::validate_instance(&target.instance)?;
-    let cfg = channel::iceoryx_config(target.iceoryx_prefix.as_deref())?;
-    let name = names::service_name(&target.instance, Topic::Operator)?;
-    let exists = ipc::Service::does_exist(&name, &cfg, MessagingPattern::RequestResponse)
-        .map_err(|e| anyhow::anyhow!("cannot look up {}: {e:?}", name.as_str()))?;
-    if !exists {
-        return Ok(Sent::NoCommander);
+pub fn send(target: &Target, request: OperatorRequest, timeout: Duration) -> Result<Sent> {
+    match OperatorClient::connect(target)? {
+        None => Ok(Sent::NoCommander),
+        Some(client) => client.send(request, timeout),
     }
-    let node = channel::create_node::<ipc::Service>(&cfg, &target.instance, ProcessKind::Other)?;
-    let service = channel::open_operator(&node, &target.instance)?;
-    if service.dynamic_config().number_of_servers() == 0 {
-        return Ok(Sent::NoCommander);
-    }
-    let client = service
-        .client_builder()
-        .create()
-        .map_err(|e| anyhow::anyhow!("cannot create the operator client: {e:?}"))?;
-    request.header.publish_time_ns = se3_core::time::monotonic_ns();
-    let pending = client
-        .send_copy(request)
-        .map_err(|e| anyhow::anyhow!("cannot send the request: {e:?}"))?;
-    let start = Instant::now();
-    while start.elapsed() < timeout {
-        if let Some(r) = pending
-            .receive()
-            .map_err(|e| anyhow::anyhow!("cannot receive the reply: {e:?}"))?
-        {
-            let reply = *r.payload();
-            reply
-                .validate()
-                .map_err(|e| anyhow::anyhow!("the commander's reply is invalid: {e}"))?;
-            return Ok(Sent::Reply(Box::new(reply)));
+}
+
+/// A client of the commander's `operator` service, kept for many requests (a
+/// bridge's); [`send`] is one request with a client of its own.
+pub struct OperatorClient {
+    _node: Node<ipc::Service>,
+    service: channel::OperatorService<ipc::Service>,
+    client: iceoryx2::port::client::Client<ipc::Service, OperatorRequest, (), RequestReply, ()>,
+}
+
+impl OperatorClient {
+    /// A client of `target`'s commander; `None` when no commander serves there.
+    pub fn connect(target: &Target) -> Result<Option<Self>> {
+        logging::quiet_iceoryx_logs();
+        names::validate_instance(&target.instance)?;
+        let cfg = channel::iceoryx_config(target.iceoryx_prefix.as_deref())?;
+        let name = names::service_name(&target.instance, Topic::Operator)?;
+        let exists = ipc::Service::does_exist(&name, &cfg, MessagingPattern::RequestResponse)
+            .map_err(|e| anyhow::anyhow!("cannot look up {}: {e:?}", name.as_str()))?;
+        if !exists {
+            return Ok(None);
         }
-        std::thread::sleep(Duration::from_millis(1));
+        let node =
+            channel::create_node::<ipc::Service>(&cfg, &target.instance, ProcessKind::Other)?;
+        let service = channel::open_operator(&node, &target.instance)?;
+        if service.dynamic_config().number_of_servers() == 0 {
+            return Ok(None);
+        }
+        let client = service
+            .client_builder()
+            .create()
+            .map_err(|e| anyhow::anyhow!("cannot create the operator client: {e:?}"))?;
+        Ok(Some(Self {
+            _node: node,
+            service,
+            client,
+        }))
     }
-    Ok(Sent::NoReply)
+
+    /// Whether a commander still serves the requests.
+    pub fn has_commander(&self) -> bool {
+        self.service.dynamic_config().number_of_servers() > 0
+    }
+
+    /// Sends `request` and waits up to `timeout` for the reply.
+    pub fn send(&self, mut request: OperatorRequest, timeout: Duration) -> Result<Sent> {
+        if !self.has_commander() {
+            return Ok(Sent::NoCommander);
+        }
+        request.header.publish_time_ns = se3_core::time::monotonic_ns();
+        let pending = self
+            .client
+            .send_copy(request)
+            .map_err(|e| anyhow::anyhow!("cannot send the request: {e:?}"))?;
+        let start = Instant::now();
+        while start.elapsed() < timeout {
+            if let Some(r) = pending
+                .receive()
+                .map_err(|e| anyhow::anyhow!("cannot receive the reply: {e:?}"))?
+            {
+                let reply = *r.payload();
+                reply
+                    .validate()
+                    .map_err(|e| anyhow::anyhow!("the commander's reply is invalid: {e}"))?;
+                return Ok(Sent::Reply(Box::new(reply)));
+            }
+            std::thread::sleep(Duration::from_micros(200));
+        }
+        Ok(Sent::NoReply)
+    }
 }
 
 #[cfg(test)]

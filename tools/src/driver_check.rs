@@ -236,6 +236,7 @@ fn check(
         epoch_file: None,
         quiet: false,
         commander: false,
+        bridge: false,
     };
     // Stopped with its whole process group on every way out of the check.
     let mut driver = Children::spawn_only(&launch, &[ProcessKind::Driver])?;

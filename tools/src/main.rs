@@ -47,6 +47,17 @@ enum Command {
     /// Sends one request to the commander of a running mission stack (arm, takeoff H,
     /// goto X Y Z, waypoints FILE, hold, land, disarm, estop) and prints its answer.
     Cmd(se3_tools::cmd::CmdArgs),
+    /// The Zenoh bridge (runs se3-bridge: `serve` next to a running stack, or its remote
+    /// clients `echo`, `hz`, `cmd`, `link`; see docs/bridge.md).
+    #[command(disable_help_flag = true)]
+    Bridge {
+        #[arg(
+            trailing_var_arg = true,
+            allow_hyphen_values = true,
+            value_name = "ARGS"
+        )]
+        args: Vec<std::ffi::OsString>,
+    },
 }
 
 #[derive(clap::Args)]
@@ -141,6 +152,25 @@ fn main() -> ExitCode {
                 .unwrap_or_else(|_| default_filter.into()),
         )
         .init();
+    // Through a Zenoh bridge: the same command line, run by se3-bridge.
+    let via_bridge = match &cli.command {
+        Command::Echo(a) => a.zenoh.is_some(),
+        Command::Hz(a) => a.zenoh.is_some(),
+        Command::Cmd(a) => a.zenoh.is_some(),
+        Command::Bridge { .. } => true,
+        _ => false,
+    };
+    if via_bridge {
+        let mut args: Vec<std::ffi::OsString> = std::env::args_os().skip(1).collect();
+        if matches!(cli.command, Command::Bridge { .. })
+            && let Some(i) = args.iter().position(|a| a == "bridge")
+        {
+            args.remove(i);
+        }
+        let e = cli::exec_bridge(&args);
+        eprintln!("se3: error: {e:#}");
+        return ExitCode::from(2);
+    }
     let result = match cli.command {
         Command::Sim(a) => run_sim(a).map(|()| 0),
         Command::Montecarlo(a) => run_montecarlo(a, stop.flag()),
@@ -156,6 +186,7 @@ fn main() -> ExitCode {
         }
         Command::Hz(a) => se3_tools::topics::hz(&a, deferred(stop)),
         Command::Cmd(a) => se3_tools::cmd::main(&a),
+        Command::Bridge { .. } => unreachable!("run by se3-bridge above"),
     };
     match result {
         Ok(code) => ExitCode::from(code.clamp(0, 255) as u8),

@@ -254,6 +254,9 @@ pub struct Scenario {
     /// `[mission]`: what the commander flies on its own (`se3 run --mission FILE` puts the
     /// file here); none: it waits for the operator's requests.
     pub mission: Option<se3_controller::commander::mission::MissionFile>,
+    /// `[bridge]`: the Zenoh bridge's table (`se3 run --bridge FILE` puts the file here);
+    /// present: `se3 run` starts `se3-bridge` too, which checks the table when it starts.
+    pub bridge: Option<toml::Table>,
 }
 
 impl Scenario {

@@ -67,6 +67,10 @@ pub struct EchoArgs {
     /// Stop after this many seconds.
     #[arg(long, value_name = "S")]
     pub duration: Option<f64>,
+    /// Read the topic from a Zenoh bridge instead (this Zenoh client config file, JSON5;
+    /// runs `se3-bridge echo`; see docs/bridge.md).
+    #[arg(long, value_name = "FILE", conflicts_with = "iceoryx_prefix")]
+    pub zenoh: Option<std::path::PathBuf>,
 }
 
 /// `se3 hz`.
@@ -83,19 +87,25 @@ pub struct HzArgs {
     /// Print one JSON object on stdout.
     #[arg(long)]
     pub json: bool,
+    /// Measure the topics as a Zenoh bridge delivers them (this Zenoh client config file,
+    /// JSON5; runs `se3-bridge hz`, which also reports the latency; see docs/bridge.md).
+    #[arg(long, value_name = "FILE", conflicts_with = "iceoryx_prefix")]
+    pub zenoh: Option<std::path::PathBuf>,
 }
 
 /// Exit code: the stack (or the topic) is not there.
 pub const EXIT_NO_STACK: i32 = 1;
 
-struct Attached {
+/// A stack attached to (the iceoryx2 node the tools subscribe with).
+pub struct Attached {
     cfg: Config,
     prefix: Option<String>,
     node: Node<ipc::Service>,
     instance: String,
 }
 
-fn attach(t: &Target) -> Result<Attached> {
+/// Attaches to the stack `t` (a node of kind `Other`; creates no service).
+pub fn attach(t: &Target) -> Result<Attached> {
     logging::quiet_iceoryx_logs();
     names::validate_instance(&t.instance)?;
     let cfg = channel::iceoryx_config(t.iceoryx_prefix.as_deref())?;
@@ -109,7 +119,8 @@ fn attach(t: &Target) -> Result<Attached> {
 }
 
 impl Attached {
-    fn exists(&self, topic: Topic) -> Result<bool> {
+    /// Whether `topic`'s service exists (some process of the stack created it).
+    pub fn exists(&self, topic: Topic) -> Result<bool> {
         let name = names::service_name(&self.instance, topic)?;
         ipc::Service::does_exist(&name, &self.cfg, MessagingPattern::PublishSubscribe)
             .map_err(|e| anyhow::anyhow!("cannot look up {}: {e:?}", name.as_str()))
@@ -225,8 +236,9 @@ impl HzMeter {
     }
 }
 
-/// A polled subscriber of any topic, with its messages as protobuf mirrors.
-enum AnyInlet {
+/// A polled subscriber of any stream topic, with its messages as their protobuf
+/// mirrors ([`schema`]): as JSON ([`AnyInlet::take`]) or encoded ([`AnyInlet::take_encoded`]).
+pub enum AnyInlet {
     Truth(Inlet<ipc::Service, VehicleTruth>),
     Imu(Inlet<ipc::Service, ImuSample>),
     Pose(Inlet<ipc::Service, PoseFix>),
@@ -238,9 +250,35 @@ enum AnyInlet {
 }
 
 /// A message taken by an [`AnyInlet`]: its header and its fields as JSON.
-struct Taken {
-    header: se3_core::msg::Header,
-    json: serde_json::Value,
+pub struct Taken {
+    pub header: se3_core::msg::Header,
+    pub json: serde_json::Value,
+}
+
+/// A message taken by [`AnyInlet::take_encoded`]: its header and its protobuf bytes
+/// (the schema of [`schema_of`]).
+pub struct Encoded {
+    pub header: se3_core::msg::Header,
+    /// Which publisher sent it where a topic has several: `status.process`; else 0.
+    pub source: u32,
+    pub bytes: Vec<u8>,
+}
+
+/// The protobuf schema of `topic`'s messages (as in the recordings); `None` for the
+/// topics that are not streams (`control`, `operator`).
+pub fn schema_of(topic: Topic) -> Option<foxglove::Schema> {
+    use foxglove::Encode;
+    match topic {
+        Topic::Truth => schema::VehicleTruth::get_schema(),
+        Topic::Imu => schema::ImuSample::get_schema(),
+        Topic::Pose => schema::PoseFix::get_schema(),
+        Topic::Estimate => schema::StateEstimate::get_schema(),
+        Topic::Command => schema::ActuatorCommand::get_schema(),
+        Topic::Status => schema::Status::get_schema(),
+        Topic::Trajectory => schema::TrajectoryUpload::get_schema(),
+        Topic::Mission => schema::MissionStatus::get_schema(),
+        Topic::Control | Topic::Operator => None,
+    }
 }
 
 fn polled<M: Message>(a: &Attached) -> Result<Inlet<ipc::Service, M>> {
@@ -249,7 +287,8 @@ fn polled<M: Message>(a: &Attached) -> Result<Inlet<ipc::Service, M>> {
 }
 
 impl AnyInlet {
-    fn open(a: &Attached, topic: Topic) -> Result<Self> {
+    /// A polled subscriber of `topic` (an error if the stack has no such topic).
+    pub fn open(a: &Attached, topic: Topic) -> Result<Self> {
         a.require(topic)?;
         Ok(match topic {
             Topic::Truth => AnyInlet::Truth(polled(a)?),
@@ -270,7 +309,7 @@ impl AnyInlet {
     }
 
     /// The next queued message (validated; a rejected one is counted, not returned).
-    fn take(&self) -> Result<Option<Taken>> {
+    pub fn take(&self) -> Result<Option<Taken>> {
         fn wrap<M: Message, P: Serialize + for<'a> From<&'a M>>(
             m: Option<M>,
         ) -> Result<Option<Taken>> {
@@ -294,7 +333,44 @@ impl AnyInlet {
         }
     }
 
-    fn counters(&self) -> ports::InletCounters {
+    /// The next queued message, protobuf-encoded (validated as [`AnyInlet::take`]).
+    pub fn take_encoded(&self) -> Result<Option<Encoded>> {
+        fn wrap<M: Message, P: foxglove::Encode + for<'a> From<&'a M>>(
+            m: Option<M>,
+            source: impl Fn(&M) -> u32,
+        ) -> Result<Option<Encoded>> {
+            Ok(match m {
+                Some(m) => {
+                    let mut bytes = Vec::with_capacity(256);
+                    P::from(&m)
+                        .encode(&mut bytes)
+                        .map_err(|e| anyhow::anyhow!("cannot encode {}: {e}", M::TOPIC.name()))?;
+                    Some(Encoded {
+                        header: *m.header(),
+                        source: source(&m),
+                        bytes,
+                    })
+                }
+                None => None,
+            })
+        }
+        fn one<M>(_: &M) -> u32 {
+            0
+        }
+        match self {
+            AnyInlet::Truth(i) => wrap::<_, schema::VehicleTruth>(i.take()?, one),
+            AnyInlet::Imu(i) => wrap::<_, schema::ImuSample>(i.take()?, one),
+            AnyInlet::Pose(i) => wrap::<_, schema::PoseFix>(i.take()?, one),
+            AnyInlet::Estimate(i) => wrap::<_, schema::StateEstimate>(i.take()?, one),
+            AnyInlet::Command(i) => wrap::<_, schema::ActuatorCommand>(i.take()?, one),
+            AnyInlet::Status(i) => wrap::<_, schema::Status>(i.take()?, |s: &Status| s.process),
+            AnyInlet::Trajectory(i) => wrap::<_, schema::TrajectoryUpload>(i.take()?, one),
+            AnyInlet::Mission(i) => wrap::<_, schema::MissionStatus>(i.take()?, one),
+        }
+    }
+
+    /// Received, rejected and lost so far.
+    pub fn counters(&self) -> ports::InletCounters {
         match self {
             AnyInlet::Truth(i) => i.counters(),
             AnyInlet::Imu(i) => i.counters(),
@@ -308,8 +384,8 @@ impl AnyInlet {
     }
 }
 
-/// `key.sub: value` lines of a JSON object.
-fn flatten(prefix: &str, v: &serde_json::Value, out: &mut Vec<String>) {
+/// `key.sub: value` lines of a JSON object (how `se3 echo` prints a message).
+pub fn flatten(prefix: &str, v: &serde_json::Value, out: &mut Vec<String>) {
     match v {
         serde_json::Value::Object(m) => {
             for (k, v) in m {

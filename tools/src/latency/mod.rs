@@ -404,6 +404,7 @@ pub fn measure(args: &LatencyArgs, shutdown: &AtomicBool) -> Result<Measurement>
         restart: 0,
         plant: None,
         mission: None,
+        bridge: None,
         bin_dir: Some(bin_dir.clone()),
         record: Default::default(),
         quiet: false,

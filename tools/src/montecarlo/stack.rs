@@ -391,6 +391,7 @@ impl Shared<'_> {
                 restart: 0,
                 plant: None,
                 mission: None,
+                bridge: None,
                 bin_dir: exp.bin_dir.clone(),
                 record: Default::default(),
                 quiet: true,
@@ -484,7 +485,7 @@ pub fn run(
             Some(d) => d.clone(),
             None => run::children::own_bin_dir()?,
         };
-        run::children::check_binaries_for(&bin_dir, &PlantChoice::Sim, false)?;
+        run::children::check_binaries_for(&bin_dir, &PlantChoice::Sim, &run::children::STACK)?;
     }
     let shared = Shared {
         exp,

@@ -55,6 +55,16 @@ pub const MISSION_DRIVER_STACK: [ProcessKind; 4] = [
 /// The MAVLink driver's executable (`stack.plant = "mavlink"`).
 pub const MAVLINK_DRIVER: &str = "se3-mavlink";
 
+/// The processes `se3 run` starts: the stack's, and the Zenoh bridge (`se3-bridge`)
+/// last when the run has a `[bridge]` table.
+pub fn stack_processes(plant: &PlantChoice, commander: bool, bridge: bool) -> Vec<ProcessKind> {
+    let mut v = processes(plant, commander).to_vec();
+    if bridge {
+        v.push(ProcessKind::Bridge);
+    }
+    v
+}
+
 /// The directory of the running executable (where cargo puts every binary of the workspace).
 pub fn own_bin_dir() -> Result<PathBuf> {
     let exe = std::env::current_exe().context("cannot locate the running executable")?;
@@ -65,11 +75,11 @@ pub fn own_bin_dir() -> Result<PathBuf> {
 
 /// Checks that every binary of the stack (with a commander) is in `dir`.
 pub fn check_binaries(dir: &Path) -> Result<()> {
-    check_binaries_for(dir, &PlantChoice::Sim, true)
+    check_binaries_for(dir, &PlantChoice::Sim, &MISSION_STACK)
 }
 
-/// Checks that every binary of the stack flying `plant` (`commander`: with one) exists.
-pub fn check_binaries_for(dir: &Path, plant: &PlantChoice, commander: bool) -> Result<()> {
+/// Checks that the binary of every process of `kinds` (a stack flying `plant`) exists.
+pub fn check_binaries_for(dir: &Path, plant: &PlantChoice, kinds: &[ProcessKind]) -> Result<()> {
     if let PlantChoice::Driver(path) = plant {
         if !path.is_file() {
             bail!(
@@ -90,7 +100,7 @@ pub fn check_binaries_for(dir: &Path, plant: &PlantChoice, commander: bool) -> R
             );
         }
     }
-    let missing: Vec<_> = processes(plant, commander)
+    let missing: Vec<_> = kinds
         .iter()
         .filter(|k| **k != ProcessKind::Driver || *plant == PlantChoice::Mavlink)
         .map(|k| executable(plant, *k))
@@ -230,6 +240,8 @@ pub struct Launch {
     pub quiet: bool,
     /// A mission stack: `se3-commander` too.
     pub commander: bool,
+    /// The Zenoh bridge too (`se3-bridge serve`).
+    pub bridge: bool,
 }
 
 /// The epoch file of a run's driver: next to its resolved config.
@@ -245,6 +257,9 @@ impl Launch {
     pub fn command(&self, kind: ProcessKind, resume: Option<Option<u64>>) -> Command {
         // `join` keeps an absolute driver path as it is.
         let mut cmd = Command::new(self.bin_dir.join(executable(&self.plant, kind)));
+        if kind == ProcessKind::Bridge {
+            cmd.arg("serve");
+        }
         cmd.arg("--config")
             .arg(&self.config)
             .arg("--die-with-parent");
@@ -307,8 +322,9 @@ impl Children {
     /// Starts the processes of the stack flying `launch.plant`. Each dies with the
     /// launcher (`PR_SET_PDEATHSIG`).
     pub fn spawn(launch: &Launch) -> Result<Self> {
-        check_binaries_for(&launch.bin_dir, &launch.plant, launch.commander)?;
-        Self::spawn_only(launch, processes(&launch.plant, launch.commander))
+        let kinds = stack_processes(&launch.plant, launch.commander, launch.bridge);
+        check_binaries_for(&launch.bin_dir, &launch.plant, &kinds)?;
+        Self::spawn_only(launch, &kinds)
     }
 
     /// Starts only `kinds` (`se3 driver-check` starts the driver and plays the rest

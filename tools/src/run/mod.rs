@@ -133,6 +133,10 @@ pub struct RunArgs {
     /// ground plane; requests from `se3 cmd` are answered while it flies.
     #[arg(long, value_name = "FILE")]
     pub mission: Option<PathBuf>,
+    /// Bridge the stack onto Zenoh with se3-bridge (TOML: its `[bridge]` table — telemetry
+    /// rates, requests, link loss, Zenoh's own config file; see docs/bridge.md).
+    #[arg(long, value_name = "FILE")]
+    pub bridge: Option<PathBuf>,
     /// Directory of the stack's binaries (default: next to this executable).
     #[arg(long, value_name = "DIR", hide = true)]
     pub bin_dir: Option<PathBuf>,
@@ -300,7 +304,7 @@ struct Plan {
     instance: String,
     bin_dir: PathBuf,
     plant: PlantChoice,
-    processes: &'static [ProcessKind],
+    processes: Vec<ProcessKind>,
     vehicle: ProcessKind,
     supervisor: supervisor::Supervisor,
     lockstep: bool,
@@ -309,6 +313,8 @@ struct Plan {
     cpu: Option<usize>,
     /// A mission stack (`reference.kind = "commander"`): `se3-commander` flies it.
     commander: bool,
+    /// A `[bridge]` table: `se3-bridge` too.
+    bridge: bool,
 }
 
 impl Plan {
@@ -320,6 +326,7 @@ impl Plan {
             iceoryx_prefix: args.iceoryx_prefix.clone(),
             plant: args.plant.clone(),
             mission: args.mission.clone(),
+            bridge: args.bridge.clone(),
         };
         let mut resolved: Resolved = resolve::resolve(&args.scenario, &overrides)?;
         if let Some(l) = latency {
@@ -372,7 +379,9 @@ impl Plan {
             other => other.clone(),
         };
         let commander = resolved.scenario.reference.is_commanded();
-        children::check_binaries_for(&bin_dir, &plant, commander)?;
+        let bridge = resolved.scenario.bridge.is_some();
+        let processes = children::stack_processes(&plant, commander, bridge);
+        children::check_binaries_for(&bin_dir, &plant, &processes)?;
         let supervisor = resolved
             .scenario
             .supervisor
@@ -401,8 +410,9 @@ impl Plan {
             preflight_warning,
             instance,
             bin_dir,
-            processes: children::processes(&plant, commander),
+            processes,
             commander,
+            bridge,
             vehicle: children::vehicle(&plant),
             plant,
             supervisor,
@@ -530,6 +540,7 @@ impl Stack {
             epoch_file,
             quiet: args.quiet,
             commander: plan.commander,
+            bridge: plan.bridge,
         })?;
         for (kind, pid) in kids.pids() {
             tracing::info!(process = kind.executable(), pid, "started");
@@ -564,7 +575,7 @@ impl Stack {
     /// whether the vehicle publishes no truth (a driver of a real vehicle: the estimate
     /// is recorded in its place).
     pub fn connect(&mut self, shutdown: &AtomicBool) -> Result<bool> {
-        let processes = self.plan.processes;
+        let processes = self.plan.processes.clone();
         let sim = self.plan.plant == PlantChoice::Sim;
         let passthrough = self.plan.resolved.passthrough();
         let startup_timeout = self.plan.resolved.stack.startup_timeout;
@@ -673,7 +684,7 @@ impl Stack {
     /// The loop of [`Stack::fly`].
     fn record_flight(&mut self, shutdown: &AtomicBool) -> Result<()> {
         let plan = &self.plan;
-        let (lockstep, processes, vehicle) = (plan.lockstep, plan.processes, plan.vehicle);
+        let (lockstep, processes, vehicle) = (plan.lockstep, &plan.processes, plan.vehicle);
         let (duration_s, last_tick) = (plan.duration_s, plan.last_tick);
         let (resolved, lp, supervisor) = (&plan.resolved, &plan.lp, &plan.supervisor);
         let (rec, kids, ending) = (&mut self.rec, &mut self.kids, &mut self.ending);

@@ -69,6 +69,8 @@ pub struct Overrides {
     pub plant: Option<String>,
     /// `--mission`: the mission file, flown by se3-commander from the ground.
     pub mission: Option<PathBuf>,
+    /// `--bridge`: the Zenoh bridge's file (its `[bridge]` table).
+    pub bridge: Option<PathBuf>,
 }
 
 /// The scenario `se3 run` flies without `--config`.
@@ -153,6 +155,9 @@ pub fn resolve_text(
     }
     if let Some(path) = &overrides.mission {
         apply_mission(&mut table, path)?;
+    }
+    if let Some(path) = &overrides.bridge {
+        apply_bridge(&mut table, path)?;
     }
     // The whole file, the stack's tables included, is validated by `Scenario`.
     let resolved_text = toml::to_string(&table).context("cannot re-serialise the config")?;
@@ -244,6 +249,43 @@ fn apply_mission(table: &mut toml::Table, path: &Path) -> Result<()> {
         ),
     );
     table.insert("initial".to_string(), toml::Value::Table(initial));
+    Ok(())
+}
+
+/// `--bridge FILE`: the file's `[bridge]` table (or the whole file, if it has none)
+/// becomes the run's `[bridge]`; a relative `zenoh_config` is taken from the file's
+/// directory (the resolved file lives elsewhere).
+fn apply_bridge(table: &mut toml::Table, path: &Path) -> Result<()> {
+    let text = crate::scenario::read_config_text(path)?;
+    let mut file: toml::Table =
+        toml::from_str(&text).with_context(|| format!("invalid bridge file {}", path.display()))?;
+    let mut bridge = match file.remove("bridge") {
+        Some(toml::Value::Table(t)) if file.is_empty() => t,
+        Some(_) => bail!(
+            "--bridge {}: a [bridge] table and nothing else, or the table's keys alone",
+            path.display()
+        ),
+        None => file,
+    };
+    if table.contains_key("bridge") {
+        bail!(
+            "--bridge {}: the scenario has a [bridge] table already; give one of them",
+            path.display()
+        );
+    }
+    if let Some(toml::Value::String(z)) = bridge.get("zenoh_config") {
+        let z = Path::new(z);
+        if z.is_relative() {
+            let dir = path.parent().unwrap_or(Path::new("."));
+            let abs = std::path::absolute(dir.join(z))
+                .with_context(|| format!("bridge.zenoh_config = {:?}", z.display()))?;
+            bridge.insert(
+                "zenoh_config".to_string(),
+                toml::Value::String(abs.display().to_string()),
+            );
+        }
+    }
+    table.insert("bridge".to_string(), toml::Value::Table(bridge));
     Ok(())
 }
 

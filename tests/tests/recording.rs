@@ -8,49 +8,13 @@
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
-use std::process::Command;
 use std::sync::OnceLock;
 use std::time::Duration;
 
+use se3_tests::python::{python, run_python, script};
 use se3_tests::{monitor, stack};
 use se3_tools::replay::{self, ReplayArgs};
 use se3_tools::run::RunOutcome;
-
-/// The venv's python; `None` (the test is skipped, and says so) only outside CI.
-fn python() -> Option<PathBuf> {
-    let py = stack::workspace_dir().join("target/py-venv/bin/python");
-    if py.is_file() {
-        return Some(py);
-    }
-    assert!(
-        std::env::var_os("CI").is_none(),
-        "{} is missing: .ci/run installs it (python3 -m venv target/py-venv && \
-         target/py-venv/bin/pip install -r tests/python/requirements.txt)",
-        py.display()
-    );
-    eprintln!(
-        "SKIPPED: no {} (install it as .ci/run does to run this test)",
-        py.display()
-    );
-    None
-}
-
-fn script(name: &str) -> PathBuf {
-    stack::workspace_dir().join("tests/python").join(name)
-}
-
-fn run_python(py: &PathBuf, args: &[&str]) -> serde_json::Value {
-    let out = Command::new(py)
-        .args(args)
-        .output()
-        .expect("run the venv's python");
-    assert!(
-        out.status.success(),
-        "{args:?} failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).expect("the script prints JSON")
-}
 
 struct Recorded {
     mcap: PathBuf,

@@ -507,6 +507,34 @@ mod tests {
     }
 
     #[test]
+    fn the_bridge_is_started_last_with_its_serve_command() {
+        let kinds = stack_processes(&PlantChoice::Sim, true, true);
+        assert_eq!(kinds.last(), Some(&ProcessKind::Bridge));
+        assert_eq!(&kinds[..kinds.len() - 1], &MISSION_STACK);
+        assert!(!stack_processes(&PlantChoice::Sim, false, false).contains(&ProcessKind::Bridge));
+        let launch = Launch {
+            bin_dir: PathBuf::from("/bin"),
+            config: PathBuf::from("/tmp/se3-run-x-1.toml"),
+            lockstep: false,
+            busy_poll: false,
+            cpu: None,
+            plant: PlantChoice::Sim,
+            plant_args: vec![],
+            epoch_file: None,
+            quiet: false,
+            commander: true,
+            bridge: true,
+        };
+        let cmd = launch.command(ProcessKind::Bridge, None);
+        assert_eq!(cmd.get_program(), "/bin/se3-bridge");
+        let a = args(&cmd);
+        assert_eq!(a[0], "serve", "{a:?}");
+        assert!(
+            a.contains(&"--config".to_string()) && !a.contains(&"--wait-for-start".to_string())
+        );
+    }
+
+    #[test]
     fn a_restarted_driver_resumes_instead_of_waiting_for_the_start() {
         let launch = Launch {
             bin_dir: PathBuf::from("/bin"),
@@ -519,6 +547,7 @@ mod tests {
             epoch_file: Some(epoch_file_for(Path::new("/tmp/se3-run-x-1.toml"))),
             quiet: false,
             commander: false,
+            bridge: false,
         };
         let first = args(&launch.command(ProcessKind::Driver, None));
         assert!(first.contains(&"--wait-for-start".to_string()), "{first:?}");

@@ -394,6 +394,7 @@ mod tests {
             iceoryx_prefix: None,
             plant: Some("mavlink".into()),
             mission: None,
+            bridge: None,
         };
         let r = resolve_text("[sensors]\nideal = true\n", "t", &a, &o).expect("valid");
         let text = toml::to_string(&r.table).expect("toml");
@@ -499,5 +500,42 @@ mod tests {
         )
         .expect_err("bad");
         assert!(format!("{err:#}").contains("[run]"), "{err:#}");
+    }
+
+    #[test]
+    fn a_bridge_file_becomes_the_bridge_table_with_its_zenoh_config_beside_it() {
+        let dir = std::env::temp_dir().join(format!("se3-resolve-bridge-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        let file = dir.join("bridge.toml");
+        std::fs::write(
+            &file,
+            "zenoh_config = \"z.json5\"\n[telemetry]\nimu = 5.0\n",
+        )
+        .expect("write");
+        let o = Overrides {
+            bridge: Some(file.clone()),
+            ..Overrides::default()
+        };
+        let r = resolve_text("", "t", &args(), &o).expect("valid");
+        let b = r.scenario.bridge.as_ref().expect("a [bridge] table");
+        assert_eq!(
+            b.get("zenoh_config").and_then(toml::Value::as_str),
+            Some(dir.join("z.json5").display().to_string().as_str())
+        );
+        assert!(b.get("telemetry").is_some());
+        // The same keys under a [bridge] header are the same table.
+        std::fs::write(&file, "[bridge]\ninsecure = true\n").expect("write");
+        let r = resolve_text("", "t", &args(), &o).expect("valid");
+        assert!(
+            r.scenario
+                .bridge
+                .as_ref()
+                .and_then(|b| b.get("insecure"))
+                .is_some()
+        );
+        // Not two of them.
+        let e = resolve_text("[bridge]\ninsecure = true\n", "t", &args(), &o).expect_err("two");
+        assert!(format!("{e:#}").contains("already"), "{e:#}");
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }

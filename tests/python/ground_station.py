@@ -116,8 +116,14 @@ def operator(args):
     token = s.liveliness().declare_token(f"se3/{args.instance}/link/{args.link}")
     out["telemetry"] = t.wait(lambda: t.position is not None and t.state is not None, 15)
     # The rate limit: a quick volley of harmless requests (disarm on the ground).
+    started = time.monotonic()
     volley = [request(s, args.instance, {"request": "disarm"}) for _ in range(args.volley)]
+    out["volley_s"] = time.monotonic() - started
     out["volley"] = [r["outcome"] if r else None for r in volley]
+    if args.volley_only:
+        print(json.dumps(out), flush=True)
+        s.close()
+        return
     time.sleep(args.volley_pause)
     out["arm"] = until_accepted(s, args.instance, {"request": "arm"}, 15)
     out["takeoff"] = request(s, args.instance, {"request": "takeoff", "height_m": args.height})
@@ -222,6 +228,7 @@ def main():
     p.add_argument("--volley-pause", type=float, default=0.0)
     p.add_argument("--duration", type=float, default=3.0)
     p.add_argument("--cut", action="store_true")
+    p.add_argument("--volley-only", action="store_true")
     args = p.parse_args()
     {"wrong-password": wrong_password, "observer": observer, "operator": operator, "watch": watch}[
         args.mode

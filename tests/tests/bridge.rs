@@ -44,7 +44,7 @@ fn secure_zenoh_config(dir: &Path, port: u16) -> PathBuf {
             .expect("config/bridge/zenoh-secure.json5")
             .replace("tcp/0.0.0.0:7447", &format!("tcp/127.0.0.1:{port}"))
             .replace(
-                "\"users.txt\"",
+                "\"config/bridge/users.txt\"",
                 &format!("{:?}", users.display().to_string()),
             );
     let f = dir.join("zenoh.json5");

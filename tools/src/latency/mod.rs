@@ -134,6 +134,10 @@ pub struct LatencyArgs {
     /// Stack instance (default: a fresh one per run).
     #[arg(long, value_name = "NAME")]
     pub instance: Option<String>,
+    /// Run the Zenoh bridge beside the stack (its `[bridge]` file, as `se3 run --bridge`):
+    /// what the bridge costs the loop.
+    #[arg(long, value_name = "FILE")]
+    pub bridge: Option<PathBuf>,
     /// iceoryx2 file prefix (default: iceoryx2's).
     #[arg(long, value_name = "PREFIX")]
     pub iceoryx_prefix: Option<String>,
@@ -159,6 +163,7 @@ impl Default for LatencyArgs {
             baseline_duration: 10.0,
             inject_delay_us: 0.0,
             instance: None,
+            bridge: None,
             iceoryx_prefix: None,
             role: None,
             bin_dir: None,
@@ -404,7 +409,7 @@ pub fn measure(args: &LatencyArgs, shutdown: &AtomicBool) -> Result<Measurement>
         restart: 0,
         plant: None,
         mission: None,
-        bridge: None,
+        bridge: args.bridge.clone(),
         bin_dir: Some(bin_dir.clone()),
         record: Default::default(),
         quiet: false,

@@ -8,6 +8,7 @@ Modes:
   operator        hold the operator link, check the rate limit, arm, take off, fly a
                   go-to, then end without closing anything (the link cut) with --cut
   watch           which instances publish estimates (and how they move) for --duration
+  request         one request (hold); its reply (TLS: --ca, mutual TLS: --cert --key)
 """
 
 import argparse
@@ -30,6 +31,13 @@ def config(args, user=None, password=None):
         c.insert_json5(
             "transport/auth/usrpwd", json.dumps({"user": user, "password": password})
         )
+    if args.ca:
+        tls = {"root_ca_certificate": args.ca}
+        if args.cert:
+            tls.update(
+                {"connect_certificate": args.cert, "connect_private_key": args.key, "enable_mtls": True}
+            )
+        c.insert_json5("transport/link/tls", json.dumps(tls))
     return c
 
 
@@ -179,6 +187,18 @@ def wrong_password(args):
     s.close()
 
 
+def one_request(args):
+    """One request (`hold`); the reply, or none (no session, or dropped by the rules)."""
+    try:
+        s = zenoh.open(config(args, args.user, args.password))
+    except Exception as e:
+        print(json.dumps({"opened": False, "error": str(e)}))
+        return
+    reply = request(s, args.instance, {"request": "hold"}, timeout=3.0)
+    print(json.dumps({"opened": True, "reply": reply}))
+    s.close()
+
+
 def watch(args):
     s = zenoh.open(config(args))
     seen = {}
@@ -214,7 +234,9 @@ def watch(args):
 
 def main():
     p = argparse.ArgumentParser()
-    p.add_argument("mode", choices=["wrong-password", "observer", "operator", "watch"])
+    p.add_argument(
+        "mode", choices=["wrong-password", "observer", "operator", "watch", "request"]
+    )
     p.add_argument("--endpoint", required=True)
     p.add_argument("--instance", default="default")
     p.add_argument("--instances", nargs="*", default=[])
@@ -229,10 +251,17 @@ def main():
     p.add_argument("--duration", type=float, default=3.0)
     p.add_argument("--cut", action="store_true")
     p.add_argument("--volley-only", action="store_true")
+    p.add_argument("--ca", help="TLS: the CA certificate (PEM)")
+    p.add_argument("--cert", help="mutual TLS: this client's certificate (PEM)")
+    p.add_argument("--key", help="mutual TLS: this client's private key (PEM)")
     args = p.parse_args()
-    {"wrong-password": wrong_password, "observer": observer, "operator": operator, "watch": watch}[
-        args.mode
-    ](args)
+    {
+        "wrong-password": wrong_password,
+        "observer": observer,
+        "operator": operator,
+        "watch": watch,
+        "request": one_request,
+    }[args.mode](args)
 
 
 if __name__ == "__main__":

@@ -417,3 +417,149 @@ fn the_request_interface_does_not_open_without_authentication_unless_insecure_on
     assert_eq!(code, Some(2), "{err}");
     assert!(err.contains("rate"), "{err}");
 }
+
+/// A test CA and certificates signed by it (`openssl`), in `dir`: `ca.pem`, and
+/// `<name>.pem` / `<name>.key` for each name (the server's: `localhost`).
+fn certificates(dir: &Path, names: &[&str]) -> bool {
+    let openssl = |args: &[&str]| {
+        std::process::Command::new("openssl")
+            .current_dir(dir)
+            .args(args)
+            .output()
+            .is_ok_and(|o| o.status.success())
+    };
+    if !openssl(&["version"]) {
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "openssl is missing: .ci/run installs it"
+        );
+        eprintln!("SKIPPED: no openssl to make the test certificates");
+        return false;
+    }
+    std::fs::write(
+        dir.join("ext"),
+        "subjectAltName=DNS:localhost,IP:127.0.0.1\n",
+    )
+    .expect("ext");
+    let days = ["-days", "2"];
+    assert!(openssl(
+        &[
+            &[
+                "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key"
+            ][..],
+            &["-out", "ca.pem", "-subj", "/CN=se3-test-ca"],
+            &days
+        ]
+        .concat()
+    ));
+    for n in names {
+        let (key, csr, pem, subj) = (
+            format!("{n}.key"),
+            format!("{n}.csr"),
+            format!("{n}.pem"),
+            format!("/CN={n}"),
+        );
+        assert!(openssl(&[
+            "req", "-newkey", "rsa:2048", "-nodes", "-keyout", &key, "-out", &csr, "-subj", &subj
+        ]));
+        assert!(openssl(
+            &[
+                &[
+                    "x509", "-req", "-in", &csr, "-CA", "ca.pem", "-CAkey", "ca.key"
+                ][..],
+                &["-CAcreateserial", "-out", &pem, "-extfile", "ext"],
+                &days
+            ]
+            .concat()
+        ));
+    }
+    true
+}
+
+#[test]
+fn with_mutual_tls_only_certified_peers_get_in_and_their_common_names_decide_who_may_request() {
+    let Some(py) = python() else { return };
+    let dir = dir_for("br4");
+    if !certificates(&dir, &["localhost", "operator", "observer"]) {
+        return;
+    }
+    let port = free_port();
+    let file = |n: &str| dir.join(n).display().to_string();
+    // Mutual TLS, no passwords: the certificate's common name is the subject of the rules.
+    let zenoh = format!(
+        "{{ mode: \"router\", listen: {{ endpoints: [\"tls/localhost:{port}\"] }},\n\
+         scouting: {{ multicast: {{ enabled: false }}, gossip: {{ enabled: false }} }},\n\
+         transport: {{ link: {{ tls: {{ listen_certificate: {:?}, listen_private_key: {:?},\n\
+           root_ca_certificate: {:?}, enable_mtls: true }} }} }},\n\
+         access_control: {{ enabled: true, default_permission: \"deny\",\n\
+           rules: [ {{ id: \"operate\", permission: \"allow\", flows: [\"ingress\", \"egress\"],\n\
+                      messages: [\"query\", \"reply\"], key_exprs: [\"se3/*/operator\"] }} ],\n\
+           subjects: [ {{ id: \"operators\", cert_common_names: [\"operator\"] }} ],\n\
+           policies: [ {{ rules: [\"operate\"], subjects: [\"operators\"] }} ] }} }}",
+        file("localhost.pem"),
+        file("localhost.key"),
+        file("ca.pem"),
+    );
+    std::fs::write(dir.join("zenoh.json5"), zenoh).expect("zenoh config");
+    let cfg = dir.join("scenario.toml");
+    std::fs::write(
+        &cfg,
+        format!("[bridge]\nzenoh_config = {:?}\n", file("zenoh.json5")),
+    )
+    .expect("config");
+    // The bridge alone (no stack): a request that gets through is answered `no-commander`.
+    let instance = stack::unique("br4");
+    let mut bridge = std::process::Command::new(stack::ensure_binaries().join("se3-bridge"))
+        .args(["serve", "--config"])
+        .arg(&cfg)
+        .args(["--instance", &instance])
+        .env("SE3_LOG", "error")
+        .spawn()
+        .expect("se3-bridge runs");
+    wait_for_listener(port);
+    let endpoint = format!("tls/localhost:{port}");
+    let gs = script("ground_station.py");
+    let ask = |who: Option<&str>| {
+        let mut a = vec![
+            gs.to_str().expect("path").to_string(),
+            "request".into(),
+            "--endpoint".into(),
+            endpoint.clone(),
+            "--instance".into(),
+            instance.clone(),
+            "--ca".into(),
+            file("ca.pem"),
+        ];
+        if let Some(w) = who {
+            a.extend(["--cert".into(), file(&format!("{w}.pem"))]);
+            a.extend(["--key".into(), file(&format!("{w}.key"))]);
+        }
+        let a: Vec<&str> = a.iter().map(String::as_str).collect();
+        run_python(&py, &a)
+    };
+    // Zenoh may take a moment after it listens before the queryable is declared.
+    let operator = wait_for(Duration::from_secs(10), || {
+        let r = ask(Some("operator"));
+        (!r["reply"].is_null()).then_some(r)
+    })
+    .expect("the operator's request was never answered");
+    assert_eq!(operator["reply"]["outcome"], "no-commander", "{operator}");
+    let observer = ask(Some("observer"));
+    assert_eq!(
+        observer["opened"], true,
+        "a certified observer gets in: {observer}"
+    );
+    assert!(
+        observer["reply"].is_null(),
+        "but may not request: {observer}"
+    );
+    let anonymous = ask(None);
+    assert_eq!(
+        anonymous["opened"], false,
+        "no certificate, no session: {anonymous}"
+    );
+    stack::signal(bridge.id() as i32, libc::SIGINT);
+    let status = bridge.wait().expect("the bridge stops");
+    assert_eq!(status.code(), Some(0), "{status}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

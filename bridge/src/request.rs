@@ -19,7 +19,9 @@ use serde::{Deserialize, Serialize};
 #[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
 #[serde(tag = "request", rename_all = "lowercase", deny_unknown_fields)]
 pub enum WireRequest {
-    Arm,
+    // The field-less requests are empty structs, not unit variants: serde does not refuse
+    // unknown fields beside the tag of an internally tagged unit variant.
+    Arm {},
     Takeoff {
         height_m: f64,
     },
@@ -39,10 +41,10 @@ pub enum WireRequest {
         #[serde(default, skip_serializing_if = "Option::is_none")]
         acceleration_m_s2: Option<f64>,
     },
-    Hold,
-    Land,
-    Disarm,
-    Estop,
+    Hold {},
+    Land {},
+    Disarm {},
+    Estop {},
 }
 
 /// One waypoint of a `waypoints` request (as in a `se3 cmd waypoints` file).
@@ -60,7 +62,7 @@ impl WireRequest {
     /// From `se3 cmd`'s arguments (`file_text`: a waypoints file's contents).
     pub fn from_cmd(r: &CmdRequest, file_text: Option<&str>) -> Result<Self> {
         Ok(match r {
-            CmdRequest::Arm => WireRequest::Arm,
+            CmdRequest::Arm => WireRequest::Arm {},
             CmdRequest::Takeoff { height_m } => WireRequest::Takeoff {
                 height_m: *height_m,
             },
@@ -95,31 +97,31 @@ impl WireRequest {
                     acceleration_m_s2: f.acceleration_m_s2,
                 }
             }
-            CmdRequest::Hold => WireRequest::Hold,
-            CmdRequest::Land => WireRequest::Land,
-            CmdRequest::Disarm => WireRequest::Disarm,
-            CmdRequest::Estop => WireRequest::Estop,
+            CmdRequest::Hold => WireRequest::Hold {},
+            CmdRequest::Land => WireRequest::Land {},
+            CmdRequest::Disarm => WireRequest::Disarm {},
+            CmdRequest::Estop => WireRequest::Estop {},
         })
     }
 
     /// The request's name (`goto`, ...).
     pub fn name(&self) -> &'static str {
         match self {
-            WireRequest::Arm => "arm",
+            WireRequest::Arm {} => "arm",
             WireRequest::Takeoff { .. } => "takeoff",
             WireRequest::Goto { .. } => "goto",
             WireRequest::Waypoints { .. } => "waypoints",
-            WireRequest::Hold => "hold",
-            WireRequest::Land => "land",
-            WireRequest::Disarm => "disarm",
-            WireRequest::Estop => "estop",
+            WireRequest::Hold {} => "hold",
+            WireRequest::Land {} => "land",
+            WireRequest::Disarm {} => "disarm",
+            WireRequest::Estop {} => "estop",
         }
     }
 
     /// The commander's request, checked exactly as `se3 cmd` checks its own.
     pub fn to_operator_request(&self) -> Result<OperatorRequest> {
         let cmd_request = match self {
-            WireRequest::Arm => CmdRequest::Arm,
+            WireRequest::Arm {} => CmdRequest::Arm,
             WireRequest::Takeoff { height_m } => CmdRequest::Takeoff {
                 height_m: *height_m,
             },
@@ -154,10 +156,10 @@ impl WireRequest {
                     acceleration_m_s2: *acceleration_m_s2,
                 });
             }
-            WireRequest::Hold => CmdRequest::Hold,
-            WireRequest::Land => CmdRequest::Land,
-            WireRequest::Disarm => CmdRequest::Disarm,
-            WireRequest::Estop => CmdRequest::Estop,
+            WireRequest::Hold {} => CmdRequest::Hold,
+            WireRequest::Land {} => CmdRequest::Land,
+            WireRequest::Disarm {} => CmdRequest::Disarm,
+            WireRequest::Estop {} => CmdRequest::Estop,
         };
         cmd::build_request(&cmd_request, None)
     }
@@ -274,7 +276,7 @@ mod tests {
     #[test]
     fn every_request_round_trips_through_json() {
         let all = [
-            WireRequest::Arm,
+            WireRequest::Arm {},
             WireRequest::Takeoff { height_m: 1.5 },
             WireRequest::Goto {
                 x: 1.0,
@@ -292,10 +294,10 @@ mod tests {
                 speed_m_s: None,
                 acceleration_m_s2: Some(1.0),
             },
-            WireRequest::Hold,
-            WireRequest::Land,
-            WireRequest::Disarm,
-            WireRequest::Estop,
+            WireRequest::Hold {},
+            WireRequest::Land {},
+            WireRequest::Disarm {},
+            WireRequest::Estop {},
         ];
         for w in all {
             let text = serde_json::to_string(&w).expect("json");

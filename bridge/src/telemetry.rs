@@ -28,15 +28,19 @@ impl Decimator {
     /// next slot starts one interval after the forwarded one (a late message does not
     /// shift the grid by more than it is late), so the rate holds on average.
     pub fn admit(&mut self, source: u32, sample_time_ns: u64) -> bool {
-        let next = self.next_ns.entry(source).or_insert(0);
-        if sample_time_ns < *next && *next - sample_time_ns <= 4 * self.interval_ns {
+        let t = sample_time_ns;
+        let Some(next) = self.next_ns.get_mut(&source) else {
+            self.next_ns.insert(source, t + self.interval_ns);
+            return true;
+        };
+        if t < *next && *next - t <= 4 * self.interval_ns {
             return false;
         }
         // Forwarded; a jump back by more than a few intervals (a restarted run) restarts the grid.
-        *next = if sample_time_ns >= *next && sample_time_ns - *next < self.interval_ns {
+        *next = if t >= *next && t - *next < self.interval_ns {
             *next + self.interval_ns
         } else {
-            sample_time_ns + self.interval_ns
+            t + self.interval_ns
         };
         true
     }
@@ -124,7 +128,8 @@ mod tests {
         assert!(d.admit(2, 0), "another process's status at the same time");
         assert!(!d.admit(1, 500_000_000));
         assert!(d.admit(1, 1_000_000_000));
-        // A restarted clock (a new run) is forwarded at once.
+        assert!(d.admit(1, 10_000_000_000));
+        // A clock that starts again (a new run) is forwarded at once.
         assert!(d.admit(1, 0));
     }
 

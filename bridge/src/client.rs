@@ -302,21 +302,7 @@ pub fn cmd(r: &Remote, request: &CmdRequest, timeout: f64, json: bool) -> Result
     if json {
         se3_tools::outln!("{}", serde_json::to_string(&reply)?)?;
     } else {
-        se3_tools::outln!(
-            "{}: {} (state {}){}",
-            reply.request,
-            if reply.accepted {
-                "accepted"
-            } else {
-                "refused"
-            },
-            reply.state,
-            if reply.reason.is_empty() {
-                String::new()
-            } else {
-                format!(": {}", reply.reason)
-            }
-        )?;
+        se3_tools::outln!("{}", reply.reply.line())?;
     }
     Ok(reply.exit_code())
 }

@@ -11,7 +11,7 @@
 //! | `waypoints` | `waypoints: [{position_m: [x, y, z], yaw_rad?, hold_s?}]`, optional `speed_m_s`, `acceleration_m_s2` |
 
 use anyhow::{Context, Result};
-use se3_core::msg::{FlightMode, OperatorRequest, RequestKind, RequestReply};
+use se3_core::msg::{OperatorRequest, RequestReply};
 use se3_tools::cmd::{self, CmdRequest, WaypointsFile};
 use serde::{Deserialize, Serialize};
 
@@ -181,45 +181,39 @@ pub enum Outcome {
     NoReply,
 }
 
-/// The bridge's reply (JSON), the same fields as `se3 cmd --json` plus the outcome.
+/// The bridge's reply (JSON): `se3 cmd --json`'s fields plus the outcome.
 #[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
 pub struct WireReply {
-    pub request: String,
+    /// The request's name, accepted, the flight state after it (`?` when the commander
+    /// did not answer) and the reason.
+    #[serde(flatten)]
+    pub reply: cmd::Reply,
     pub outcome: Outcome,
-    pub accepted: bool,
-    /// The flight state after the request (`?` when the commander did not answer).
-    pub state: String,
-    pub reason: String,
 }
 
 impl WireReply {
     /// A reply the bridge gives itself (the commander never saw the request).
     pub fn without_commander(request: &str, outcome: Outcome, reason: impl Into<String>) -> Self {
         Self {
-            request: request.to_string(),
+            reply: cmd::Reply {
+                request: request.to_string(),
+                accepted: false,
+                state: "?".to_string(),
+                reason: reason.into(),
+            },
             outcome,
-            accepted: false,
-            state: "?".to_string(),
-            reason: reason.into(),
         }
     }
 
     /// The commander's reply.
     pub fn from_commander(request: &OperatorRequest, reply: &RequestReply) -> Self {
-        let accepted = reply.accepted == 1;
-        Self {
-            request: RequestKind::try_from(request.kind)
-                .map_or("?", |k| k.as_str())
-                .to_string(),
-            outcome: if accepted {
-                Outcome::Accepted
-            } else {
-                Outcome::Refused
-            },
-            accepted,
-            state: FlightMode::try_from(reply.state).map_or("?".to_string(), |m| m.to_string()),
-            reason: reply.reason().to_string(),
-        }
+        let reply = cmd::Reply::from_commander(request, reply);
+        let outcome = if reply.accepted {
+            Outcome::Accepted
+        } else {
+            Outcome::Refused
+        };
+        Self { reply, outcome }
     }
 
     /// `se3 cmd`'s exit code for this reply.
@@ -244,7 +238,7 @@ pub fn parse(payload: &[u8]) -> Result<WireRequest, String> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use se3_core::msg::Vec3;
+    use se3_core::msg::{RequestKind, Vec3};
 
     #[test]
     fn a_goto_is_the_same_request_as_se3_cmds() {

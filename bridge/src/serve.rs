@@ -378,9 +378,9 @@ fn serve_requests(
             }
         };
         tracing::info!(
-            request = %reply.request,
+            request = %reply.reply.request,
             outcome = ?reply.outcome,
-            reason = %reply.reason,
+            reason = %reply.reply.reason,
             "operator request from the network"
         );
         let body = serde_json::to_vec(&reply).unwrap_or_default();
@@ -461,7 +461,7 @@ impl Commander {
         tracing::warn!(
             request = kind.as_str(),
             outcome = ?reply.outcome,
-            reason = %reply.reason,
+            reason = %reply.reply.reason,
             "operator link lost"
         );
     }

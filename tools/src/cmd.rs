@@ -121,12 +121,41 @@ pub struct WaypointEntry {
 }
 
 /// The reply as printed.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Reply {
     pub request: String,
     pub accepted: bool,
     pub state: String,
     pub reason: String,
+}
+
+impl Reply {
+    /// The commander's `reply` to `request`.
+    pub fn from_commander(request: &OperatorRequest, reply: &RequestReply) -> Self {
+        Self {
+            request: RequestKind::try_from(request.kind)
+                .map_or("?", |k| k.as_str())
+                .to_string(),
+            accepted: reply.accepted == 1,
+            state: FlightMode::try_from(reply.state).map_or("?".to_string(), |m| m.to_string()),
+            reason: reply.reason().to_string(),
+        }
+    }
+
+    /// The line `se3 cmd` prints: `takeoff: refused (state disarmed): <reason>`.
+    pub fn line(&self) -> String {
+        format!(
+            "{}: {} (state {}){}",
+            self.request,
+            if self.accepted { "accepted" } else { "refused" },
+            self.state,
+            if self.reason.is_empty() {
+                String::new()
+            } else {
+                format!(": {}", self.reason)
+            }
+        )
+    }
 }
 
 /// The wire form of `request` (`file_text`: the waypoints file's contents, if any).
@@ -244,26 +273,11 @@ pub fn main(args: &CmdArgs) -> Result<i32> {
         }
         Sent::Reply(r) => r,
     };
-    let out = Reply {
-        request: name.to_string(),
-        accepted: reply.accepted == 1,
-        state: FlightMode::try_from(reply.state).map_or("?".to_string(), |m| m.to_string()),
-        reason: reply.reason().to_string(),
-    };
+    let out = Reply::from_commander(&request, &reply);
     if args.json {
         crate::outln!("{}", serde_json::to_string(&out)?)?;
     } else {
-        crate::outln!(
-            "{}: {} (state {}){}",
-            out.request,
-            if out.accepted { "accepted" } else { "refused" },
-            out.state,
-            if out.reason.is_empty() {
-                String::new()
-            } else {
-                format!(": {}", out.reason)
-            }
-        )?;
+        crate::outln!("{}", out.line())?;
     }
     Ok(if out.accepted { 0 } else { EXIT_REFUSED })
 }

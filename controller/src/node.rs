@@ -278,7 +278,7 @@ where
     let scaffold = Scaffold::<S>::new(ctx, ProcessKind::Controller)?;
     // The command topic admits one publisher: a second controller stops here with a clear error.
     let command_out = scaffold.outlet::<ActuatorCommand>()?;
-    let estimate_in = scaffold.inlet::<StateEstimate>(PIPELINE_BUFFER)?;
+    let estimate_in = scaffold.pipeline_inlet::<StateEstimate>(PIPELINE_BUFFER)?;
     let timing = timing::PipelineTiming::new(ctx, "controller")?;
     tracing::info!(
         instance = ctx.instance(),

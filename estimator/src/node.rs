@@ -95,7 +95,7 @@ where
         ClockMode::Lockstep => Topic::Truth.qos().max_buffer_size,
         _ => PIPELINE_BUFFER,
     };
-    let truth_in = scaffold.inlet::<VehicleTruth>(truth_buffer)?;
+    let truth_in = scaffold.pipeline_inlet::<VehicleTruth>(truth_buffer)?;
     let stage = SensorsStage {
         core,
         imu_out: scaffold.outlet()?,
@@ -258,12 +258,12 @@ where
         if passthrough { "truth -> estimate" } else { "imu, pose -> estimate" }
     );
     if passthrough {
-        let truth_in = scaffold.inlet::<VehicleTruth>(PIPELINE_BUFFER)?;
+        let truth_in = scaffold.pipeline_inlet::<VehicleTruth>(PIPELINE_BUFFER)?;
         let stage = PassthroughStage { core, estimate_out };
         scaffold::run_stage(ctx, scaffold, truth_in, stage, timing, shutdown)
     } else {
-        let imu_in = scaffold.inlet::<ImuSample>(PIPELINE_BUFFER)?;
-        let pose_in = scaffold.inlet::<PoseFix>(PIPELINE_BUFFER)?;
+        let imu_in = scaffold.pipeline_inlet::<ImuSample>(PIPELINE_BUFFER)?;
+        let pose_in = scaffold.pipeline_inlet::<PoseFix>(PIPELINE_BUFFER)?;
         let stage = FilterStage {
             core,
             pose_in,

@@ -118,9 +118,43 @@ pub fn predict(
         .fixed_rows_mut::<3>(POS)
         .copy_from(&(rho + v * dt + a * (0.5 * dt * dt)));
     x_new.fixed_rows_mut::<3>(VEL).copy_from(&(v + a * dt));
-    let f = transition(input);
-    let p_new = f * p * f.transpose() + process_noise(dt, noise);
-    (x_new, symmetrize(&p_new))
+    let mut p_new = propagate_covariance(p, input);
+    p_new += process_noise(dt, noise);
+    symmetrize(&mut p_new);
+    (x_new, p_new)
+}
+
+/// `F P Fᵀ` by 3×3 blocks `P_ij` (`F` is the identity but for the three blocks of
+/// [`transition`]): with `N_j = M P_2j`, `A = F P` is
+/// `A_0j = P_0j + dt P_1j − ½ dt² N_j`, `A_1j = P_1j − dt N_j`, `A_2j = P_2j`; with
+/// `K_i = A_i2 Mᵀ`, `A Fᵀ` is `B_i0 = A_i0 + dt A_i1 − ½ dt² K_i`, `B_i1 = A_i1 − dt K_i`,
+/// `B_i2 = A_i2`. A sixth of the dense product's multiplications: the replay of delayed
+/// fixes runs this about ten times per IMU sample.
+pub fn propagate_covariance(p: &Covariance, input: &StepInput) -> Covariance {
+    let dt = input.dt;
+    let half_dt2 = 0.5 * dt * dt;
+    let block =
+        |m: &Covariance, i: usize, j: usize| m.fixed_view::<3, 3>(3 * i, 3 * j).into_owned();
+    let mut a = *p;
+    for j in 0..3 {
+        let n = input.m * block(p, BIAS / 3, j);
+        let (p0, p1) = (block(p, POS / 3, j), block(p, VEL / 3, j));
+        a.fixed_view_mut::<3, 3>(POS, 3 * j)
+            .copy_from(&(p0 + p1 * dt - n * half_dt2));
+        a.fixed_view_mut::<3, 3>(VEL, 3 * j)
+            .copy_from(&(p1 - n * dt));
+    }
+    let mut b = a;
+    let m_t = input.m.transpose();
+    for i in 0..3 {
+        let k = block(&a, i, BIAS / 3) * m_t;
+        let (a0, a1) = (block(&a, i, POS / 3), block(&a, i, VEL / 3));
+        b.fixed_view_mut::<3, 3>(3 * i, POS)
+            .copy_from(&(a0 + a1 * dt - k * half_dt2));
+        b.fixed_view_mut::<3, 3>(3 * i, VEL)
+            .copy_from(&(a1 - k * dt));
+    }
+    b
 }
 
 /// `H = [I, δ I, 0]`: a fix `δ` seconds after the state's time sees `ρ + δ v`.
@@ -167,8 +201,9 @@ pub fn update(
     let x_new = x + k * nu;
     let i_kh = Covariance::identity() - k * h;
     let r = Matrix3::identity() * (noise_std_m * noise_std_m);
-    let p_new = i_kh * p * i_kh.transpose() + k * r * k.transpose();
-    Some((x_new, symmetrize(&p_new)))
+    let mut p_new = i_kh * p * i_kh.transpose() + k * r * k.transpose();
+    symmetrize(&mut p_new);
+    Some((x_new, p_new))
 }
 
 /// Resets the position to a fix: `ρ = z − δ v`, position covariance `σ² I`, uncorrelated.
@@ -284,9 +319,14 @@ pub fn reinitialize(
     (x_new, p_new)
 }
 
-/// `(P + Pᵀ) / 2`.
-fn symmetrize(p: &Covariance) -> Covariance {
-    (p + p.transpose()) * 0.5
+/// `P ← (P + Pᵀ) / 2`, in place.
+fn symmetrize(p: &mut Covariance) {
+    for i in 0..9 {
+        for j in i + 1..9 {
+            let v = (p[(i, j)] + p[(j, i)]) * 0.5;
+            (p[(i, j)], p[(j, i)]) = (v, v);
+        }
+    }
 }
 
 #[cfg(test)]
@@ -347,6 +387,25 @@ mod tests {
             let (fx, _) = predict(&(x0 + dx), &p0, &input, &NOISE);
             assert_relative_eq!(fx - fx0, f.column(j).into_owned(), epsilon = 1e-12);
         }
+    }
+
+    #[test]
+    fn the_block_propagation_equals_the_dense_product() {
+        let r = so3::exp(&Vector3::new(0.3, -0.1, 0.7));
+        let input = StepInput::trapezoid(
+            0.002,
+            &r,
+            &Vector3::new(0.1, 0.2, -9.0),
+            &r.transpose(),
+            &Vector3::new(0.0, 0.3, -9.5),
+        );
+        // A full, symmetric, positive definite P with every block non-zero.
+        let l = Covariance::from_fn(|i, j| ((i * 7 + j * 3) % 5) as f64 * 0.3 - 0.5);
+        let p = l * l.transpose() + Covariance::identity();
+        let f = transition(&input);
+        let dense = f * p * f.transpose();
+        let blocks = propagate_covariance(&p, &input);
+        assert_relative_eq!(blocks, dense, epsilon = 1e-12, max_relative = 1e-12);
     }
 
     #[test]

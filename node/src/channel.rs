@@ -323,6 +323,13 @@ impl<S: Service, M: Message> Channel<S, M> {
         ))
     }
 
+    /// A lockstep pipeline input: a subscriber without a listener while it polls,
+    /// which makes one only to sleep through a stall ([`Inlet::wait_lockstep`]).
+    pub fn lockstep_inlet(self, buffer: usize) -> Result<Inlet<S, M>, ContractError> {
+        let inlet = self.polled_inlet(buffer)?;
+        Ok(inlet.with_listener_on_demand(self.event))
+    }
+
     fn subscriber(
         &self,
         buffer: usize,
@@ -477,6 +484,75 @@ mod tests {
         fn validate(&self) -> Result<(), msg::Invalid> {
             Ok(())
         }
+    }
+
+    #[test]
+    fn a_lockstep_input_polls_without_a_listener_and_sleeps_through_a_stall_in_one() {
+        let cfg = test_config("lockstep");
+        let listeners = |node: &Node<ipc::Service>| {
+            open_channel::<_, VehicleTruth>(node, "t4")
+                .expect("channel")
+                .event
+                .dynamic_config()
+                .number_of_listeners()
+        };
+        let mut truth = VehicleTruth::default();
+        truth.set_state(&se3_core::RigidBodyState::at_rest());
+        let node = create_node::<ipc::Service>(&cfg, "t4", ProcessKind::Sensors).expect("node");
+        let inlet = open_channel::<_, VehicleTruth>(&node, "t4")
+            .expect("channel")
+            .lockstep_inlet(16)
+            .expect("subscriber");
+        assert_eq!(listeners(&node), 0, "polling: nobody to wake");
+        // A stall: nothing comes within the polling time, so the inlet sleeps in a
+        // listener of its own, which the publisher's sample wakes.
+        let publisher = {
+            let cfg = cfg.clone();
+            std::thread::spawn(move || {
+                let node =
+                    create_node::<ipc::Service>(&cfg, "t4", ProcessKind::Plant).expect("node");
+                let mut out = open_channel::<_, VehicleTruth>(&node, "t4")
+                    .expect("channel")
+                    .outlet()
+                    .expect("publisher");
+                let t0 = std::time::Instant::now();
+                while listeners(&node) == 0 {
+                    assert!(
+                        t0.elapsed() < Duration::from_secs(5),
+                        "no listener for the stall"
+                    );
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+                std::thread::sleep(Duration::from_millis(20));
+                out.publish(truth, 0, 0).expect("send");
+                // Then one within the polling time of the next wait.
+                std::thread::sleep(Duration::from_millis(50));
+                out.publish(truth, 1, 2_000_000).expect("send");
+                std::thread::sleep(Duration::from_millis(200));
+            })
+        };
+        let t0 = std::time::Instant::now();
+        inlet.wait_lockstep(Duration::from_secs(10)).expect("wait");
+        let waited = t0.elapsed();
+        assert!(
+            waited >= Duration::from_millis(20) && waited < Duration::from_secs(5),
+            "slept until the sample woke it: {waited:?}"
+        );
+        assert_eq!(inlet.take().expect("take").map(|t| t.header.tick), Some(0));
+        assert_eq!(listeners(&node), 1, "kept until polling keeps up again");
+        // Sample 1 is queued by the time this polls again: the listener goes.
+        std::thread::sleep(Duration::from_millis(100));
+        inlet.wait_lockstep(Duration::from_secs(1)).expect("wait");
+        assert_eq!(inlet.take().expect("take").map(|t| t.header.tick), Some(1));
+        assert_eq!(listeners(&node), 0, "polling again: nobody to wake");
+        // With nothing to come, the wait ends at its timeout.
+        let t0 = std::time::Instant::now();
+        inlet
+            .wait_lockstep(Duration::from_millis(30))
+            .expect("wait");
+        assert!(t0.elapsed() >= Duration::from_millis(30));
+        assert!(inlet.take().expect("take").is_none());
+        publisher.join().expect("publisher");
     }
 
     #[test]

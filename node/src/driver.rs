@@ -697,7 +697,7 @@ impl<S: Service> DriverPorts<S> {
         } else {
             None
         };
-        let command_in = sc.inlet::<ActuatorCommand>(PIPELINE_BUFFER)?;
+        let command_in = sc.pipeline_inlet::<ActuatorCommand>(PIPELINE_BUFFER)?;
         let control_in = sc.inlet::<RunControl>(8)?;
         let lockstep = ctx.clock == se3_core::msg::ClockMode::Lockstep;
         let timeout = if lockstep {
@@ -974,7 +974,11 @@ impl<S: Service> DriverPorts<S> {
                 break;
             }
             let left = Duration::from_nanos((timeout_ns - waited).min(20_000_000));
-            self.command_in.wait(left)?;
+            if self.lockstep {
+                self.command_in.wait_lockstep(left)?;
+            } else {
+                self.command_in.wait(left)?;
+            }
         }
         if missed_before && self.command.is_none() {
             tracing::warn!(

@@ -6,7 +6,7 @@
 //! Nothing here allocates per message: samples are copied out of shared
 //! memory at once (`*sample.payload()`), so no sample is held across calls.
 
-use std::cell::Cell;
+use std::cell::{Cell, RefCell};
 
 use iceoryx2::node::{Node, NodeView};
 use iceoryx2::port::listener::{Listener, ListenerWaitError};
@@ -14,6 +14,7 @@ use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::event;
 use se3_core::msg::{
     ClockMode, ControlCommand, Header, Invalid, Message, Mode, ProcessKind, RECORDER_WINDOW_TICKS,
     RunControl, Status,
@@ -143,6 +144,9 @@ impl<S: Service, M: Message> Outlet<S, M> {
             .send_copy(msg)
             .map_err(|e| ContractError::port(&self.service, "sending", e))?;
         self.published += 1;
+        // Pairs with the fence of a lockstep input that makes its listener
+        // (`Inlet::wait_lockstep`): the sample or the listener is seen.
+        std::sync::atomic::fence(std::sync::atomic::Ordering::SeqCst);
         self.notifier
             .notify()
             .map_err(|e| ContractError::port(&self.service, "notifying", e))?;
@@ -171,6 +175,12 @@ impl<S: Service, M: Message> Outlet<S, M> {
     }
 }
 
+/// A listener made only while a lockstep pipeline input sleeps through a stall.
+struct OnDemandListener<S: Service> {
+    event: event::PortFactory<S>,
+    listener: RefCell<Option<Listener<S>>>,
+}
+
 /// Counters of an [`Inlet`].
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct InletCounters {
@@ -186,6 +196,10 @@ pub struct InletCounters {
 
 const SOURCES: usize = 4;
 
+/// How long [`Inlet::wait_lockstep`] polls before it sleeps: far longer than a
+/// lockstep tick (tens of µs), far shorter than a stall worth sleeping through.
+pub const LOCKSTEP_POLL: std::time::Duration = std::time::Duration::from_micros(50);
+
 /// A subscriber of one topic with its wake-up listener: validates every
 /// message, counts rejections and sequence gaps, and logs (rate-limited).
 /// A *polled* inlet (the launcher's recorder) has no listener: publishers
@@ -197,6 +211,8 @@ pub struct Inlet<S: Service, M: Message> {
     service: String,
     subscriber: Subscriber<S, M, ()>,
     listener: Option<Listener<S>>,
+    /// Lockstep: the listener made only to sleep through a stall ([`Self::wait_lockstep`]).
+    on_demand: Option<OnDemandListener<S>>,
     counters: Cell<InletCounters>,
     /// Last sequence number per publisher (a new publisher starts a new sequence).
     sources: Cell<[Option<(u128, u64)>; SOURCES]>,
@@ -216,6 +232,7 @@ impl<S: Service, M: Message> Inlet<S, M> {
             service,
             subscriber,
             listener,
+            on_demand: None,
             counters: Cell::new(InletCounters::default()),
             sources: Cell::new([None; SOURCES]),
             next_source: Cell::new(0),
@@ -223,6 +240,17 @@ impl<S: Service, M: Message> Inlet<S, M> {
             last_receive_ns: Cell::new(0),
             log: Cell::new(RateLimit::new(1_000_000_000)),
         }
+    }
+
+    /// A polled inlet of a lockstep pipeline: without a listener while it polls
+    /// (its publisher then wakes nobody: no system call per sample); `event`
+    /// makes one for [`Self::wait_lockstep`] to sleep through a stall.
+    pub(crate) fn with_listener_on_demand(mut self, event: event::PortFactory<S>) -> Self {
+        self.on_demand = Some(OnDemandListener {
+            event,
+            listener: RefCell::new(None),
+        });
+        self
     }
 
     /// The listener, to attach to a WaitSet (`None` for a polled inlet).
@@ -269,6 +297,14 @@ impl<S: Service, M: Message> Inlet<S, M> {
             std::thread::sleep(timeout);
             return Ok(false);
         };
+        self.wait_in(listener, timeout)
+    }
+
+    fn wait_in(
+        &self,
+        listener: &Listener<S>,
+        timeout: std::time::Duration,
+    ) -> Result<bool, ContractError> {
         let mut dead = false;
         let result = listener.timed_wait(
             |a| {
@@ -284,6 +320,96 @@ impl<S: Service, M: Message> Inlet<S, M> {
             Err(e) => {
                 return Err(ContractError::port(&self.service, "waiting", e));
             }
+        }
+        if dead {
+            self.update(|c| c.publisher_deaths += 1);
+        }
+        Ok(dead)
+    }
+
+    /// Lockstep: waits for the next sample of a strict pipeline, where the
+    /// upstream publishes microseconds after its own input. Polls the queue for
+    /// up to [`LOCKSTEP_POLL`], yielding the CPU between polls (the stages share
+    /// a CPU and hand it over this way). A loop that stalls longer (the start,
+    /// the recorder's pace, a dead peer, a loaded machine) is slept through in a
+    /// listener: the inlet's own, or for a lockstep pipeline input one made now
+    /// and kept until a sample comes within the polling time again (so that in
+    /// a running loop its publisher wakes nobody); a plain polled inlet sleeps.
+    /// At most `timeout`; returns once a sample is queued (not consumed; the
+    /// wake-ups are). True if a dead publisher was reported (only a listener
+    /// hears of one).
+    pub fn wait_lockstep(&self, timeout: std::time::Duration) -> Result<bool, ContractError> {
+        let start = monotonic_ns();
+        let end = start.saturating_add(u64::try_from(timeout.as_nanos()).unwrap_or(u64::MAX));
+        let poll_until = start
+            .saturating_add(LOCKSTEP_POLL.as_nanos() as u64)
+            .min(end);
+        loop {
+            if self.has_data()? {
+                if let Some(od) = &self.on_demand {
+                    // Polling keeps up again: the publisher need not wake this process.
+                    od.listener.borrow_mut().take();
+                }
+                return self.clear_events();
+            }
+            if monotonic_ns() >= poll_until {
+                break;
+            }
+            std::thread::yield_now();
+        }
+        if let Some(od) = &self.on_demand
+            && od.listener.borrow().is_none()
+        {
+            let listener = od
+                .event
+                .listener_builder()
+                .create()
+                .map_err(|e| ContractError::port(&self.service, "creating the listener", e))?;
+            *od.listener.borrow_mut() = Some(listener);
+            // Pairs with the fence in `Outlet::publish`: either this process sees the
+            // sample below, or its publisher sees the listener and wakes it.
+            std::sync::atomic::fence(std::sync::atomic::Ordering::SeqCst);
+        }
+        let mut dead = false;
+        loop {
+            if self.has_data()? {
+                return Ok(dead | self.drain_on_demand()? | self.clear_events()?);
+            }
+            let now = monotonic_ns();
+            if now >= end {
+                return Ok(dead | self.drain_on_demand()?);
+            }
+            let left = std::time::Duration::from_nanos(end - now);
+            if let Some(od) = &self.on_demand {
+                let guard = od.listener.borrow();
+                if let Some(listener) = guard.as_ref() {
+                    dead |= self.wait_in(listener, left)?;
+                }
+            } else if let Some(listener) = &self.listener {
+                dead |= self.wait_in(listener, left)?;
+            } else {
+                std::thread::sleep(left.min(std::time::Duration::from_micros(200)));
+            }
+        }
+    }
+
+    /// Consumes the wake-ups queued on the on-demand listener (it stays).
+    fn drain_on_demand(&self) -> Result<bool, ContractError> {
+        let Some(od) = &self.on_demand else {
+            return Ok(false);
+        };
+        let guard = od.listener.borrow();
+        let Some(listener) = guard.as_ref() else {
+            return Ok(false);
+        };
+        let mut dead = false;
+        match listener.try_wait(|a| {
+            if a.id.as_value() == EVENT_PUBLISHER_DEAD {
+                dead = true;
+            }
+        }) {
+            Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
+            Err(e) => return Err(ContractError::port(&self.service, "waiting", e)),
         }
         if dead {
             self.update(|c| c.publisher_deaths += 1);

@@ -42,6 +42,7 @@ pub struct Scaffold<S: Service> {
     instance: String,
     faults: FaultPlan,
     kind: ProcessKind,
+    lockstep: bool,
 }
 
 impl<S: Service> Scaffold<S> {
@@ -60,6 +61,7 @@ impl<S: Service> Scaffold<S> {
             instance,
             faults: ctx.faults.clone(),
             kind,
+            lockstep: ctx.clock == se3_core::msg::ClockMode::Lockstep,
         })
     }
 
@@ -85,6 +87,21 @@ impl<S: Service> Scaffold<S> {
     /// A subscriber of `M` with a queue of `buffer` samples and its wake-up listener.
     pub fn inlet<M: Message>(&self, buffer: usize) -> Result<Inlet<S, M>, NodeError> {
         Ok(self.channel::<M>()?.inlet(buffer)?)
+    }
+
+    /// The input of a pipeline stage (the truth of the sensors, the IMU samples and
+    /// fixes of the estimator, the estimates of the controller, the commands of the
+    /// vehicle): with its wake-up listener in realtime; in lockstep polled, with a
+    /// listener only while it sleeps through a stall ([`Inlet::wait_lockstep`]), so
+    /// that in a running loop its publisher wakes nobody (no system call on the
+    /// loop's path). A publisher that dies while it polls is the launcher's to see.
+    pub fn pipeline_inlet<M: Message>(&self, buffer: usize) -> Result<Inlet<S, M>, NodeError> {
+        let channel = self.channel::<M>()?;
+        Ok(if self.lockstep {
+            channel.lockstep_inlet(buffer)?
+        } else {
+            channel.inlet(buffer)?
+        })
     }
 
     /// The heartbeat when it is due and the peer watch: once per loop iteration.
@@ -215,7 +232,12 @@ where
     while !shutdown.load(Ordering::Relaxed) {
         // `wait_with` consumes the input's wake-ups; true if its publisher died.
         let timeout = stage.wait_timeout();
-        if input.wait_with(strategy, &window, timeout)? | stage.clear_other_inputs()? {
+        let dead = if scaffold.lockstep {
+            input.wait_lockstep(timeout)?
+        } else {
+            input.wait_with(strategy, &window, timeout)?
+        };
+        if dead | stage.clear_other_inputs()? {
             tracing::warn!("a publisher of {} died", stage.upstream());
             stage.on_upstream_dead(monotonic_ns(), &mut scaffold)?;
         }

@@ -127,7 +127,7 @@ where
     let sc = Scaffold::<S>::new(ctx, ProcessKind::Plant)?;
     let mut io = Io {
         truth_out: sc.outlet()?,
-        command_in: sc.inlet(PIPELINE_BUFFER)?,
+        command_in: sc.pipeline_inlet(PIPELINE_BUFFER)?,
         sc,
         last_truth_ns: 0,
         future_commands: 0,
@@ -397,11 +397,7 @@ fn run_lockstep<S: Service>(
                 )?;
                 break;
             }
-            if ctx.busy_poll {
-                std::thread::yield_now();
-            } else {
-                io.command_in.wait(Duration::from_millis(20))?;
-            }
+            io.command_in.wait_lockstep(Duration::from_millis(20))?;
             if monotonic_ns().saturating_sub(published_ns) > 20_000_000 {
                 io.housekeeping(core, None)?;
             }

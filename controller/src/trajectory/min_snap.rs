@@ -874,15 +874,18 @@ mod tests {
                 let t = times.next().expect("a joint per move");
                 let (k, s) = p.segment_at(t).expect("inside");
                 let right = p.flat_output(t);
-                if k + 1 < p.segments().len() || s == 0.0 {
+                let exact = k + 1 < p.segments().len() || s == 0.0;
+                if exact {
                     prop_assert_eq!(right.rho[0], w.position);
                 }
                 let left = p.segments()[p.segment_at(t - 1e-12).map_or(0, |x| x.0)].derivatives(1.0);
                 let left = Vector3::new(left[0][0], left[1][0], left[2][0]);
                 prop_assert!((left - w.position).norm() <= 1e-9 * (1.0 + w.position.norm()));
                 if let Some(y) = w.yaw {
+                    // The end of the last move is reached with round-off, as its position.
                     let d = (right.psi[0] - y) / std::f64::consts::TAU;
-                    prop_assert!((d - d.round()).abs() < 1e-12, "yaw {} vs {y}", right.psi[0]);
+                    let tolerance = if exact { 1e-12 } else { 1e-9 * (1.0 + y.abs()) };
+                    prop_assert!((d - d.round()).abs() < tolerance, "yaw {} vs {y}", right.psi[0]);
                 }
                 if w.hold_s > 0.0 {
                     times.next();

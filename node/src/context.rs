@@ -66,7 +66,7 @@ pub struct NodeOptions {
     pub iceoryx_prefix: Option<String>,
     /// `--lockstep` (else realtime).
     pub lockstep: bool,
-    /// `--busy-poll`: poll the inputs (yielding the CPU between polls) instead of sleeping.
+    /// `--busy-poll`: in realtime, poll the inputs (yielding the CPU between polls) instead of sleeping.
     pub busy_poll: bool,
     /// Plant: wait for a `Start` on the control topic before tick 0.
     pub wait_for_start: bool,

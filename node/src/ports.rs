@@ -198,7 +198,7 @@ const SOURCES: usize = 4;
 
 /// How long [`Inlet::wait_lockstep`] polls before it sleeps: far longer than a
 /// lockstep tick (tens of µs), far shorter than a stall worth sleeping through.
-pub const LOCKSTEP_POLL: std::time::Duration = std::time::Duration::from_micros(50);
+pub const LOCKSTEP_POLL: std::time::Duration = std::time::Duration::from_millis(1);
 
 /// A subscriber of one topic with its wake-up listener: validates every
 /// message, counts rejections and sequence gaps, and logs (rate-limited).

@@ -28,7 +28,8 @@ pub struct NodeArgs {
     /// Realtime clock (default).
     #[arg(long)]
     pub realtime: bool,
-    /// Poll the inputs (yielding between polls) instead of sleeping: lowest latency, one core busy.
+    /// Realtime: poll the inputs (yielding between polls) instead of sleeping: lowest latency, one
+    /// core busy. (Lockstep polls its pipeline inputs anyway.)
     #[arg(long)]
     pub busy_poll: bool,
     /// Run on this CPU only (set by `se3 run` per `stack.cpu_pinning`).

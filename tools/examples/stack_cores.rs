@@ -68,7 +68,10 @@ fn main() -> Result<()> {
             });
         }
         let t4 = Instant::now();
-        for (s, (a, b)) in spent.iter_mut().zip([(t0, t1), (t1, t2), (t2, t3), (t3, t4)]) {
+        for (s, (a, b)) in spent
+            .iter_mut()
+            .zip([(t0, t1), (t1, t2), (t2, t3), (t3, t4)])
+        {
             *s += (b - a).as_nanos();
         }
     }

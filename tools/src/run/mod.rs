@@ -112,9 +112,9 @@ pub struct RunArgs {
     /// iceoryx2 file prefix (isolates a stack completely; default: iceoryx2's).
     #[arg(long, value_name = "PREFIX")]
     pub iceoryx_prefix: Option<String>,
-    /// The processes poll their inputs (yielding between polls) instead of sleeping:
-    /// lower latency, 100 % CPU per process (unpinned in realtime; in lockstep they
-    /// share the stack's one CPU, which they hand over by yielding).
+    /// Realtime: the processes poll their inputs (yielding between polls) instead of
+    /// sleeping: lower latency, 100 % CPU per process, unpinned. (In lockstep they
+    /// poll their pipeline inputs anyway and hand the stack's one CPU over by yielding.)
     #[arg(long)]
     pub busy_poll: bool,
     /// Restart a dead sensors, estimator or controller process up to N times, with

@@ -114,7 +114,8 @@ impl<S: Service> CommanderInputs<S> {
                 }
                 break;
             }
-            self.mission_in.wait(left.min(Duration::from_millis(10)))?;
+            self.mission_in
+                .wait_lockstep(left.min(Duration::from_millis(10)))?;
             self.drain_mission()?;
         }
         if let Some(g) = &mut self.gate {
@@ -326,7 +327,7 @@ where
             trajectory_in: scaffold
                 .channel::<TrajectoryUpload>()?
                 .polled_inlet(TrajectoryUpload::TOPIC.qos().max_buffer_size)?,
-            mission_in: scaffold.inlet::<MissionStatus>(PIPELINE_BUFFER)?,
+            mission_in: scaffold.pipeline_inlet::<MissionStatus>(PIPELINE_BUFFER)?,
             gate: (!realtime).then_some(Gate {
                 lag_ticks,
                 timeout: ctx.stack.lockstep_timeout,

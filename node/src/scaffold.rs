@@ -90,8 +90,8 @@ impl<S: Service> Scaffold<S> {
     }
 
     /// The input of a pipeline stage (the truth of the sensors, the IMU samples and
-    /// fixes of the estimator, the estimates of the controller, the commands of the
-    /// vehicle): with its wake-up listener in realtime; in lockstep polled, with a
+    /// fixes of the estimator, the estimates of the controller and the commander, the
+    /// commander's mission status to the controller, the commands of the vehicle): with its wake-up listener in realtime; in lockstep polled, with a
     /// listener only while it sleeps through a stall ([`Inlet::wait_lockstep`]), so
     /// that in a running loop its publisher wakes nobody (no system call on the
     /// loop's path). A publisher that dies while it polls is the launcher's to see.

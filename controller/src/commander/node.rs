@@ -383,7 +383,7 @@ where
     let status_in = scaffold
         .channel::<Status>()?
         .polled_inlet(Status::TOPIC.qos().max_buffer_size)?;
-    let estimate_in = scaffold.inlet::<StateEstimate>(PIPELINE_BUFFER)?;
+    let estimate_in = scaffold.pipeline_inlet::<StateEstimate>(PIPELINE_BUFFER)?;
     let timing = timing::PipelineTiming::new(ctx, "commander")?;
     let lockstep = ctx.clock == se3_core::msg::ClockMode::Lockstep;
     tracing::info!(

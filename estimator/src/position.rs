@@ -367,16 +367,21 @@ mod tests {
         assert!(p[(0, 0)] > 1.0, "uncertainty grows");
     }
 
-    #[test]
-    fn the_transition_matrix_is_the_jacobian_of_the_prediction() {
+    /// A step of length `dt` whose attitude turns (every block of `F` non-zero).
+    fn turning_step(dt: f64) -> StepInput {
         let r = so3::exp(&Vector3::new(0.3, -0.1, 0.7));
-        let input = StepInput::trapezoid(
-            0.02,
+        StepInput::trapezoid(
+            dt,
             &r,
             &Vector3::new(0.1, 0.2, -9.0),
             &r.transpose(),
             &Vector3::new(0.0, 0.3, -9.5),
-        );
+        )
+    }
+
+    #[test]
+    fn the_transition_matrix_is_the_jacobian_of_the_prediction() {
+        let input = turning_step(0.02);
         let x0 = StateVector::from_fn(|i, _| 0.1 * i as f64 - 0.3);
         let p0 = Covariance::identity();
         let f = transition(&input);
@@ -391,14 +396,7 @@ mod tests {
 
     #[test]
     fn the_block_propagation_equals_the_dense_product() {
-        let r = so3::exp(&Vector3::new(0.3, -0.1, 0.7));
-        let input = StepInput::trapezoid(
-            0.002,
-            &r,
-            &Vector3::new(0.1, 0.2, -9.0),
-            &r.transpose(),
-            &Vector3::new(0.0, 0.3, -9.5),
-        );
+        let input = turning_step(0.002);
         // A full, symmetric, positive definite P with every block non-zero.
         let l = Covariance::from_fn(|i, j| ((i * 7 + j * 3) % 5) as f64 * 0.3 - 0.5);
         let p = l * l.transpose() + Covariance::identity();

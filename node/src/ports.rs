@@ -271,6 +271,12 @@ impl<S: Service, M: Message> Inlet<S, M> {
         let Some(listener) = &self.listener else {
             return Ok(false);
         };
+        self.consume_wakeups(listener)
+    }
+
+    /// Consumes the wake-ups queued on `listener` without blocking; true if a
+    /// dead publisher was reported (counted).
+    fn consume_wakeups(&self, listener: &Listener<S>) -> Result<bool, ContractError> {
         let mut dead = false;
         let result = listener.try_wait(|a| {
             if a.id.as_value() == EVENT_PUBLISHER_DEAD {
@@ -398,23 +404,10 @@ impl<S: Service, M: Message> Inlet<S, M> {
         let Some(od) = &self.on_demand else {
             return Ok(false);
         };
-        let guard = od.listener.borrow();
-        let Some(listener) = guard.as_ref() else {
-            return Ok(false);
-        };
-        let mut dead = false;
-        match listener.try_wait(|a| {
-            if a.id.as_value() == EVENT_PUBLISHER_DEAD {
-                dead = true;
-            }
-        }) {
-            Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
-            Err(e) => return Err(ContractError::port(&self.service, "waiting", e)),
+        match od.listener.borrow().as_ref() {
+            Some(listener) => self.consume_wakeups(listener),
+            None => Ok(false),
         }
-        if dead {
-            self.update(|c| c.publisher_deaths += 1);
-        }
-        Ok(dead)
     }
 
     /// Whether a sample is waiting (does not consume it).

@@ -178,6 +178,10 @@ impl<S: Service, M: Message> Outlet<S, M> {
 /// A listener made only while a lockstep pipeline input sleeps through a stall.
 struct OnDemandListener<S: Service> {
     event: event::PortFactory<S>,
+    /// The process may run on one CPU only (as `se3 run` pins a lockstep
+    /// stack): a turn of the others without a sample means this process takes
+    /// its turns out of the pipeline's order ([`Inlet::wait_lockstep`]).
+    one_cpu: bool,
     listener: RefCell<Option<Listener<S>>>,
 }
 
@@ -248,6 +252,7 @@ impl<S: Service, M: Message> Inlet<S, M> {
     pub(crate) fn with_listener_on_demand(mut self, event: event::PortFactory<S>) -> Self {
         self.on_demand = Some(OnDemandListener {
             event,
+            one_cpu: crate::os::allowed_cpus().len() == 1,
             listener: RefCell::new(None),
         });
         self
@@ -344,12 +349,24 @@ impl<S: Service, M: Message> Inlet<S, M> {
     /// At most `timeout`; returns once a sample is queued (not consumed; the
     /// wake-ups are). True if a dead publisher was reported (only a listener
     /// hears of one).
+    ///
+    /// On one CPU a pipeline input also sleeps when one yield brought no
+    /// sample. `sched_yield` sends the yielding process to the back of the
+    /// CPU's rotation, so the order in which polling processes take turns
+    /// never changes by itself. In the pipeline's order (plant, sensors,
+    /// estimator, controller) every stage finds its input after one yield: four
+    /// context switches a tick. In any other order some turns find nothing (up
+    /// to twelve switches a tick). A stage that sleeps until its upstream
+    /// publishes re-enters the rotation right behind it; after a few such
+    /// sleeps the pipeline's order holds, and nobody sleeps any more.
     pub fn wait_lockstep(&self, timeout: std::time::Duration) -> Result<bool, ContractError> {
         let start = monotonic_ns();
         let end = start.saturating_add(u64::try_from(timeout.as_nanos()).unwrap_or(u64::MAX));
         let poll_until = start
             .saturating_add(LOCKSTEP_POLL.as_nanos() as u64)
             .min(end);
+        let sleeps_off_turn = self.on_demand.as_ref().is_some_and(|od| od.one_cpu);
+        let mut yielded = false;
         loop {
             if self.has_data()? {
                 if let Some(od) = &self.on_demand {
@@ -361,7 +378,13 @@ impl<S: Service, M: Message> Inlet<S, M> {
             if monotonic_ns() >= poll_until {
                 break;
             }
+            if yielded && sleeps_off_turn {
+                // The others had their turns and the upstream has not delivered:
+                // out of the pipeline's order (see above).
+                break;
+            }
             std::thread::yield_now();
+            yielded = true;
         }
         if let Some(od) = &self.on_demand
             && od.listener.borrow().is_none()

@@ -142,15 +142,6 @@ impl Drop for Peer {
     }
 }
 
-fn cpu_seconds(pid: u32) -> Option<f64> {
-    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
-    let rest = stat.rsplit_once(')')?.1;
-    let f: Vec<&str> = rest.split_whitespace().collect();
-    let u: f64 = f.get(11)?.parse().ok()?;
-    let s: f64 = f.get(12)?.parse().ok()?;
-    Some((u + s) / 100.0)
-}
-
 /// Runs every baseline in a thread of its own (which takes the scheduling of
 /// the plant under `--rt`), one after the other; `progress` gets a line per phase.
 pub fn run_all(setup: &BaselineSetup, progress: &(dyn Fn(&str) + Sync)) -> Result<Baselines> {
@@ -207,7 +198,7 @@ fn iceoryx_pingpong(setup: &BaselineSetup, out: &mut Baselines) -> Result<()> {
         after_ns: setup.latency.hybrid_after_ns,
     };
     let n = (setup.duration_s * 1e9 / setup.period_ns as f64) as u64;
-    let cpu0 = cpu_seconds(pid);
+    let cpu0 = crate::run::live::cpu_seconds(pid);
     let wall0 = monotonic_ns();
     let mut timer = PeriodicTimer::new(monotonic_ns(), setup.period_ns, u64::MAX);
     for k in 0..n {
@@ -223,7 +214,7 @@ fn iceoryx_pingpong(setup: &BaselineSetup, out: &mut Baselines) -> Result<()> {
         let deadline = timer.next_deadline_ns().saturating_sub(30_000);
         round_trip(&pong_in, reply_wait, &window, sent, deadline, out, false)?;
     }
-    if let (Some(a), Some(b)) = (cpu0, cpu_seconds(pid)) {
+    if let (Some(a), Some(b)) = (cpu0, crate::run::live::cpu_seconds(pid)) {
         out.iceoryx_peer_cpu_percent =
             Some(100.0 * (b - a) / ((monotonic_ns() - wall0) as f64 * 1e-9));
     }

@@ -8,6 +8,37 @@ use se3_core::msg::ProcessKind;
 use super::recorder::Recorder;
 use crate::sim::Loop;
 
+/// What a live process has used so far, from `/proc`.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Usage {
+    /// CPU time, s (utime + stime of `/proc/<pid>/stat`).
+    pub cpu_seconds: Option<f64>,
+    /// Context switches of its main thread (voluntary + involuntary, `/proc/<pid>/status`):
+    /// the thread the pipeline's loop runs in.
+    pub context_switches: Option<u64>,
+}
+
+impl Usage {
+    /// Of process `pid` now (fields it cannot read are `None`).
+    pub fn of(pid: u32) -> Self {
+        Self {
+            cpu_seconds: cpu_seconds(pid),
+            context_switches: context_switches(pid),
+        }
+    }
+
+    /// What was used between `before` and `self`.
+    pub fn since(self, before: Self) -> Self {
+        Self {
+            cpu_seconds: self.cpu_seconds.zip(before.cpu_seconds).map(|(a, b)| a - b),
+            context_switches: self
+                .context_switches
+                .zip(before.context_switches)
+                .map(|(a, b)| a.saturating_sub(b)),
+        }
+    }
+}
+
 /// CPU time of a live process so far, s (utime + stime from `/proc/<pid>/stat`).
 pub fn cpu_seconds(pid: u32) -> Option<f64> {
     let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
@@ -17,6 +48,25 @@ pub fn cpu_seconds(pid: u32) -> Option<f64> {
     let utime: f64 = fields.get(11)?.parse().ok()?;
     let stime: f64 = fields.get(12)?.parse().ok()?;
     Some((utime + stime) / 100.0) // USER_HZ is 100 on Linux
+}
+
+/// Context switches of a live process's main thread so far.
+fn context_switches(pid: u32) -> Option<u64> {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    parse_context_switches(&status)
+}
+
+/// `voluntary_ctxt_switches` + `nonvoluntary_ctxt_switches` of a `/proc/<pid>/status` text.
+fn parse_context_switches(status: &str) -> Option<u64> {
+    let field = |name: &str| -> Option<u64> {
+        status
+            .lines()
+            .find_map(|l| l.strip_prefix(name))?
+            .trim()
+            .parse()
+            .ok()
+    };
+    Some(field("voluntary_ctxt_switches:")? + field("nonvoluntary_ctxt_switches:")?)
 }
 
 /// The status line: sim time, tracking error, loop rate, late ticks, losses.
@@ -84,5 +134,33 @@ impl LiveLine {
         if self.tty && !self.quiet {
             eprintln!();
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn context_switches_are_the_sum_of_both_kinds_in_a_status_text() {
+        let status =
+            "Name:\tse3-plant\nvoluntary_ctxt_switches:\t12\nnonvoluntary_ctxt_switches:\t30\n";
+        assert_eq!(parse_context_switches(status), Some(42));
+        assert_eq!(
+            parse_context_switches("Name:\tx\nvoluntary_ctxt_switches:\t1\n"),
+            None
+        );
+    }
+
+    #[test]
+    fn the_usage_of_this_process_is_read_and_differences_never_go_negative() {
+        let me = std::process::id();
+        let before = Usage::of(me);
+        assert!(before.cpu_seconds.is_some() && before.context_switches.is_some());
+        std::thread::sleep(std::time::Duration::from_millis(2));
+        let used = Usage::of(me).since(before);
+        assert!(used.cpu_seconds.unwrap() >= 0.0);
+        assert!(used.context_switches.unwrap() >= 1, "a sleep switches away");
+        assert_eq!(before.since(Usage::of(me)).context_switches, Some(0));
     }
 }

@@ -36,7 +36,7 @@
 //! are returned as errors (the `se3` binary exits with 2).
 
 pub mod children;
-mod live;
+pub(crate) mod live;
 pub mod recorder;
 pub mod resolve;
 pub mod summary;
@@ -476,8 +476,8 @@ pub struct Stack {
     /// When the `Start` went out (else when the connect phase ended), and the flight's wall time.
     wall_start: Instant,
     wall_s: f64,
-    /// CPU time each child spent flying.
-    cpu_flying: HashMap<ProcessKind, f64>,
+    /// What each child used while flying (CPU time, context switches).
+    used_flying: HashMap<ProcessKind, live::Usage>,
 }
 
 impl Stack {
@@ -565,7 +565,7 @@ impl Stack {
             spawned_at: now,
             wall_start: now,
             wall_s: 0.0,
-            cpu_flying: HashMap::new(),
+            used_flying: HashMap::new(),
         })
     }
 
@@ -657,11 +657,11 @@ impl Stack {
             "stack connected in {:.0} ms: starting",
             self.spawned_at.elapsed().as_secs_f64() * 1e3
         );
-        let cpu0: HashMap<ProcessKind, f64> = self
+        let used0: HashMap<ProcessKind, live::Usage> = self
             .kids
             .pids()
             .into_iter()
-            .filter_map(|(k, pid)| Some((k, live::cpu_seconds(pid)?)))
+            .map(|(k, pid)| (k, live::Usage::of(pid)))
             .collect();
         self.control_out.publish(
             RunControl {
@@ -674,8 +674,9 @@ impl Stack {
         self.wall_start = Instant::now();
         let flown = self.record_flight(shutdown);
         for (kind, pid) in self.kids.pids() {
-            if let (Some(now), Some(before)) = (live::cpu_seconds(pid), cpu0.get(&kind)) {
-                self.cpu_flying.insert(kind, now - before);
+            if let Some(&before) = used0.get(&kind) {
+                self.used_flying
+                    .insert(kind, live::Usage::of(pid).since(before));
             }
         }
         flown
@@ -918,7 +919,7 @@ impl Stack {
             .map(|c| ProcessRecord {
                 exit: c.exit.as_ref().map(children::describe),
                 unexpected: self.ending.unexpected.contains_key(&c.kind),
-                cpu_seconds: self.cpu_flying.get(&c.kind).copied(),
+                used: self.used_flying.get(&c.kind).copied().unwrap_or_default(),
                 status: rec.status(c.kind).copied().unwrap_or_default(),
                 restarts: kids.restart_count(c.kind),
                 heartbeat_misses: self.heartbeat.misses(c.kind),

@@ -19,6 +19,10 @@ pub struct ProcessReport {
     pub unexpected: bool,
     /// CPU time over the run's wall time, % of one core (from /proc, before it stopped).
     pub cpu_percent: Option<f64>,
+    /// Context switches of its main thread per recorded tick while the run went
+    /// on (lockstep on one CPU: one per stage and tick when the stages take
+    /// their turns in the pipeline's order).
+    pub context_switches_per_tick: Option<f64>,
     /// Its last status counters.
     pub received: u64,
     pub rejected: u64,
@@ -115,8 +119,8 @@ pub struct ProcessRecord {
     pub exit: Option<String>,
     /// It exited without being asked to.
     pub unexpected: bool,
-    /// CPU time it used while the run went on, s.
-    pub cpu_seconds: Option<f64>,
+    /// CPU time and context switches it used while the run went on.
+    pub used: super::live::Usage,
     /// Its last status (all zero if it sent none).
     pub status: Status,
     pub restarts: u32,
@@ -131,7 +135,7 @@ impl ProcessRecord {
             pid,
             exit: None,
             unexpected: false,
-            cpu_seconds: None,
+            used: super::live::Usage::default(),
             status: Status::default(),
             restarts: 0,
             heartbeat_misses: 0,
@@ -205,7 +209,12 @@ pub fn summarise(r: RunRecord) -> RunSummary {
                 pid: p.pid,
                 exit: p.exit.clone().unwrap_or_else(|| "unknown".into()),
                 unexpected: p.unexpected,
-                cpu_percent: p.cpu_seconds.map(|c| 100.0 * c / r.wall_s.max(1e-9)),
+                cpu_percent: p.used.cpu_seconds.map(|c| 100.0 * c / r.wall_s.max(1e-9)),
+                context_switches_per_tick: p
+                    .used
+                    .context_switches
+                    .zip(r.tick_span.map(|(_, _, ticks)| ticks).filter(|&t| t > 0))
+                    .map(|(n, ticks)| n as f64 / ticks as f64),
                 received: s.received,
                 rejected: s.rejected,
                 lost: s.lost,
@@ -305,7 +314,10 @@ pub(crate) fn canned_record() -> RunRecord {
         processes: vec![
             ProcessRecord {
                 exit: Some("exit code 0".into()),
-                cpu_seconds: Some(0.5),
+                used: super::live::Usage {
+                    cpu_seconds: Some(0.5),
+                    context_switches: Some(20_000),
+                },
                 status: status(5000, 1, 2, 0, 1),
                 ..ProcessRecord::new(ProcessKind::Plant, 11)
             },
@@ -365,6 +377,12 @@ mod tests {
         assert!(c.unexpected && c.exit == "unknown" && c.cpu_percent.is_none());
         assert_eq!((c.late, c.restarts, c.heartbeat_misses), (5, 1, 2));
         assert_eq!(s.processes["se3-plant"].cpu_percent, Some(25.0));
+        // 20 000 switches over the 10 000 ticks between the first and the last truth.
+        assert_eq!(
+            s.processes["se3-plant"].context_switches_per_tick,
+            Some(2.0)
+        );
+        assert_eq!(c.context_switches_per_tick, None);
     }
 
     #[test]

@@ -159,8 +159,11 @@ mod tests {
         assert!(before.cpu_seconds.is_some() && before.context_switches.is_some());
         std::thread::sleep(std::time::Duration::from_millis(2));
         let used = Usage::of(me).since(before);
-        assert!(used.cpu_seconds.unwrap() >= 0.0);
-        assert!(used.context_switches.unwrap() >= 1, "a sleep switches away");
+        assert!(used.cpu_seconds.is_some_and(|c| c >= 0.0));
+        assert!(
+            used.context_switches.is_some_and(|n| n >= 1),
+            "a sleep switches away"
+        );
         assert_eq!(before.since(Usage::of(me)).context_switches, Some(0));
     }
 }

@@ -331,6 +331,15 @@ struct Shared<'a> {
     cpus: Vec<usize>,
 }
 
+/// The CPU the stack of parallel slot `slot` is pinned to: from the last CPU
+/// down, as `se3 run` pins its stack to the last one, so that with fewer slots
+/// than CPUs the first CPUs stay for this process (its recorders and the
+/// in-process runs) and the interrupts the kernel sends there.
+fn slot_cpu(cpus: &[usize], slot: usize) -> Option<usize> {
+    let n = cpus.len();
+    (n > 0).then(|| cpus[n - 1 - slot % n])
+}
+
 /// A start through the stack, and its outcome if it flew.
 type Flight = (StackRun, Option<RunOutcome>);
 
@@ -367,7 +376,7 @@ impl Shared<'_> {
             estimator_position_rms_m: f64::NAN,
         };
         let began = Instant::now();
-        let cpu = (!self.cpus.is_empty()).then(|| self.cpus[slot % self.cpus.len()]);
+        let cpu = slot_cpu(&self.cpus, slot);
         let launched = run_table(exp.base, exp.scenario, &x0, cpu).and_then(|table| {
             let file =
                 TempFile(std::env::temp_dir().join(format!("se3-montecarlo-{pid}-{index}.toml")));
@@ -664,6 +673,15 @@ pub fn scenario_text(config: Option<&Path>) -> Result<(String, String)> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn parallel_slots_take_the_cpus_from_the_last_one_down() {
+        assert_eq!(slot_cpu(&[0, 1], 0), Some(1));
+        assert_eq!(slot_cpu(&[0, 1], 1), Some(0));
+        assert_eq!(slot_cpu(&[0, 1], 2), Some(1));
+        assert_eq!(slot_cpu(&[3, 5, 7], 1), Some(5));
+        assert_eq!(slot_cpu(&[], 0), None);
+    }
     use nalgebra::{Matrix3, Vector3};
 
     fn args(config: Option<&str>) -> ScenarioArgs {

@@ -657,11 +657,11 @@ impl Stack {
             "stack connected in {:.0} ms: starting",
             self.spawned_at.elapsed().as_secs_f64() * 1e3
         );
-        let used0: HashMap<ProcessKind, live::Usage> = self
+        let used0: HashMap<ProcessKind, (u32, live::Usage)> = self
             .kids
             .pids()
             .into_iter()
-            .map(|(k, pid)| (k, live::Usage::of(pid)))
+            .map(|(k, pid)| (k, (pid, live::Usage::of(pid))))
             .collect();
         self.control_out.publish(
             RunControl {
@@ -674,10 +674,13 @@ impl Stack {
         self.wall_start = Instant::now();
         let flown = self.record_flight(shutdown);
         for (kind, pid) in self.kids.pids() {
-            if let Some(&before) = used0.get(&kind) {
-                self.used_flying
-                    .insert(kind, live::Usage::of(pid).since(before));
-            }
+            let now = live::Usage::of(pid);
+            // A restarted process (another pid) used what it used since its own start.
+            let used = match used0.get(&kind) {
+                Some(&(pid0, before)) if pid0 == pid => now.since(before),
+                _ => now,
+            };
+            self.used_flying.insert(kind, used);
         }
         flown
     }

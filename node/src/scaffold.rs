@@ -91,9 +91,10 @@ impl<S: Service> Scaffold<S> {
 
     /// The input of a pipeline stage (the truth of the sensors, the IMU samples and
     /// fixes of the estimator, the estimates of the controller and the commander, the
-    /// commander's mission status to the controller, the commands of the vehicle): with its wake-up listener in realtime; in lockstep polled, with a
-    /// listener only while it sleeps through a stall ([`Inlet::wait_lockstep`]), so
-    /// that in a running loop its publisher wakes nobody (no system call on the
+    /// commander's mission status to the controller, the commands of the vehicle):
+    /// with its wake-up listener in realtime; in lockstep polled, with a listener
+    /// only while it sleeps through a stall or out of turn ([`Inlet::wait_lockstep`]),
+    /// so that in a running loop its publisher wakes nobody (no system call on the
     /// loop's path). A publisher that dies while it polls is the launcher's to see.
     pub fn pipeline_inlet<M: Message>(&self, buffer: usize) -> Result<Inlet<S, M>, NodeError> {
         let channel = self.channel::<M>()?;

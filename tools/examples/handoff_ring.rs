@@ -2,7 +2,9 @@
 //! four processes in a ring (as plant → sensors → estimator → controller),
 //! each waiting for its turn on a shared counter and passing it on, on one
 //! CPU, with the turn handed over by `sched_yield` polling (what the lockstep
-//! stack does) or by futex wake/wait, no work in between. docs/latency.md
+//! stack does) or by futex wake/wait, no work in between. The pollers keep the
+//! order they started in (the stack's off-turn sleeps are not here), so a run
+//! of the yield ring costs 4, 8 or 12 switches a round. docs/latency.md
 //! compares it with `se3 run --lockstep`.
 //!
 //! `cargo run --release -p se3-tools --example handoff_ring [TICKS]`

@@ -673,6 +673,7 @@ pub fn scenario_text(config: Option<&Path>) -> Result<(String, String)> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use nalgebra::{Matrix3, Vector3};
 
     #[test]
     fn parallel_slots_take_the_cpus_from_the_last_one_down() {
@@ -682,7 +683,6 @@ mod tests {
         assert_eq!(slot_cpu(&[3, 5, 7], 1), Some(5));
         assert_eq!(slot_cpu(&[], 0), None);
     }
-    use nalgebra::{Matrix3, Vector3};
 
     fn args(config: Option<&str>) -> ScenarioArgs {
         ScenarioArgs {

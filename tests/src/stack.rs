@@ -52,24 +52,14 @@ pub fn config(name: &str) -> PathBuf {
 /// It asks for what `cargo test --workspace` builds (every binary, with the
 /// dev-dependencies' features): a `-p` subset or `--bins` alone would resolve
 /// the dependencies' features differently, compile them once more and relink
-/// every binary, in every test binary that calls this.
+/// every binary, in every test binary that calls this. Nor does it pass on the
+/// variables cargo sets for this test process (see [`describes_this_package`]).
 pub fn ensure_binaries() -> PathBuf {
     static BUILT: OnceLock<Result<(), String>> = OnceLock::new();
     let dir = bin_dir();
     let result = BUILT.get_or_init(|| {
-        let release = dir.file_name().is_some_and(|n| n == "release");
-        let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".to_string());
-        let mut cmd = Command::new(cargo);
-        cmd.current_dir(workspace_dir()).args([
-            "build",
-            "--quiet",
-            "--workspace",
-            "--bins",
-            "--tests",
-        ]);
-        if release {
-            cmd.arg("--release");
-        }
+        let mut cmd = binaries_build(&dir);
+        cmd.arg("--quiet");
         match cmd.status() {
             Ok(s) if s.success() => Ok(()),
             Ok(s) => Err(format!("`cargo build --bins` failed: {s}")),
@@ -88,6 +78,33 @@ pub fn ensure_binaries() -> PathBuf {
             .map_or("they were not built", String::as_str)
     );
     dir
+}
+
+/// The `cargo build` of [`ensure_binaries`] for the profile of `bin_dir`.
+pub fn binaries_build(bin_dir: &Path) -> Command {
+    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".to_string());
+    let mut cmd = Command::new(cargo);
+    cmd.current_dir(workspace_dir())
+        .args(["build", "--workspace", "--bins", "--tests"]);
+    if bin_dir.file_name().is_some_and(|n| n == "release") {
+        cmd.arg("--release");
+    }
+    for (name, _) in std::env::vars_os() {
+        if describes_this_package(&name.to_string_lossy()) {
+            cmd.env_remove(name);
+        }
+    }
+    cmd
+}
+
+/// Whether `name` is one of the variables cargo sets for a test process to describe
+/// its package (`CARGO_MANIFEST_DIR`, `CARGO_PKG_NAME`, ...). A build inherits them
+/// into its build scripts, and some scripts rerun when they change (ring's on
+/// `CARGO_MANIFEST_DIR`): a nested `cargo build` that kept them recompiled ring and
+/// everything on top of it (TLS, Zenoh, the bridge; ≈ 2 minutes on 2 cores), and
+/// the next plain `cargo build` or `cargo test` compiled them back.
+pub fn describes_this_package(name: &str) -> bool {
+    matches!(name, "CARGO_MANIFEST_DIR" | "CARGO_MANIFEST_PATH") || name.starts_with("CARGO_PKG_")
 }
 
 /// A name unique to this test process and tag, usable as instance and iceoryx2 prefix.

@@ -554,3 +554,38 @@ fn what_a_wrapper_driver_started_is_stopped_with_it_and_its_domain_is_removed() 
         f.stderr
     );
 }
+
+#[test]
+fn the_stack_s_binaries_are_built_as_cargo_test_built_them_and_a_second_build_compiles_nothing() {
+    let dir = stack::ensure_binaries();
+    let mut build = stack::binaries_build(&dir);
+    // The variables describing this test's package never reach the build: some build
+    // scripts rerun on them, and everything above them with it.
+    let removed: Vec<String> = build
+        .get_envs()
+        .filter(|(_, v)| v.is_none())
+        .map(|(k, _)| k.to_string_lossy().into_owned())
+        .collect();
+    for name in ["CARGO_MANIFEST_DIR", "CARGO_PKG_NAME"] {
+        assert!(
+            std::env::var_os(name).is_none() || removed.iter().any(|r| r == name),
+            "{name} reaches the nested build"
+        );
+    }
+    let out = build
+        .arg("--message-format=json")
+        .stderr(Stdio::null())
+        .output()
+        .expect("cargo runs");
+    assert!(out.status.success(), "the second build failed");
+    let compiled: Vec<String> = String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter(|m| m["reason"] == "compiler-artifact" && m["fresh"] == false)
+        .map(|m| m["target"]["name"].to_string())
+        .collect();
+    assert!(
+        compiled.is_empty(),
+        "a second build of the stack's binaries compiled {compiled:?}"
+    );
+}

@@ -3,8 +3,9 @@
 //! (`docs/driver-contract.md`) it keeps and which it breaks.
 //!
 //! The checker plays the launcher (start, recorder progress) and the
-//! controller: it answers every IMU sample `k` with a command for tick `k`
-//! (collective thrust `0.9 m g`, zero torque, flag `HOLD`). Between 40 % and
+//! controller: it answers every tick `k` it sees (its IMU sample, or its truth
+//! if the driver publishes truth and that comes first) with one command for tick
+//! `k` (collective thrust `0.9 m g`, zero torque, flag `HOLD`). Between 40 % and
 //! 60 % of the run (lockstep: for 10 ticks, with `stack.lockstep_timeout_ms =
 //! 100`) it withholds the commands: the driver must enter its own
 //! failsafe (status mode `failsafe`, and, if it publishes truth, apply the
@@ -305,31 +306,34 @@ fn check(
     } else {
         time.ticks_of(failsafe_deadline)
     };
-    let mut outage_started: Option<Instant> = None;
-    let mut outage_ended = false;
     let run_limit = Duration::from_secs_f64(if args.lockstep {
         60.0 + duration_s
     } else {
         duration_s + 5.0
     });
+    let hold = ActuatorCommand {
+        thrust_n: 0.9 * mass * g,
+        flags: command_flags::HOLD,
+        ..Default::default()
+    };
+    let mut answers = Answers {
+        outage,
+        answered: None,
+        started: None,
+        ended: false,
+    };
     loop {
-        imu_in.wait(Duration::from_millis(10))?;
+        // A driver that publishes truth publishes it first in a tick: wake on it then.
+        if seen.truths > 0 {
+            truth_in.wait(Duration::from_millis(10))?;
+        } else {
+            imu_in.wait(Duration::from_millis(10))?;
+        }
         while let Some(imu) = imu_in.take()? {
             let k = imu.header.tick;
             check_imu(&imu, &time, &mut seen);
-            let in_outage = (outage.0..outage.1).contains(&k);
-            if in_outage {
-                outage_started.get_or_insert_with(Instant::now);
-            } else if k >= outage.1 {
-                outage_ended = true;
-            }
-            if !in_outage {
-                let cmd = ActuatorCommand {
-                    thrust_n: 0.9 * mass * g,
-                    flags: command_flags::HOLD,
-                    ..Default::default()
-                };
-                command_out.publish(cmd, k, imu.header.sample_time_ns)?;
+            if answers.due(k) {
+                command_out.publish(hold, k, imu.header.sample_time_ns)?;
                 seen.commands_sent += 1;
             }
             if k.is_multiple_of(64) {
@@ -356,6 +360,10 @@ fn check(
         while let Some(t) = truth_in.take()? {
             seen.truths += 1;
             let k = t.header.tick;
+            if answers.due(k) {
+                command_out.publish(hold, k, t.header.sample_time_ns)?;
+                seen.commands_sent += 1;
+            }
             // Ticks inside the outage after the failsafe deadline.
             if k > outage.0 + settle && k <= outage.1 {
                 seen.thrust_in_outage.push(t.achieved_thrust_n);
@@ -364,7 +372,7 @@ fn check(
         drain_status(
             &status_in,
             &mut seen,
-            outage_started.map(|s| (s, outage_ended)),
+            answers.started.map(|s| (s, answers.ended)),
             true,
         )?;
         if seen.last_imu_tick.is_some_and(|k| k + 2 >= last_tick)
@@ -467,7 +475,7 @@ fn check(
     );
     let entered = seen
         .failsafe_entered_at
-        .zip(outage_started)
+        .zip(answers.started)
         .map(|(e, s)| e.saturating_duration_since(s));
     let failsafe_wrench = match stack.failsafe {
         config::FailsafeMode::Hover => mass * g,
@@ -532,6 +540,40 @@ fn finish(args: &DriverCheckArgs, duration_s: f64, rules: Vec<RuleResult>) -> Re
         },
         duration_s,
         rules,
+    }
+}
+
+/// The checker's commands: one per tick, none inside the outage. A tick is answered
+/// on its IMU sample or, from a driver that publishes truth, on its truth if that
+/// comes first: a driver that skips IMU samples is then not held up by its own
+/// lockstep timeout at every tick it skips.
+struct Answers {
+    /// Ticks `[start, end)` without commands.
+    outage: (u64, u64),
+    /// The newest tick answered (or withheld).
+    answered: Option<u64>,
+    /// When the first command was withheld.
+    started: Option<Instant>,
+    /// Whether a tick after the outage was seen.
+    ended: bool,
+}
+
+impl Answers {
+    /// Whether tick `k` gets its command now: seen for the first time and outside the
+    /// outage. Notes the outage's start and end.
+    fn due(&mut self, k: u64) -> bool {
+        if self.answered.is_some_and(|a| k <= a) {
+            return false;
+        }
+        self.answered = Some(k);
+        if (self.outage.0..self.outage.1).contains(&k) {
+            self.started.get_or_insert_with(Instant::now);
+            return false;
+        }
+        if k >= self.outage.1 {
+            self.ended = true;
+        }
+        true
     }
 }
 

@@ -1,6 +1,8 @@
 //! The controller's per-estimate logic, no I/O: the reference at the estimate's tick,
-//! the configured law, the `HOLD` command until the estimator is initialised, and the
-//! commands of the failsafe ladder. The node ([`crate::node`]) wires it to the stack.
+//! the configured law, the `HOLD` command until the estimate has an attitude, the law
+//! with its position loop open (`ATTITUDE_ONLY`) while it has an attitude but no position
+//! yet, and the commands of the failsafe ladder. The node ([`crate::node`]) wires it to
+//! the stack.
 //!
 //! The reference is the configured one (`[reference]`), or with `kind = "commander"` the
 //! commander's intents ([`crate::schedule`]): disarmed (zero thrust, flag `DISARMED`, the
@@ -9,14 +11,14 @@
 use nalgebra::{Matrix3, Vector3};
 use se3_core::msg::{ActuatorCommand, StateEstimate, TrajectoryUpload, command_flags};
 use se3_core::time::TimeBase;
-use se3_core::{Wrench, so3};
+use se3_core::{RigidBodyState, Wrench, so3};
 use se3_node::config::ResolvedConfig;
 use se3_node::context::NodeError;
 use se3_node::tick::{MAX_TICK_JUMP, TickGate};
 
 use crate::any::AnyController;
 use crate::config::ControllerConfig;
-use crate::flatness;
+use crate::flatness::{self, ReferenceSample};
 use crate::law::TrackingController;
 use crate::reference::{ReferenceConfig, Trajectory};
 use crate::schedule::{IntentSchedule, UploadError};
@@ -43,6 +45,8 @@ pub struct ControllerCore {
     pub late: u64,
     /// Commands published as `HOLD`.
     pub holds: u64,
+    /// Commands published as `ATTITUDE_ONLY` (attitude estimated, position not yet).
+    pub attitude_only: u64,
     /// Reference evaluations that failed (a `HOLD` was published instead).
     pub reference_failures: u64,
     /// Commands published as `DISARMED`.
@@ -75,6 +79,7 @@ impl ControllerCore {
             ticks: TickGate::new(),
             late: 0,
             holds: 0,
+            attitude_only: 0,
             reference_failures: 0,
             disarmed: 0,
         })
@@ -208,16 +213,22 @@ impl ControllerCore {
             return Some(cmd);
         };
         let reference = flatness::reference_sample(&flat, t, self.m_hat, &self.j_hat, self.g);
+        let dt = self.time.dt_s * steps as f64;
         let mut cmd = match (ready, reference) {
             (true, Ok(reference)) => {
-                let dt = self.time.dt_s * steps as f64;
                 let out = self.law.step(&est.state(), &reference, dt);
-                let mut cmd = ActuatorCommand::default();
-                cmd.set_wrench(&out.wrench);
-                cmd.attitude_error_rad = so3::angle(&out.diag.r_e);
-                if out.diag.thrust_floor_hit {
-                    cmd.flags |= command_flags::THRUST_FLOOR_HIT;
-                }
+                law_command(&out)
+            }
+            (false, Ok(reference)) if est.attitude_usable() => {
+                // The fixes lag the attitude (0.1 s in the paper's scenario): until the
+                // first one, fly the attitude the law would fly on the reference, with
+                // its thrust (floored above zero) and no integral action.
+                let on_reference = position_on_reference(&est.state(), &reference);
+                let out = self.law.step(&on_reference, &reference, dt);
+                self.law.reset();
+                self.attitude_only += 1;
+                let mut cmd = law_command(&out);
+                cmd.flags |= command_flags::ATTITUDE_ONLY;
                 cmd
             }
             (false, _) => self.hold(),
@@ -228,6 +239,29 @@ impl ControllerCore {
         };
         cmd.estimate_seq = est.header.seq;
         Some(cmd)
+    }
+}
+
+/// The command of one step of the law.
+fn law_command(out: &crate::law::ControlOutput) -> ActuatorCommand {
+    let mut cmd = ActuatorCommand::default();
+    cmd.set_wrench(&out.wrench);
+    cmd.attitude_error_rad = so3::angle(&out.diag.r_e);
+    if out.diag.thrust_floor_hit {
+        cmd.flags |= command_flags::THRUST_FLOOR_HIT;
+    }
+    cmd
+}
+
+/// The state the law sees with its position loop open: the position and the inertial
+/// velocity on the reference (`ρ = ρ_r`, `ν = Rᵀ ρ_r'`, so `ρ̃ = 0` and `ν̃ = 0` in (8)),
+/// the estimated attitude and angular velocity.
+pub fn position_on_reference(x: &RigidBodyState, reference: &ReferenceSample) -> RigidBodyState {
+    RigidBodyState {
+        rho: reference.rho_r[0],
+        r: x.r,
+        nu: x.r.transpose() * reference.rho_r[1],
+        omega: x.omega,
     }
 }
 
@@ -335,13 +369,92 @@ mod tests {
     }
 
     #[test]
-    fn the_controller_holds_until_the_estimator_is_initialized() {
+    fn the_controller_holds_until_the_estimate_has_an_attitude() {
         let mut c = core();
         let cmd = c.on_estimate(&estimate(0, 0)).expect("command");
         assert!(cmd.has_flag(command_flags::HOLD));
         assert!((cmd.thrust_n - 0.48 * 9.81).abs() < 1e-12);
         assert_eq!(Vector3::from(cmd.torque_nm), Vector3::zeros());
         assert_eq!(c.holds, 1);
+    }
+
+    /// The reference of a configured core at tick `k`.
+    fn reference_at(c: &mut ControllerCore, k: u64) -> ReferenceSample {
+        let t = c.time.time_s(k);
+        let Source::Configured(trajectory) = &mut c.source else {
+            panic!("a configured reference");
+        };
+        let flat = trajectory.flat_output(t);
+        flatness::reference_sample(&flat, t, c.m_hat, &c.j_hat, c.g).expect("evaluates")
+    }
+
+    #[test]
+    fn an_attitude_without_a_position_is_flown_by_the_law_as_if_on_the_reference() {
+        attitude_only_flight(core, None);
+        // With thrust shaping (config/tuned.toml) the law's thrust upside down is its
+        // floor: it no longer pushes the vehicle towards the ground while it turns.
+        let tuned = || {
+            let toml = std::fs::read_to_string(concat!(
+                env!("CARGO_MANIFEST_DIR"),
+                "/../config/tuned.toml"
+            ))
+            .expect("config/tuned.toml");
+            let cfg = ResolvedConfig::parse(&toml, "tuned.toml").expect("parses");
+            ControllerCore::from_config(&cfg, TimeBase::from_rate_hz(500.0)).expect("valid")
+        };
+        attitude_only_flight(tuned, Some(0.25));
+    }
+
+    /// Five estimates with an attitude but no position, then the first fix; `floor_n`:
+    /// the thrust the law must command upside down.
+    fn attitude_only_flight(core: impl Fn() -> ControllerCore, floor_n: Option<f64>) {
+        // Nearly upside down and spinning, the position far off and not yet estimated.
+        let upside_down = so3::exp(&Vector3::new(2.8, 0.3, 0.0));
+        let mut c = core();
+        let mut open_loop = Vec::new();
+        for k in 0..5 {
+            let mut e = estimate(k, estimate_flags::ATTITUDE_VALID);
+            let mut x = e.state();
+            x.r = upside_down;
+            x.omega = Vector3::new(1.0, -0.5, 0.2);
+            x.rho = Vector3::new(300.0, -40.0, 7.0) * (k as f64 + 1.0);
+            e.set_state(&x);
+            let cmd = c.on_estimate(&e).expect("command");
+            assert_eq!(cmd.validate(), Ok(()));
+            assert!(cmd.has_flag(command_flags::ATTITUDE_ONLY));
+            assert!(!cmd.has_flag(command_flags::HOLD));
+            open_loop.push((x, cmd));
+        }
+        assert_eq!((c.attitude_only, c.holds), (5, 0));
+        for (k, (x, cmd)) in open_loop.iter().enumerate() {
+            // What a fresh law commands with position and velocity on the reference:
+            // the position never entered, and no integral action was built up.
+            let mut fresh = core();
+            let on_reference = position_on_reference(x, &reference_at(&mut fresh, k as u64));
+            let mut e = estimate(k as u64, estimate_flags::INITIALIZED);
+            e.set_state(&on_reference);
+            let expected = fresh.on_estimate(&e).expect("command");
+            let (a, b) = (cmd.wrench(), expected.wrench());
+            assert!(
+                (a.f - b.f).abs() < 1e-9 && (a.tau - b.tau).norm() < 1e-9,
+                "{a:?} vs {b:?}"
+            );
+            // The thrust stays above zero; the torque turns the vehicle upright.
+            assert!(a.f > 0.0, "f = {}", a.f);
+            if let Some(floor) = floor_n {
+                assert!((a.f - floor).abs() < 1e-9, "f = {}", a.f);
+            }
+            assert!(a.tau.norm() > 0.1, "τ = {}", a.tau);
+        }
+        // With the first fix the law takes over from zero integrators.
+        let e = estimate(
+            5,
+            estimate_flags::INITIALIZED | estimate_flags::ATTITUDE_VALID,
+        );
+        let after = c.on_estimate(&e).expect("command");
+        let fresh = core().on_estimate(&e).expect("command");
+        assert!(!after.has_flag(command_flags::ATTITUDE_ONLY));
+        assert_eq!(after.wrench(), fresh.wrench());
     }
 
     #[test]

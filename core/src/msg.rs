@@ -40,7 +40,7 @@ use crate::state::{RigidBodyState, Wrench};
 use crate::topics::Topic;
 
 /// Version of this contract; part of every type name and a service attribute.
-pub const CONTRACT_VERSION: u32 = 5;
+pub const CONTRACT_VERSION: u32 = 6;
 
 /// Physical ranges outside of which a message is rejected.
 pub mod limits {
@@ -201,7 +201,7 @@ impl From<Vec3> for Vector3<f64> {
 /// A unit quaternion `w + x i + y j + z k` (Hamilton), rotating body (FRD) to world (NED).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
-#[type_name("se3::Quaternion/5")]
+#[type_name("se3::Quaternion/6")]
 pub struct Quaternion {
     pub w: f64,
     pub x: f64,
@@ -273,7 +273,7 @@ impl From<UnitQuaternion<f64>> for Quaternion {
 /// The first field of every message.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, ZeroCopySend)]
-#[type_name("se3::Header/5")]
+#[type_name("se3::Header/6")]
 pub struct Header {
     /// Per-publisher sequence number, +1 per message; a gap is a lost message.
     pub seq: u64,
@@ -342,7 +342,7 @@ pub mod truth_flags {
 /// describe the rotors' initial state (hover thrust `m g / 4` each).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::VehicleTruth/5")]
+#[type_name("se3::VehicleTruth/6")]
 pub struct VehicleTruth {
     pub header: Header,
     /// Position ρ, NED, m.
@@ -457,7 +457,7 @@ pub mod imu_flags {
 /// onboard AHRS attitude when one is due (its own, lower rate).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::ImuSample/5")]
+#[type_name("se3::ImuSample/6")]
 pub struct ImuSample {
     pub header: Header,
     /// Measured body angular rate, FRD, rad/s.
@@ -507,7 +507,7 @@ impl_message!(ImuSample, Topic::Imu);
 /// at `measured_time_ns` (0.1 s before in the paper's scenario), 100 Hz.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::PoseFix/5")]
+#[type_name("se3::PoseFix/6")]
 pub struct PoseFix {
     pub header: Header,
     /// When the position was measured (run time base), ns; `≤ header.sample_time_ns`.
@@ -545,17 +545,20 @@ impl_message!(PoseFix, Topic::Pose);
 
 /// Bit flags of [`StateEstimate::flags`].
 pub mod estimate_flags {
-    /// The filter has had its first attitude and position fix.
+    /// The filter has had its first attitude and position fix: the whole state is valid.
     pub const INITIALIZED: u32 = 1 << 0;
     /// The estimate is the truth forwarded (estimator kind `passthrough`).
     pub const PASSTHROUGH: u32 = 1 << 1;
-    pub const ALL: u32 = INITIALIZED | PASSTHROUGH;
+    /// The attitude and the angular velocity are valid (set from the first attitude on,
+    /// also before the first position fix, when `INITIALIZED` is still clear).
+    pub const ATTITUDE_VALID: u32 = 1 << 2;
+    pub const ALL: u32 = INITIALIZED | PASSTHROUGH | ATTITUDE_VALID;
 }
 
 /// `estimate`: the full state the controller needs, at tick `header.tick`, 500 Hz.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::StateEstimate/5")]
+#[type_name("se3::StateEstimate/6")]
 pub struct StateEstimate {
     pub header: Header,
     /// Position ρ̂, NED, m.
@@ -603,6 +606,11 @@ impl StateEstimate {
         self.flags & (estimate_flags::INITIALIZED | estimate_flags::PASSTHROUGH) != 0
     }
 
+    /// The attitude and angular velocity can be flown on, the position perhaps not yet.
+    pub fn attitude_usable(&self) -> bool {
+        self.usable() || self.flags & estimate_flags::ATTITUDE_VALID != 0
+    }
+
     pub fn validate(&self) -> Result<(), Invalid> {
         self.position_m
             .check("estimate.position_m", limits::POSITION_M)?;
@@ -643,8 +651,14 @@ pub mod command_flags {
     /// The controller's thrust hit its floor (f ≈ 0 guard).
     pub const THRUST_FLOOR_HIT: u32 = 1 << 1;
     /// Not computed by the tracking law: the controller holds `m̂ g` thrust and zero
-    /// torque (estimate not initialized yet, or the reference could not be evaluated).
+    /// torque (no valid attitude estimate yet, or the reference could not be evaluated).
     pub const HOLD: u32 = 1 << 2;
+    /// The tracking law with its position loop open: the estimate's attitude is valid
+    /// but its position not yet (`estimate_flags::ATTITUDE_VALID` without
+    /// `INITIALIZED`), so the law is evaluated as if position and velocity were on the
+    /// reference: torque toward the reference's attitude, the law's thrust (which keeps
+    /// its floor `f > 0`), the integrators held at zero.
+    pub const ATTITUDE_ONLY: u32 = 1 << 5;
     /// Not a tracking command: published by the controller's failsafe ladder
     /// (no fresh estimate; `header.tick` extrapolated on the wall clock from the
     /// last estimate's). Thrust `m̂ g` (hold), `descend_thrust_ratio · m̂ g`
@@ -653,14 +667,15 @@ pub mod command_flags {
     /// The commander's intent is disarmed: zero thrust and torque; a driver disarms its
     /// vehicle's motors (MAVLink: `SAFETY_ARMED` cleared).
     pub const DISARMED: u32 = 1 << 4;
-    pub const ALL: u32 = ROTORS_VALID | THRUST_FLOOR_HIT | HOLD | FAILSAFE | DISARMED;
+    pub const ALL: u32 =
+        ROTORS_VALID | THRUST_FLOOR_HIT | HOLD | FAILSAFE | DISARMED | ATTITUDE_ONLY;
 }
 
 /// `command`: the actuator command derived from estimate `header.tick`, one
 /// per estimate (500 Hz). Exactly one publisher (the controller).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::ActuatorCommand/5")]
+#[type_name("se3::ActuatorCommand/6")]
 pub struct ActuatorCommand {
     pub header: Header,
     /// Collective thrust f ≥ 0, N, along body −z.
@@ -838,7 +853,7 @@ u32_enum!(
 /// since start.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::Status/5")]
+#[type_name("se3::Status/6")]
 pub struct Status {
     /// `tick` = the last tick the process handled.
     pub header: Header,
@@ -927,7 +942,7 @@ pub const RECORDER_WINDOW_TICKS: u64 = 4096;
 /// `control`: launcher to plant: `Start`, then `Progress`; shutdown is by signal.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::RunControl/5")]
+#[type_name("se3::RunControl/6")]
 pub struct RunControl {
     pub header: Header,
     /// [`ControlCommand`].
@@ -962,7 +977,7 @@ pub const TRAJECTORY_MAX_SEGMENT_S: f64 = 3600.0;
 /// references").
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::TrajectorySegment/5")]
+#[type_name("se3::TrajectorySegment/6")]
 pub struct TrajectorySegment {
     /// Duration, s (> 0).
     pub duration_s: f64,
@@ -978,7 +993,7 @@ pub struct TrajectorySegment {
 /// switches at the first tick at or after `t0_ns`; ids increase by one per intent.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::TrajectoryUpload/5")]
+#[type_name("se3::TrajectoryUpload/6")]
 pub struct TrajectoryUpload {
     pub header: Header,
     /// The commander's id of this intent (1, 2, …).
@@ -1053,7 +1068,7 @@ u32_enum!(
 /// status rate and on every change.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::MissionStatus/5")]
+#[type_name("se3::MissionStatus/6")]
 pub struct MissionStatus {
     /// `tick`: the last estimate's tick the commander has handled.
     pub header: Header,
@@ -1110,7 +1125,7 @@ pub const REQUEST_MAX_WAYPOINTS: usize = 32;
 /// One waypoint of an [`OperatorRequest`].
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::RequestWaypoint/5")]
+#[type_name("se3::RequestWaypoint/6")]
 pub struct RequestWaypoint {
     /// NED, m.
     pub position_m: Vec3,
@@ -1127,7 +1142,7 @@ pub struct RequestWaypoint {
 /// request-response service `operator`; answered by one [`RequestReply`].
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("se3::OperatorRequest/5")]
+#[type_name("se3::OperatorRequest/6")]
 pub struct OperatorRequest {
     pub header: Header,
     /// [`RequestKind`].
@@ -1208,7 +1223,7 @@ pub const REPLY_REASON_BYTES: usize = 240;
 /// (the one precondition that failed), and the flight state after it.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
-#[type_name("se3::RequestReply/5")]
+#[type_name("se3::RequestReply/6")]
 pub struct RequestReply {
     /// 1: accepted.
     pub accepted: u32,

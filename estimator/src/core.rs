@@ -342,10 +342,10 @@ impl EstimatorCore {
             gyro_bias_rad_s: e.gyro_bias.into(),
             accel_bias_m_s2: e.accel_bias.into(),
             position_std_m: e.position_std.into(),
-            flags: if filter.initialized() {
-                estimate_flags::INITIALIZED
-            } else {
-                0
+            flags: match (filter.attitude_initialized(), filter.initialized()) {
+                (_, true) => estimate_flags::INITIALIZED | estimate_flags::ATTITUDE_VALID,
+                (true, false) => estimate_flags::ATTITUDE_VALID,
+                (false, false) => 0,
             },
             ..Default::default()
         };
@@ -376,7 +376,9 @@ impl EstimatorCore {
             attitude: truth.attitude,
             velocity_body_m_s: truth.velocity_body_m_s,
             angular_velocity_body_rad_s: truth.angular_velocity_body_rad_s,
-            flags: estimate_flags::PASSTHROUGH | estimate_flags::INITIALIZED,
+            flags: estimate_flags::PASSTHROUGH
+                | estimate_flags::INITIALIZED
+                | estimate_flags::ATTITUDE_VALID,
             ..Default::default()
         })
     }

@@ -375,6 +375,12 @@ impl Estimator {
         self.attitude_initialized && self.position_initialized
     }
 
+    /// Whether the attitude (and with it the angular velocity) is estimated: from the
+    /// first attitude reading on, before the first fix too.
+    pub fn attitude_initialized(&self) -> bool {
+        self.attitude_initialized
+    }
+
     /// Number of rejected inputs, all reasons.
     pub fn rejected_count(&self) -> u64 {
         self.rejections.total()

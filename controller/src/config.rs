@@ -147,6 +147,12 @@ pub struct ControllerConfig {
     pub integral: bool,
     /// σ1 = σ2 = σ3: `"saturating"` (default) or `"identity"` (paper's law only).
     pub sigma: Sigma,
+    /// Between the estimate's first attitude and its first position fix, step the law as
+    /// if position and velocity were on the reference (command flag `ATTITUDE_ONLY`)
+    /// instead of holding `m̂ g` and zero torque (`HOLD`). Default false: it shortens the
+    /// typical recovery through the stack but makes some starts within a few degrees of
+    /// upside down worse (README, "Flying the attitude before the first fix").
+    pub attitude_before_fix: bool,
     pub lefeber: LefeberConfig,
     pub lee: LeeConfig,
 }
@@ -160,6 +166,7 @@ impl Default for ControllerConfig {
             gravity_m_s2: STANDARD_GRAVITY,
             integral: true,
             sigma: Sigma::Saturating,
+            attitude_before_fix: false,
             lefeber: LefeberConfig::default(),
             lee: LeeConfig::default(),
         }

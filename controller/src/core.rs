@@ -1,7 +1,7 @@
 //! The controller's per-estimate logic, no I/O: the reference at the estimate's tick,
-//! the configured law, the `HOLD` command until the estimate has an attitude, the law
-//! with its position loop open (`ATTITUDE_ONLY`) while it has an attitude but no position
-//! yet, and the commands of the failsafe ladder. The node ([`crate::node`]) wires it to
+//! the configured law, the `HOLD` command until the estimate is initialised (or, with
+//! `attitude_before_fix`, only until it has an attitude, and then the law with its position
+//! loop open, `ATTITUDE_ONLY`), and the commands of the failsafe ladder. The node ([`crate::node`]) wires it to
 //! the stack.
 //!
 //! The reference is the configured one (`[reference]`), or with `kind = "commander"` the
@@ -45,6 +45,8 @@ pub struct ControllerCore {
     pub late: u64,
     /// Commands published as `HOLD`.
     pub holds: u64,
+    /// `[controller] attitude_before_fix`: the law flies the attitude before the first fix.
+    attitude_before_fix: bool,
     /// Commands published as `ATTITUDE_ONLY` (attitude estimated, position not yet).
     pub attitude_only: u64,
     /// Reference evaluations that failed (a `HOLD` was published instead).
@@ -79,6 +81,7 @@ impl ControllerCore {
             ticks: TickGate::new(),
             late: 0,
             holds: 0,
+            attitude_before_fix: cc.attitude_before_fix,
             attitude_only: 0,
             reference_failures: 0,
             disarmed: 0,
@@ -219,7 +222,7 @@ impl ControllerCore {
                 let out = self.law.step(&est.state(), &reference, dt);
                 law_command(&out)
             }
-            (false, Ok(reference)) if est.attitude_usable() => {
+            (false, Ok(reference)) if self.attitude_before_fix && est.attitude_usable() => {
                 // The fixes lag the attitude (0.1 s in the paper's scenario): until the
                 // first one, fly the attitude the law would fly on the reference, with
                 // its thrust (floored above zero) and no integral action.
@@ -369,7 +372,7 @@ mod tests {
     }
 
     #[test]
-    fn the_controller_holds_until_the_estimate_has_an_attitude() {
+    fn the_controller_holds_until_the_estimator_is_initialized() {
         let mut c = core();
         let cmd = c.on_estimate(&estimate(0, 0)).expect("command");
         assert!(cmd.has_flag(command_flags::HOLD));
@@ -390,19 +393,32 @@ mod tests {
 
     #[test]
     fn an_attitude_without_a_position_is_flown_by_the_law_as_if_on_the_reference() {
-        attitude_only_flight(core, None);
-        // With thrust shaping (config/tuned.toml) the law's thrust upside down is its
-        // floor: it no longer pushes the vehicle towards the ground while it turns.
-        let tuned = || {
-            let toml = std::fs::read_to_string(concat!(
-                env!("CARGO_MANIFEST_DIR"),
-                "/../config/tuned.toml"
-            ))
-            .expect("config/tuned.toml");
-            let cfg = ResolvedConfig::parse(&toml, "tuned.toml").expect("parses");
+        let with = |extra: &str| {
+            let cfg = ResolvedConfig::parse(
+                &format!("[controller]\nattitude_before_fix = true\n{extra}"),
+                "test",
+            )
+            .expect("parses");
             ControllerCore::from_config(&cfg, TimeBase::from_rate_hz(500.0)).expect("valid")
         };
-        attitude_only_flight(tuned, Some(0.25));
+        attitude_only_flight(|| with(""), None);
+        // With thrust shaping (config/tuned.toml) the law's thrust upside down is its
+        // floor: it no longer pushes the vehicle towards the ground while it turns.
+        let toml =
+            std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../config/tuned.toml"))
+                .expect("config/tuned.toml");
+        attitude_only_flight(|| with(&toml), Some(0.25));
+    }
+
+    #[test]
+    fn by_default_an_attitude_without_a_position_is_held() {
+        let mut c = core();
+        let cmd = c
+            .on_estimate(&estimate(0, estimate_flags::ATTITUDE_VALID))
+            .expect("command");
+        assert!(cmd.has_flag(command_flags::HOLD));
+        assert!(!cmd.has_flag(command_flags::ATTITUDE_ONLY));
+        assert_eq!((c.holds, c.attitude_only), (1, 0));
     }
 
     /// Five estimates with an attitude but no position, then the first fix; `floor_n`:

@@ -25,11 +25,11 @@
 //! Inputs are validated by the contract ([`se3_core::msg::StateEstimate::validate`]);
 //! a rejected estimate is counted and never reaches the law (no command is
 //! published for it: in lockstep the plant then times out into its failsafe).
-//! Until the estimate has an attitude (`ATTITUDE_VALID`), the controller holds `m̂ g`
-//! thrust and zero torque (flag `HOLD`); from then until it is `INITIALIZED` (the first
-//! position fix, 0.1 s later in the paper's scenario) it steps the law as if position and
-//! velocity were on the reference (flag `ATTITUDE_ONLY`: the law's torque and thrust, its
-//! integrators held at zero).
+//! Until the estimator reports `INITIALIZED`, the controller holds `m̂ g` thrust and zero
+//! torque (flag `HOLD`) and does not advance the law's integrators. With `[controller]
+//! attitude_before_fix` it holds only until the estimate has an attitude (`ATTITUDE_VALID`)
+//! and then steps the law as if position and velocity were on the reference (flag
+//! `ATTITUDE_ONLY`: the law's torque and thrust, its integrators held at zero).
 //!
 //! With `reference.kind = "commander"` it also reads the commander's `trajectory` uploads
 //! (queued until their start, [`crate::schedule`]) before every estimate, and in lockstep

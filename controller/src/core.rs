@@ -1,8 +1,8 @@
 //! The controller's per-estimate logic, no I/O: the reference at the estimate's tick,
 //! the configured law, the `HOLD` command until the estimate is initialised (or, with
-//! `attitude_before_fix`, only until it has an attitude, and then the law with its position
-//! loop open, `ATTITUDE_ONLY`), and the commands of the failsafe ladder. The node ([`crate::node`]) wires it to
-//! the stack.
+//! `attitude_before_fix`, only until it has an attitude, and then the law with its
+//! position loop open, `ATTITUDE_ONLY`), and the commands of the failsafe ladder. The node
+//! ([`crate::node`]) wires it to the stack.
 //!
 //! The reference is the configured one (`[reference]`), or with `kind = "commander"` the
 //! commander's intents ([`crate::schedule`]): disarmed (zero thrust, flag `DISARMED`, the

@@ -651,13 +651,15 @@ pub mod command_flags {
     /// The controller's thrust hit its floor (f ≈ 0 guard).
     pub const THRUST_FLOOR_HIT: u32 = 1 << 1;
     /// Not computed by the tracking law: the controller holds `m̂ g` thrust and zero
-    /// torque (no valid attitude estimate yet, or the reference could not be evaluated).
+    /// torque (estimate not initialized yet — with `[controller] attitude_before_fix`: no
+    /// valid attitude yet — or the reference could not be evaluated).
     pub const HOLD: u32 = 1 << 2;
-    /// The tracking law with its position loop open: the estimate's attitude is valid
-    /// but its position not yet (`estimate_flags::ATTITUDE_VALID` without
-    /// `INITIALIZED`), so the law is evaluated as if position and velocity were on the
-    /// reference: torque toward the reference's attitude, the law's thrust (which keeps
-    /// its floor `f > 0`), the integrators held at zero.
+    /// The tracking law with its position loop open (only with `[controller]
+    /// attitude_before_fix`): the estimate's attitude is valid but its position not yet
+    /// (`estimate_flags::ATTITUDE_VALID` without `INITIALIZED`), so the law is evaluated
+    /// as if position and velocity were on the reference: torque toward the reference's
+    /// attitude, the law's thrust (which keeps its floor `f > 0`), the integrators held
+    /// at zero.
     pub const ATTITUDE_ONLY: u32 = 1 << 5;
     /// Not a tracking command: published by the controller's failsafe ladder
     /// (no fresh estimate; `header.tick` extrapolated on the wall clock from the

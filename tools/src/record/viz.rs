@@ -20,6 +20,7 @@ use foxglove::schemas::{
 use nalgebra::Vector3 as V3;
 use se3_core::msg::{self, ActuatorCommand, StateEstimate, VehicleTruth};
 use se3_core::so3;
+use se3_core::topics::Topic;
 
 use super::channels::Channels;
 use super::schema;
@@ -180,16 +181,70 @@ fn vehicle_entity(id: &str, frame: &str, alpha: f64, t_ns: u64) -> SceneEntity {
     }
 }
 
-const RING: usize = 512;
+/// The truth, estimate and command of each tick, kept until the tick's
+/// command meets its truth. The recorder drains one topic after another, so a
+/// tick's truth can come a whole queue ahead of its command (in lockstep up to
+/// `RECORDER_WINDOW_TICKS`, in realtime whatever piled up while the recorder
+/// was not scheduled): the rings are as long as a stream's queue.
+struct TickJoin {
+    truths: Vec<Option<VehicleTruth>>,
+    estimates: Vec<Option<StateEstimate>>,
+    /// Commands whose truth had not arrived yet, with their log time.
+    commands: Vec<Option<(ActuatorCommand, u64)>>,
+}
+
+impl TickJoin {
+    fn new() -> Self {
+        let ring = Topic::Truth.qos().max_buffer_size;
+        Self {
+            truths: vec![None; ring],
+            estimates: vec![None; ring],
+            commands: vec![None; ring],
+        }
+    }
+
+    fn slot(&self, tick: u64) -> usize {
+        (tick % self.truths.len() as u64) as usize
+    }
+
+    /// Stores a truth; returns the command of its tick if that came first.
+    fn truth(&mut self, m: &VehicleTruth) -> Option<(ActuatorCommand, u64)> {
+        let i = self.slot(m.header.tick);
+        self.truths[i] = Some(*m);
+        self.commands[i]
+            .take()
+            .filter(|(c, _)| c.header.tick == m.header.tick)
+    }
+
+    fn estimate(&mut self, m: &StateEstimate) {
+        let i = self.slot(m.header.tick);
+        self.estimates[i] = Some(*m);
+    }
+
+    /// True if the command's truth is here; otherwise keeps the command for it.
+    fn command(&mut self, m: &ActuatorCommand, t_ns: u64) -> bool {
+        if self.truth_of(m.header.tick).is_some() {
+            return true;
+        }
+        let i = self.slot(m.header.tick);
+        self.commands[i] = Some((*m, t_ns));
+        false
+    }
+
+    fn truth_of(&self, tick: u64) -> Option<VehicleTruth> {
+        self.truths[self.slot(tick)].filter(|t| t.header.tick == tick)
+    }
+
+    fn estimate_of(&self, tick: u64) -> Option<StateEstimate> {
+        self.estimates[self.slot(tick)].filter(|e| e.header.tick == tick)
+    }
+}
 
 /// Builds the visualisation messages from the stack's.
 pub struct Viz {
     reference: Option<Loop>,
     path: Vec<Point3>,
-    truths: Vec<Option<VehicleTruth>>,
-    estimates: Vec<Option<StateEstimate>>,
-    /// Commands whose truth had not arrived yet (the recorder drains the topics one after another).
-    commands: Vec<Option<(ActuatorCommand, u64)>>,
+    ticks: TickJoin,
     /// Ticks between transforms and poses (100 Hz).
     pose_every: u64,
     /// Tick of the last scene with the path and vehicles.
@@ -230,9 +285,7 @@ impl Viz {
         Self {
             reference,
             path,
-            truths: vec![None; RING],
-            estimates: vec![None; RING],
-            commands: vec![None; RING],
+            ticks: TickJoin::new(),
             pose_every: ((rate / 100.0) as u64).max(1),
             last_scene_tick: None,
             scene_every: (rate as u64).max(1),
@@ -268,10 +321,7 @@ impl Viz {
 
     pub(super) fn on_truth(&mut self, m: &VehicleTruth, t_ns: u64, ch: &Channels) {
         let k = m.header.tick;
-        self.truths[k as usize % RING] = Some(*m);
-        if let Some((c, at)) = self.commands[k as usize % RING].take()
-            && c.header.tick == k
-        {
+        if let Some((c, at)) = self.ticks.truth(m) {
             self.tracking(&c, at, ch);
         }
         if k.is_multiple_of(self.pose_every) {
@@ -322,7 +372,7 @@ impl Viz {
     }
 
     pub(super) fn on_estimate(&mut self, m: &StateEstimate, t_ns: u64, ch: &Channels) {
-        self.estimates[m.header.tick as usize % RING] = Some(*m);
+        self.ticks.estimate(m);
         if m.header.tick.is_multiple_of(self.pose_every) {
             ch.tf.log_with_time(
                 &transforms(FRAME_BODY_ESTIMATE, m.position_m, m.attitude, t_ns),
@@ -335,26 +385,24 @@ impl Viz {
 
     /// The tracking errors of the command's tick (needs its truth and the reference).
     pub(super) fn on_command(&mut self, m: &ActuatorCommand, t_ns: u64, ch: &Channels) {
-        let k = m.header.tick;
-        if self.truths[k as usize % RING].is_some_and(|t| t.header.tick == k) {
+        if self.ticks.command(m, t_ns) {
             self.tracking(m, t_ns, ch);
-        } else {
-            self.commands[k as usize % RING] = Some((*m, t_ns));
         }
     }
 
     fn tracking(&self, m: &ActuatorCommand, t_ns: u64, ch: &Channels) {
         let k = m.header.tick;
         let Some(lp) = &self.reference else { return };
-        let Some(truth) = self.truths[k as usize % RING].filter(|t| t.header.tick == k) else {
+        let Some(truth) = self.ticks.truth_of(k) else {
             return;
         };
         let t = k as f64 * lp.dt;
         let Ok(r) = lp.reference(t) else { return };
         let x = truth.state();
         let e = r.rho_r[0] - x.rho;
-        let estimate_error_m = self.estimates[k as usize % RING]
-            .filter(|e| e.header.tick == k)
+        let estimate_error_m = self
+            .ticks
+            .estimate_of(k)
             .map_or(f64::NAN, |est| (V3::from(est.position_m) - x.rho).norm());
         let tracking = schema::Tracking {
             tick: k,
@@ -375,6 +423,79 @@ impl Viz {
 mod tests {
     use super::*;
     use nalgebra::{Quaternion as NQ, UnitQuaternion};
+
+    fn header(tick: u64) -> msg::Header {
+        msg::Header {
+            tick,
+            ..Default::default()
+        }
+    }
+
+    /// Joins `n` ticks whose truths and estimates all come before their commands.
+    fn joined_after_a_backlog(n: u64) -> u64 {
+        let mut join = TickJoin::new();
+        for k in 0..n {
+            let t = VehicleTruth {
+                header: header(k),
+                ..Default::default()
+            };
+            assert!(join.truth(&t).is_none());
+            join.estimate(&StateEstimate {
+                header: header(k),
+                ..Default::default()
+            });
+        }
+        (0..n)
+            .filter(|&k| {
+                let c = ActuatorCommand {
+                    header: header(k),
+                    ..Default::default()
+                };
+                join.command(&c, k) && join.estimate_of(k).is_some()
+            })
+            .count() as u64
+    }
+
+    #[test]
+    fn every_command_meets_its_truth_and_estimate_after_a_lockstep_window_of_backlog() {
+        let window = msg::RECORDER_WINDOW_TICKS + 600;
+        assert_eq!(joined_after_a_backlog(window), window);
+    }
+
+    #[test]
+    fn a_command_that_comes_before_its_truth_is_joined_when_the_truth_arrives() {
+        let mut join = TickJoin::new();
+        let c = ActuatorCommand {
+            header: header(7),
+            ..Default::default()
+        };
+        assert!(!join.command(&c, 123));
+        let other = VehicleTruth {
+            header: header(8),
+            ..Default::default()
+        };
+        assert!(join.truth(&other).is_none());
+        let t = VehicleTruth {
+            header: header(7),
+            ..Default::default()
+        };
+        let (joined, at) = join.truth(&t).expect("the waiting command");
+        assert_eq!((joined.header.tick, at), (7, 123));
+        // Joined once only.
+        assert!(join.truth(&t).is_none());
+    }
+
+    #[test]
+    fn a_tick_a_whole_ring_old_is_not_mistaken_for_the_current_one() {
+        let mut join = TickJoin::new();
+        let ring = join.truths.len() as u64;
+        join.truth(&VehicleTruth {
+            header: header(3),
+            ..Default::default()
+        });
+        assert!(join.truth_of(3).is_some());
+        assert!(join.truth_of(3 + ring).is_none());
+    }
 
     #[test]
     fn the_fixed_frame_maps_ned_down_to_enu_down_and_north_to_enu_north() {

@@ -515,3 +515,75 @@ fn a_killed_peer_is_reported_and_cleaned_up_by_the_idle_peer_watch_thread() {
         "dropping the watch stops its thread"
     );
 }
+
+/// A process killed while it creates a port leaves the port's tag half written
+/// (empty, still writable) in its node's directory: iceoryx2 0.10's clean-up
+/// gives up half-way on such a node, and the launcher's stop finishes it.
+#[test]
+fn a_node_killed_while_creating_a_port_is_removed_completely_by_the_launcher_s_clean_up() {
+    use iceoryx2::node::NodeView;
+    use iceoryx2::prelude::*;
+    use std::os::unix::fs::PermissionsExt;
+    let _serial = stack::exclusive();
+    stack::ensure_binaries();
+    let name = stack::unique("halfclean");
+    let prefix = stack::prefix_of(&name);
+    let cfg = channel::iceoryx_config(Some(&prefix)).expect("config");
+    let mut peer = std::process::Command::new(stack::bin_dir().join("se3-controller"))
+        .args(["--instance", &name, "--iceoryx-prefix", &prefix])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("run a controller");
+    let pid = peer.id() as i32;
+    let alive = stack::wait_for(Duration::from_secs(20), || {
+        stack::pid_of(&prefix, &name, ProcessKind::Controller).filter(|p| *p == pid)
+    });
+    assert!(alive.is_some(), "the controller never came up");
+    stack::signal(pid, libc::SIGKILL);
+    let _ = peer.wait();
+    let dead_nodes = || {
+        let mut ids = Vec::new();
+        Node::<ipc::Service>::list(&cfg, |s| {
+            if let NodeState::Dead(v) = s {
+                ids.push(v.id().value());
+            }
+            CallbackProgression::Continue
+        })
+        .expect("node list");
+        ids
+    };
+    let ids = dead_nodes();
+    assert_eq!(ids.len(), 1, "{ids:?}");
+    let node_dir = std::path::PathBuf::from(cfg.global.node_dir().to_string());
+    let tag = node_dir
+        .join(ids[0].to_string())
+        .join(format!("{prefix}40327135130571198630114218750990.port_tag"));
+    std::fs::write(&tag, b"").expect("a half-written port tag");
+    std::fs::set_permissions(&tag, std::fs::Permissions::from_mode(0o600)).expect("chmod");
+
+    // iceoryx2 alone: the node stays, dead, for every later attempt.
+    let node = channel::create_node::<ipc::Service>(&cfg, &name, ProcessKind::Other).expect("node");
+    for _ in 0..2 {
+        let _ = node.try_cleanup_dead_nodes();
+    }
+    assert_eq!(
+        dead_nodes(),
+        ids,
+        "iceoryx2 now removes such a node itself: the launcher's extra clean-up can go"
+    );
+    assert_eq!(se3_node::shm::remove_half_cleaned_dead_nodes(&cfg), 1);
+    assert!(dead_nodes().is_empty());
+    drop(node);
+    let left: Vec<_> = stack::iceoryx_files(&prefix)
+        .into_iter()
+        .chain(
+            ids.iter()
+                .map(|id| node_dir.join(id.to_string()))
+                .filter(|d| d.exists())
+                .map(|d| d.display().to_string()),
+        )
+        .collect();
+    assert!(left.is_empty(), "stale iceoryx2 files: {left:?}");
+    se3_node::shm::remove_domain_if_unused(&prefix);
+}

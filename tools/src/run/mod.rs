@@ -58,7 +58,7 @@ use resolve::{Overrides, Resolved};
 use se3_core::msg::{ControlCommand, Mode, ProcessKind, RunControl};
 use se3_node::config::PlantChoice;
 use se3_node::ports::PeerWatch;
-use se3_node::{channel, logging};
+use se3_node::{channel, logging, shm};
 use summary::{ProcessRecord, RunRecord};
 pub use summary::{ProcessReport, RunSummary};
 
@@ -896,10 +896,13 @@ impl Stack {
             self.recording_report = Some(report);
         }
         let cleanup = self.node.try_cleanup_dead_nodes();
-        if cleanup.cleanups > 0 || cleanup.failed_cleanups > 0 {
+        // Every child has exited: nobody else of the instance is cleaning up.
+        let half_cleaned = shm::remove_half_cleaned_dead_nodes(self.node.config());
+        if cleanup.cleanups > 0 || cleanup.failed_cleanups > 0 || half_cleaned > 0 {
             tracing::info!(
                 cleanups = cleanup.cleanups,
                 failed = cleanup.failed_cleanups,
+                half_cleaned,
                 "dead-node cleanup"
             );
         }

@@ -52,6 +52,9 @@ pub mod limits {
     pub const ANGULAR_VELOCITY_RAD_S: f64 = 35.0;
     /// Largest specific-force component, m/s² (a 16 g accelerometer's full scale).
     pub const SPECIFIC_FORCE_M_S2: f64 = 160.0;
+    /// Largest specific-force component of the plant's truth, m/s²: 10x, since a
+    /// touch-down's impulse, averaged over one period, exceeds an accelerometer's range.
+    pub const TRUTH_SPECIFIC_FORCE_M_S2: f64 = 10.0 * SPECIFIC_FORCE_M_S2;
     /// Largest collective thrust, N.
     pub const THRUST_N: f64 = 200.0;
     /// Largest torque component, N m.
@@ -416,7 +419,7 @@ impl VehicleTruth {
         )?;
         self.specific_force_body_m_s2.check(
             "truth.specific_force_body_m_s2",
-            10.0 * limits::SPECIFIC_FORCE_M_S2,
+            limits::TRUTH_SPECIFIC_FORCE_M_S2,
         )?;
         check_range(
             "truth.achieved_thrust_n",

@@ -253,6 +253,13 @@ impl EstimatorCore {
         self.filter.as_ref().map_or(0, Estimator::rejected_count)
     }
 
+    /// The filter's rejections by reason, e.g. `"innovation gate 20"`; empty if none.
+    pub fn filter_rejections_by_reason(&self) -> String {
+        self.filter
+            .as_ref()
+            .map_or(String::new(), |f| f.rejections().describe())
+    }
+
     /// Queues a validated fix until the IMU sample of its tick.
     pub fn on_pose(&mut self, fix: PoseFix) {
         if let Some(slot) = self.pending.iter_mut().find(|p| p.is_none()) {

@@ -112,6 +112,32 @@ impl RejectionCounts {
         *c = c.saturating_add(1);
     }
 
+    /// Every reason with its count, in declaration order.
+    pub fn by_reason(&self) -> [(&'static str, u64); 10] {
+        [
+            ("non-finite", self.non_finite),
+            ("out of range", self.out_of_range),
+            ("time not increasing", self.time_not_increasing),
+            ("not a rotation", self.not_a_rotation),
+            ("not ready", self.not_ready),
+            ("from the future", self.from_future),
+            ("too old", self.too_old),
+            ("duplicate", self.duplicate),
+            ("innovation gate", self.innovation_gate),
+            ("singular", self.singular),
+        ]
+    }
+
+    /// The reasons that occurred, e.g. `"innovation gate 20, too old 1"`; empty if none.
+    pub fn describe(&self) -> String {
+        self.by_reason()
+            .iter()
+            .filter(|(_, n)| *n > 0)
+            .map(|(reason, n)| format!("{reason} {n}"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    }
+
     /// Sum over every reason.
     pub fn total(&self) -> u64 {
         [
@@ -1493,6 +1519,13 @@ mod tests {
         }
         assert_eq!(est.rejected_count(), cases.len() as u64);
         assert_eq!(est.rejections().non_finite, 5);
+        assert!(
+            est.rejections()
+                .describe()
+                .starts_with("non-finite 5, out of range 3"),
+            "{}",
+            est.rejections().describe()
+        );
         assert_eq!(est.rejections().out_of_range, 3);
         assert_eq!(
             est.estimate(),

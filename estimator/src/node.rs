@@ -236,6 +236,15 @@ impl<S: Service> Stage<S> for FilterStage<S> {
             h.resets,
         );
     }
+
+    fn summary(&self) -> String {
+        let why = self.core.filter_rejections_by_reason();
+        if why.is_empty() {
+            String::new()
+        } else {
+            format!(", filter rejected: {why}")
+        }
+    }
 }
 
 /// Runs the estimator node until `shutdown` is set.

@@ -21,6 +21,7 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rand_chacha::rand_core::SeedableRng;
 use rand_distr::StandardNormal;
+use se3_core::msg::limits;
 use se3_core::{RigidBodyState, so3};
 
 use crate::config::SensorParams;
@@ -103,6 +104,11 @@ impl Schedule {
 }
 
 /// Three independent standard normal draws scaled by `std`.
+/// Each axis of `v` within `±full_scale` (NaN stays NaN: the estimator rejects it).
+fn clip(v: &Vector3<f64>, full_scale: f64) -> Vector3<f64> {
+    v.map(|x| x.clamp(-full_scale, full_scale))
+}
+
 fn gauss3(rng: &mut ChaCha8Rng, std: f64) -> Vector3<f64> {
     let x: f64 = rng.sample(StandardNormal);
     let y: f64 = rng.sample(StandardNormal);
@@ -184,8 +190,21 @@ impl SensorModel {
     }
 
     /// The sensors' output at time `t` (s) for the true state and the true specific force
-    /// `f_sp = Rᵀ (v' − g e3)` in the body frame (m/s²).
+    /// `f_sp = Rᵀ (v' − g e3)` in the body frame (m/s²). The IMU reads at most its full
+    /// scale on an axis (the contract's limits: 16 g, 2000 °/s), as a real one clips.
     pub fn sample(
+        &mut self,
+        t: f64,
+        truth: &RigidBodyState,
+        specific_force_body: &Vector3<f64>,
+    ) -> SensorOutput {
+        let mut out = self.sample_unclipped(t, truth, specific_force_body);
+        out.imu.accel = clip(&out.imu.accel, limits::SPECIFIC_FORCE_M_S2);
+        out.imu.gyro = clip(&out.imu.gyro, limits::ANGULAR_VELOCITY_RAD_S);
+        out
+    }
+
+    fn sample_unclipped(
         &mut self,
         t: f64,
         truth: &RigidBodyState,
@@ -539,6 +558,27 @@ mod tests {
             "dropped fraction {fraction}"
         );
         assert_eq!(model.overflow_count(), 0);
+    }
+
+    #[test]
+    fn the_imu_clips_at_its_full_scale_like_a_real_one() {
+        for ideal in [true, false] {
+            let c = SensorConfig {
+                ideal,
+                ..SensorConfig::default()
+            };
+            let mut model = SensorModel::new(&c.validate().expect("valid"), 0);
+            let (mut state, _) = truth_at(0.0);
+            state.omega = Vector3::new(50.0, -0.1, -80.0);
+            // A hard landing's impulse over one 2 ms period: 2 m/s stopped.
+            let f_sp = Vector3::new(0.3, 0.0, -9.81 - 1000.0);
+            let o = model.sample(0.0, &state, &f_sp);
+            assert_eq!(o.imu.accel.z, -limits::SPECIFIC_FORCE_M_S2, "ideal {ideal}");
+            assert!((o.imu.accel.x - 0.3).abs() < 0.1, "ideal {ideal}");
+            assert_eq!(o.imu.gyro.x, limits::ANGULAR_VELOCITY_RAD_S);
+            assert_eq!(o.imu.gyro.z, -limits::ANGULAR_VELOCITY_RAD_S);
+            assert!((o.imu.gyro.y + 0.1).abs() < 0.05);
+        }
     }
 
     #[test]

@@ -3,7 +3,7 @@
 //! scenario's tables ([`plant_params`]). The node ([`crate::node`]), the simulator driver
 //! and the MAVLink HIL simulator are built on it.
 
-use se3_core::msg::{ActuatorCommand, VehicleTruth, truth_flags};
+use se3_core::msg::{self, ActuatorCommand, VehicleTruth, truth_flags};
 use se3_core::time::TimeBase;
 use se3_core::{RigidBodyState, Wrench};
 use se3_node::config::{self, FailsafeMode};
@@ -159,7 +159,9 @@ impl PlantCore {
         m.achieved_thrust_n = achieved.f;
         m.achieved_torque_nm = achieved.tau.into();
         m.rotor_thrusts_n = rotors;
-        m.specific_force_body_m_s2 = specific_force.into();
+        // A crash's impulse may exceed the truth's range: reported at its edge.
+        let range = msg::limits::TRUTH_SPECIFIC_FORCE_M_S2;
+        m.specific_force_body_m_s2 = specific_force.map(|a| a.clamp(-range, range)).into();
         m.flags = self.last_flags;
         if self.plant.on_ground() {
             m.flags |= truth_flags::ON_GROUND;

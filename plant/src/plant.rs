@@ -210,6 +210,9 @@ impl Plant {
             specific_force = self.specific_force_body(&self.end_wrench(&achieved));
             command_rejected = true;
         }
+        if let Some(td) = touchdown {
+            specific_force += self.impact_specific_force(&td, dt);
+        }
         self.time += dt;
         StepReport {
             achieved,
@@ -221,6 +224,15 @@ impl Plant {
             on_ground: self.on_ground,
             touchdown,
         }
+    }
+
+    /// What the touch-down's impulse adds to the period's accelerometer reading:
+    /// the impact stops the descent `v` within the period, so a reading averaged
+    /// over it (as the estimator integrates it) has `-(v / dt) e3` more, in the
+    /// body frame (the impact levels the vehicle). Without it the velocity
+    /// integrated from the accelerometer would still descend at `v` on the ground.
+    fn impact_specific_force(&self, touchdown: &Touchdown, dt: f64) -> Vector3<f64> {
+        self.state.r.transpose() * Vector3::new(0.0, 0.0, -touchdown.speed_m_s / dt)
     }
 
     /// The wrench acting at the end of the period whose mean was `achieved`:
@@ -976,6 +988,36 @@ mod tests {
         );
         assert_eq!(td.tilt_rad, 0.0);
         assert!(after_contact > 1000, "{after_contact}");
+    }
+
+    #[test]
+    fn the_accelerometer_integrates_to_the_velocity_through_a_touch_down() {
+        let params = grounded(|_, _| {});
+        let mut plant = Plant::new(
+            params,
+            RigidBodyState {
+                rho: Vector3::new(0.0, 0.0, -0.05),
+                ..RigidBodyState::at_rest()
+            },
+        );
+        // ∫ (R f_sp + g e3) dt: the velocity an IMU-driven estimate would have.
+        let mut integrated = Vector3::zeros();
+        let mut impact = None;
+        run(&mut plant, &Wrench::zero(), 300, |_, p, report| {
+            integrated +=
+                (p.state().r * report.specific_force_body + Vector3::new(0.0, 0.0, G)) * DT;
+            impact = impact.or(report.touchdown);
+        });
+        let td = impact.expect("it landed");
+        assert!(td.speed_m_s > 0.9, "{td:?}");
+        // At rest on the ground: within one period of gravity (the impact's period
+        // reads the ground's support from its start).
+        assert_eq!(plant.state().nu, Vector3::zeros());
+        assert!(
+            integrated.norm() <= G * DT + 1e-9,
+            "integrated velocity {integrated:?} at rest (impact at {} m/s)",
+            td.speed_m_s
+        );
     }
 
     #[test]

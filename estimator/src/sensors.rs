@@ -103,12 +103,12 @@ impl Schedule {
     }
 }
 
-/// Three independent standard normal draws scaled by `std`.
 /// Each axis of `v` within `±full_scale` (NaN stays NaN: the estimator rejects it).
 fn clip(v: &Vector3<f64>, full_scale: f64) -> Vector3<f64> {
     v.map(|x| x.clamp(-full_scale, full_scale))
 }
 
+/// Three independent standard normal draws scaled by `std`.
 fn gauss3(rng: &mut ChaCha8Rng, std: f64) -> Vector3<f64> {
     let x: f64 = rng.sample(StandardNormal);
     let y: f64 = rng.sample(StandardNormal);

@@ -140,20 +140,9 @@ impl RejectionCounts {
 
     /// Sum over every reason.
     pub fn total(&self) -> u64 {
-        [
-            self.non_finite,
-            self.out_of_range,
-            self.time_not_increasing,
-            self.not_a_rotation,
-            self.not_ready,
-            self.from_future,
-            self.too_old,
-            self.duplicate,
-            self.innovation_gate,
-            self.singular,
-        ]
-        .iter()
-        .fold(0u64, |a, b| a.saturating_add(*b))
+        self.by_reason()
+            .iter()
+            .fold(0u64, |a, (_, n)| a.saturating_add(*n))
     }
 }
 

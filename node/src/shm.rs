@@ -11,13 +11,19 @@ use crate::channel::iceoryx_config;
 /// Where iceoryx2 keeps the shared memory of a domain (its file prefix).
 const SHM_DIR: &str = "/dev/shm";
 
+/// Whether `prefix` names a domain of the stack's own: not iceoryx2's default
+/// prefix (shared by every program on the machine), nor an empty one.
+fn is_own_domain(prefix: &str) -> bool {
+    !prefix.is_empty() && prefix != "iox2_"
+}
+
 /// Removes the `global_mgmt` file of the iceoryx2 domain `prefix` (iceoryx2
 /// itself never does) when no node of the domain is left, alive or dead;
 /// returns whether it did. The caller has dropped its own nodes. iceoryx2's
 /// default prefix is shared by every program on the machine and never
 /// touched; nor is an empty one.
 pub fn remove_domain_if_unused(prefix: &str) -> bool {
-    if prefix.is_empty() || prefix == "iox2_" {
+    if !is_own_domain(prefix) {
         return false;
     }
     let Ok(cfg) = iceoryx_config(Some(prefix)) else {
@@ -71,7 +77,7 @@ pub fn remove_shm_files(prefix: &str, remove: impl Fn(&str) -> bool) -> usize {
 /// its children have exited), after [`Node::try_cleanup_dead_nodes`].
 pub fn remove_half_cleaned_dead_nodes(cfg: &Config) -> usize {
     let prefix = cfg.global.prefix.to_string();
-    if prefix.is_empty() || prefix == "iox2_" {
+    if !is_own_domain(&prefix) {
         return 0;
     }
     let mut ids = Vec::new();

@@ -436,6 +436,32 @@ fn policy_of_thread_named(name: &str) -> Option<i32> {
     })
 }
 
+/// A controller of `name` with no estimator: it creates its node and waits.
+fn lone_controller(name: &str, prefix: &str) -> std::process::Child {
+    std::process::Command::new(stack::bin_dir().join("se3-controller"))
+        .args(["--instance", name, "--iceoryx-prefix", prefix])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("run a controller")
+}
+
+/// The ids of the dead nodes of the iceoryx2 domain `cfg`.
+fn dead_node_ids(
+    cfg: &iceoryx2::config::Config,
+) -> Result<Vec<u128>, iceoryx2::node::NodeListFailure> {
+    use iceoryx2::node::NodeView;
+    use iceoryx2::prelude::*;
+    let mut ids = Vec::new();
+    Node::<ipc::Service>::list(cfg, |s| {
+        if let NodeState::Dead(v) = s {
+            ids.push(v.id().value());
+        }
+        CallbackProgression::Continue
+    })?;
+    Ok(ids)
+}
+
 #[test]
 fn a_killed_peer_is_reported_and_cleaned_up_by_the_idle_peer_watch_thread() {
     use iceoryx2::prelude::*;
@@ -447,13 +473,7 @@ fn a_killed_peer_is_reported_and_cleaned_up_by_the_idle_peer_watch_thread() {
     let prefix = stack::prefix_of(&name);
     let cfg = channel::iceoryx_config(Some(&prefix)).expect("config");
     let node = channel::create_node::<ipc::Service>(&cfg, &name, ProcessKind::Other).expect("node");
-    // A controller with no estimator: it creates its node and waits.
-    let mut peer = std::process::Command::new(stack::bin_dir().join("se3-controller"))
-        .args(["--instance", &name, "--iceoryx-prefix", &prefix])
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .expect("run a controller");
+    let mut peer = lone_controller(&name, &prefix);
     let pid = peer.id() as i32;
     let mut peers = PeerWatch::new(&name, Duration::from_millis(100));
     let mut events = Vec::new();
@@ -491,15 +511,7 @@ fn a_killed_peer_is_reported_and_cleaned_up_by_the_idle_peer_watch_thread() {
     assert!(!peers.is_alive(ProcessKind::Controller));
     // Reported once, and its stale resources removed by the watcher.
     let cleaned = stack::wait_for(Duration::from_secs(5), || {
-        let mut dead = 0;
-        Node::<ipc::Service>::list(&cfg, |s| {
-            if let NodeState::Dead(_) = s {
-                dead += 1;
-            }
-            CallbackProgression::Continue
-        })
-        .ok()?;
-        (dead == 0).then_some(())
+        dead_node_ids(&cfg).ok()?.is_empty().then_some(())
     });
     assert!(
         cleaned.is_some(),
@@ -521,7 +533,6 @@ fn a_killed_peer_is_reported_and_cleaned_up_by_the_idle_peer_watch_thread() {
 /// gives up half-way on such a node, and the launcher's stop finishes it.
 #[test]
 fn a_node_killed_while_creating_a_port_is_removed_completely_by_the_launcher_s_clean_up() {
-    use iceoryx2::node::NodeView;
     use iceoryx2::prelude::*;
     use std::os::unix::fs::PermissionsExt;
     let _serial = stack::exclusive();
@@ -529,12 +540,7 @@ fn a_node_killed_while_creating_a_port_is_removed_completely_by_the_launcher_s_c
     let name = stack::unique("halfclean");
     let prefix = stack::prefix_of(&name);
     let cfg = channel::iceoryx_config(Some(&prefix)).expect("config");
-    let mut peer = std::process::Command::new(stack::bin_dir().join("se3-controller"))
-        .args(["--instance", &name, "--iceoryx-prefix", &prefix])
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .expect("run a controller");
+    let mut peer = lone_controller(&name, &prefix);
     let pid = peer.id() as i32;
     let alive = stack::wait_for(Duration::from_secs(20), || {
         stack::pid_of(&prefix, &name, ProcessKind::Controller).filter(|p| *p == pid)
@@ -542,17 +548,7 @@ fn a_node_killed_while_creating_a_port_is_removed_completely_by_the_launcher_s_c
     assert!(alive.is_some(), "the controller never came up");
     stack::signal(pid, libc::SIGKILL);
     let _ = peer.wait();
-    let dead_nodes = || {
-        let mut ids = Vec::new();
-        Node::<ipc::Service>::list(&cfg, |s| {
-            if let NodeState::Dead(v) = s {
-                ids.push(v.id().value());
-            }
-            CallbackProgression::Continue
-        })
-        .expect("node list");
-        ids
-    };
+    let dead_nodes = || dead_node_ids(&cfg).expect("node list");
     let ids = dead_nodes();
     assert_eq!(ids.len(), 1, "{ids:?}");
     let node_dir = std::path::PathBuf::from(cfg.global.node_dir().to_string());

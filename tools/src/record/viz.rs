@@ -221,14 +221,14 @@ impl TickJoin {
         self.estimates[i] = Some(*m);
     }
 
-    /// True if the command's truth is here; otherwise keeps the command for it.
-    fn command(&mut self, m: &ActuatorCommand, t_ns: u64) -> bool {
-        if self.truth_of(m.header.tick).is_some() {
-            return true;
+    /// The command's truth if it is here; otherwise keeps the command for it.
+    fn command(&mut self, m: &ActuatorCommand, t_ns: u64) -> Option<VehicleTruth> {
+        let truth = self.truth_of(m.header.tick);
+        if truth.is_none() {
+            let i = self.slot(m.header.tick);
+            self.commands[i] = Some((*m, t_ns));
         }
-        let i = self.slot(m.header.tick);
-        self.commands[i] = Some((*m, t_ns));
-        false
+        truth
     }
 
     fn truth_of(&self, tick: u64) -> Option<VehicleTruth> {
@@ -322,7 +322,7 @@ impl Viz {
     pub(super) fn on_truth(&mut self, m: &VehicleTruth, t_ns: u64, ch: &Channels) {
         let k = m.header.tick;
         if let Some((c, at)) = self.ticks.truth(m) {
-            self.tracking(&c, at, ch);
+            self.tracking(&c, m, at, ch);
         }
         if k.is_multiple_of(self.pose_every) {
             ch.tf.log_with_time(
@@ -385,17 +385,15 @@ impl Viz {
 
     /// The tracking errors of the command's tick (needs its truth and the reference).
     pub(super) fn on_command(&mut self, m: &ActuatorCommand, t_ns: u64, ch: &Channels) {
-        if self.ticks.command(m, t_ns) {
-            self.tracking(m, t_ns, ch);
+        if let Some(truth) = self.ticks.command(m, t_ns) {
+            self.tracking(m, &truth, t_ns, ch);
         }
     }
 
-    fn tracking(&self, m: &ActuatorCommand, t_ns: u64, ch: &Channels) {
+    /// The tracking errors of the command `m` of the tick of `truth`.
+    fn tracking(&self, m: &ActuatorCommand, truth: &VehicleTruth, t_ns: u64, ch: &Channels) {
         let k = m.header.tick;
         let Some(lp) = &self.reference else { return };
-        let Some(truth) = self.ticks.truth_of(k) else {
-            return;
-        };
         let t = k as f64 * lp.dt;
         let Ok(r) = lp.reference(t) else { return };
         let x = truth.state();
@@ -451,7 +449,7 @@ mod tests {
                     header: header(k),
                     ..Default::default()
                 };
-                join.command(&c, k) && join.estimate_of(k).is_some()
+                join.command(&c, k).is_some() && join.estimate_of(k).is_some()
             })
             .count() as u64
     }
@@ -469,7 +467,7 @@ mod tests {
             header: header(7),
             ..Default::default()
         };
-        assert!(!join.command(&c, 123));
+        assert!(join.command(&c, 123).is_none());
         let other = VehicleTruth {
             header: header(8),
             ..Default::default()
